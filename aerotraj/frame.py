@@ -1,0 +1,73 @@
+"""`Frame`: one LiDAR sweep with what the drone knew when it was taken.
+
+Every source (the simulator, an MCAP recording, a ROS bag) yields Frames; every consumer
+(compression, the cloud service, SLAM, recon, model assembly) takes them.
+Frames are instantaneous: all points of a sweep share the frame's pose (no motion distortion);
+at the paper's 1 m/s and 10 Hz the drone moves 10 cm during a sweep.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# IMU sample columns: time (s), specific force in the body frame (m/s²), angular rate (rad/s).
+IMU_COLUMNS = ("t", "ax", "ay", "az", "gx", "gy", "gz")
+
+
+@dataclass
+class GpsFix:
+    """A GNSS fix in WGS84 (degrees, metres above the ellipsoid) with its 1-sigma figures."""
+
+    t: float
+    lat: float
+    lon: float
+    alt: float
+    std_h: float = 2.0
+    std_v: float = 4.0
+    status: int = 0  # sensor_msgs/NavSatStatus: -1 no fix, 0 fix, 1 SBAS, 2 GBAS
+
+    @property
+    def valid(self) -> bool:
+        return self.status >= 0 and bool(np.isfinite([self.lat, self.lon, self.alt]).all())
+
+
+def empty_imu() -> np.ndarray:
+    return np.zeros((0, len(IMU_COLUMNS)))
+
+
+@dataclass
+class Frame:
+    """One sweep. `points` are valid returns only, in the sensor frame (z = spin axis).
+
+    `ring`/`column` give each point's beam and azimuth index when the source is organised (the
+    simulator, Ouster); they let codecs rebuild the range image. `pose_true` (world ENU <- sensor)
+    exists only when simulated. `mount` (body <- sensor) is fixed within a sub-tour.
+    """
+
+    seq: int
+    t: float
+    points: np.ndarray
+    ring: np.ndarray | None = None
+    column: np.ndarray | None = None
+    intensity: np.ndarray | None = None
+    gps: GpsFix | None = None
+    imu: np.ndarray = field(default_factory=empty_imu)
+    pose_true: np.ndarray | None = None
+    mount: np.ndarray = field(default_factory=lambda: np.eye(4))
+    sensor: str = ""
+    leg: int = -1
+
+    def __post_init__(self):
+        self.points = np.asarray(self.points, dtype=np.float32).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def world_points(self, pose: np.ndarray | None = None) -> np.ndarray:
+        """Points in the world frame under `pose` (default: the true pose)."""
+        T = self.pose_true if pose is None else pose
+        if T is None:
+            raise ValueError(f"frame {self.seq} has no pose to place its points with")
+        return self.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
