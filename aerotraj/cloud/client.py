@@ -1,0 +1,217 @@
+"""The drone side of the link: a bounded, never-blocking send queue, resume after reconnects,
+commands from the cloud handed to the flight loop.
+
+The flight loop calls `send_frame` (returns at once) and `poll_commands`; a background thread runs
+the asyncio connection. Frames stay queued until the service acks them (it acks only what is on
+its disk), and after a reconnect the service's `last_seq` says where to resume, so a service
+restart loses nothing and duplicates nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+from aerotraj.cloud import protocol
+from aerotraj.cloud.netem import Link, LinkConfig
+
+log = logging.getLogger("aerotraj.cloud.client")
+
+
+class ClientError(RuntimeError):
+    pass
+
+
+@dataclass
+class ClientStats:
+    sent: int = 0
+    acked: int = 0
+    dropped: int = 0
+    reconnects: int = 0
+    bytes_sent: int = 0
+    errors: list = field(default_factory=list)
+
+
+class DroneClient:
+    def __init__(self, url: str, drone_id: str, token: str, session: str, ssl=None, link: LinkConfig | None = None, queue_limit: int = 3000):
+        self.url, self.drone_id, self._token, self.session, self.ssl = url, drone_id, token, session, ssl
+        self.link = Link(link)
+        self.queue_limit = queue_limit
+        self.stats = ClientStats()
+        self._unacked: collections.OrderedDict[int, bytes] = collections.OrderedDict()
+        self._lock = threading.Lock()
+        self._commands: collections.deque = collections.deque()
+        self._wake: asyncio.Event | None = None
+        self._done: asyncio.Future | None = None
+        self._ended_seq: int | None = None
+        self._closing = False
+        self._fatal: str | None = None
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
+
+    # -- flight-loop side -------------------------------------------------------------------
+    def start(self) -> "DroneClient":
+        self._thread.start()
+        asyncio.run_coroutine_threadsafe(self._run(), self._loop)
+        return self
+
+    def send_frame(self, msg: dict) -> bool:
+        """Queue a frame message (protocol.frame_message); False if the queue is full (dropped)."""
+        data = protocol.pack(msg)
+        with self._lock:
+            if len(self._unacked) >= self.queue_limit:
+                self.stats.dropped += 1
+                return False
+            self._unacked[msg["seq"]] = data
+        self._loop.call_soon_threadsafe(self._poke)
+        return True
+
+    def poll_commands(self) -> list[dict]:
+        out = []
+        while self._commands:
+            out.append(self._commands.popleft())
+        return out
+
+    @property
+    def backlog(self) -> int:
+        with self._lock:
+            return len(self._unacked)
+
+    def finish(self, last_seq: int, timeout: float = 300.0) -> dict:
+        """Wait until every frame is acked, end the session, return the service's summary."""
+        fut = asyncio.run_coroutine_threadsafe(self._finish(last_seq), self._loop)
+        try:
+            return fut.result(timeout)
+        except TimeoutError:
+            raise ClientError(f"the service did not finish within {timeout:g} s ({self.backlog} frames unacked)") from None
+
+    @property
+    def failure(self) -> str | None:
+        """Why the service refused this drone, if it did."""
+        return self._fatal
+
+    def close(self) -> None:
+        self._closing = True
+        self._loop.call_soon_threadsafe(self._poke)
+        time.sleep(0.05)
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=5)
+
+    # -- connection side --------------------------------------------------------------------
+    def _poke(self) -> None:
+        if self._wake is not None:
+            self._wake.set()
+
+    async def _finish(self, last_seq: int) -> dict:
+        self._done = self._loop.create_future()
+        self._ended_seq = last_seq
+        self._poke()
+        return await self._done
+
+    async def _run(self) -> None:
+        from websockets.asyncio.client import connect
+
+        self._wake = asyncio.Event()
+        delay = 0.2
+        while not self._closing:
+            try:
+                async with connect(self.url, ssl=self.ssl, max_size=None, compression=None, open_timeout=10) as ws:
+                    await ws.send(protocol.pack({"type": "hello", "drone_id": self.drone_id, "token": self._token, "session": self.session}))
+                    welcome = protocol.msgpack.unpackb(await ws.recv(), raw=False)
+                    if welcome.get("type") == "error":
+                        self._fail(f"refused: {welcome.get('code')}: {welcome.get('message')}")
+                        return
+                    with self._lock:
+                        for seq in [s for s in self._unacked if s <= welcome["last_seq"]]:
+                            del self._unacked[seq]
+                    delay = 0.2
+                    tasks = [asyncio.ensure_future(self._sender(ws)), asyncio.ensure_future(self._receiver(ws))]
+                    done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+                    for t in pending:
+                        t.cancel()
+                    for t in done:
+                        t.result()  # re-raise a connection error so we reconnect
+                    if self._done is not None and self._done.done():
+                        return
+            except Exception as exc:
+                if self._closing or self._fatal:
+                    return
+                self.stats.reconnects += 1
+                log.info("link down (%s); reconnecting in %.1f s", type(exc).__name__, delay)
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, 2.0)
+
+    def _fail(self, reason: str) -> None:
+        self._fatal = reason
+        self.stats.errors.append(reason)
+        if self._done is not None and not self._done.done():
+            self._done.set_exception(ClientError(reason))
+
+    async def _sender(self, ws) -> None:
+        deliveries: asyncio.Queue = asyncio.Queue()
+
+        async def deliver():
+            while True:
+                arrive, data = await deliveries.get()
+                wait = arrive - time.monotonic()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                await ws.send(data)
+
+        task = asyncio.ensure_future(deliver())
+        sent_upto = -1
+        end_sent = False
+        try:
+            while True:
+                with self._lock:
+                    todo = [(s, d) for s, d in self._unacked.items() if s > sent_upto]
+                for seq, data in todo:
+                    # Stamp the send time now (the link may hold the message a while).
+                    data = _restamp(data)
+                    deliveries.put_nowait((self.link.arrival(len(data)), data))
+                    self.stats.sent += 1
+                    self.stats.bytes_sent += len(data)
+                    sent_upto = seq
+                if self._ended_seq is not None and not end_sent and self.backlog == 0:
+                    deliveries.put_nowait((time.monotonic(), protocol.pack({"type": "end", "last_seq": self._ended_seq})))
+                    end_sent = True
+                if task.done():
+                    task.result()
+                self._wake.clear()
+                try:
+                    await asyncio.wait_for(self._wake.wait(), 0.5)
+                except TimeoutError:
+                    pass
+        finally:
+            task.cancel()
+
+    async def _receiver(self, ws) -> None:
+        async for raw in ws:
+            msg = protocol.msgpack.unpackb(raw, raw=False)
+            kind = msg.get("type")
+            if kind == "ack":
+                with self._lock:
+                    if self._unacked.pop(msg["seq"], None) is not None:
+                        self.stats.acked += 1
+                self._poke()
+            elif kind == "command":
+                self._commands.append(msg)
+            elif kind == "done":
+                if self._done is not None and not self._done.done():
+                    self._done.set_result(msg["summary"])
+                return
+            elif kind == "welcome":
+                continue
+            elif kind == "error":
+                self.stats.errors.append(f"{msg.get('code')}: {msg.get('message')}")
+                log.warning("service error: %s: %s", msg.get("code"), msg.get("message"))
+
+
+def _restamp(data: bytes) -> bytes:
+    msg = protocol.msgpack.unpackb(data, raw=False)
+    msg["sent_at"] = time.time()
+    return protocol.msgpack.packb(msg, use_bin_type=True)

@@ -1,0 +1,90 @@
+"""Wire protocol v1: msgpack maps, one per WebSocket binary message.
+
+Drone -> cloud:
+  hello   {v, type, drone_id, token, session}                first message, within HELLO_TIMEOUT_S
+  frame   {v, type, seq, t, captured_at, sent_at, enc_ms, payload, gps, imu, mount, leg, pose_true}
+          seq: 0, 1, 2, ... per session; payload: aerotraj.compress bytes; gps: [t, lat, lon, alt,
+          std_h, std_v, status] or None; imu: float64 bytes of (K, 7) rows (aerotraj.frame.IMU_COLUMNS);
+          mount: 16 floats (body <- sensor, row-major); pose_true: 16 floats or None (simulated
+          flights only; the service never positions with it, it is kept for evaluation)
+  status  {v, type}                                          ask for the session's status
+  end     {v, type, last_seq}                                flight over: finish the model
+Cloud -> drone:
+  welcome {v, type, session, last_seq}                       last frame durably logged (-1: none)
+  ack     {v, type, seq}                                     frame seq is on disk
+  command {v, type, cmd, seq, ...}                           cmd: "return_to_origin" (with reason, at_seq)
+  status  {v, type, ...}                                     frames, latency per stage, drift
+  done    {v, type, summary}                                 model finished
+  error   {v, type, code, message}                           then the service may close the connection
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgpack
+import numpy as np
+
+PROTOCOL_VERSION = 1
+HELLO_TIMEOUT_S = 5.0
+
+# Required fields and their types per message type (drone -> cloud).
+_SCHEMA: dict[str, dict[str, tuple[type, ...]]] = {
+    "hello": {"drone_id": (str,), "token": (str,), "session": (str,)},
+    "frame": {"seq": (int,), "t": (float, int), "payload": (bytes,), "sent_at": (float, int)},
+    "status": {},
+    "end": {"last_seq": (int,)},
+}
+
+
+class ProtocolError(ValueError):
+    """A message that does not follow the protocol; `code` is sent back in the error message."""
+
+    def __init__(self, code: str, message: str):
+        self.code = code
+        super().__init__(message)
+
+
+def pack(msg: dict[str, Any]) -> bytes:
+    return msgpack.packb({"v": PROTOCOL_VERSION, **msg}, use_bin_type=True)
+
+
+def unpack(data: bytes | str) -> dict[str, Any]:
+    """Decode and validate one drone -> cloud message; raises ProtocolError."""
+    if isinstance(data, str):
+        raise ProtocolError("bad_encoding", "text messages are not part of the protocol; send msgpack binary")
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=len(data), max_str_len=1 << 16)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise ProtocolError("malformed", f"not a msgpack message: {type(exc).__name__}") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError("malformed", "a message must be a map")
+    if msg.get("v") != PROTOCOL_VERSION:
+        raise ProtocolError("version", f"protocol version {msg.get('v')!r} not supported; this service speaks {PROTOCOL_VERSION}")
+    kind = msg.get("type")
+    if kind not in _SCHEMA:
+        raise ProtocolError("unknown_type", f"unknown message type {kind!r}; known: {', '.join(_SCHEMA)}")
+    for name, types in _SCHEMA[kind].items():
+        if not isinstance(msg.get(name), types) or isinstance(msg.get(name), bool):
+            raise ProtocolError("bad_field", f"{kind}.{name} is missing or not {'/'.join(t.__name__ for t in types)}")
+    return msg
+
+
+def frame_message(frame, payload: bytes, enc_ms: float, captured_at: float, sent_at: float, include_truth: bool = True) -> dict:
+    """The frame message for an aerotraj.frame.Frame whose points were encoded into `payload`."""
+    g = frame.gps
+    return {
+        "type": "frame",
+        "seq": int(frame.seq),
+        "t": float(frame.t),
+        "captured_at": float(captured_at),
+        "sent_at": float(sent_at),
+        "enc_ms": float(enc_ms),
+        "payload": payload,
+        "gps": None if g is None else [g.t, g.lat, g.lon, g.alt, g.std_h, g.std_v, g.status],
+        "imu": np.ascontiguousarray(frame.imu, dtype=np.float64).tobytes(),
+        "mount": np.asarray(frame.mount, float).reshape(-1).tolist(),
+        "leg": int(frame.leg),
+        "sensor": frame.sensor,
+        "pose_true": None if (frame.pose_true is None or not include_truth) else np.asarray(frame.pose_true, float).reshape(-1).tolist(),
+    }

@@ -1,0 +1,193 @@
+"""Model files: LAZ (laspy with the lazrs backend) and PLY; readers for both and for foreign LAS tiles.
+
+LAZ: LAS 1.4, point format 6 (7 with colour), 1 mm scales, coordinates in a projected CRS (the
+mission's UTM zone from aerotraj.geo.LocalFrame, or a given EPSG) stored as a WKT VLR; heights are
+WGS84 ellipsoidal. Extra dimension `session_id` (uint16); gps_time holds mission seconds; intensity
+in [0, 1] maps to the full uint16 range. The mission's ENU origin goes into an "aerotraj" VLR so
+`read_laz` can return ENU again.
+
+PLY: written by hand (a header plus one NumPy structured array, binary little endian) because
+Open3D's writer cannot carry gps_time / session attributes; Open3D reads the files (tested).
+
+Both writers go to a temporary file in the target folder and rename it into place, so a reader never
+sees half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from aerotraj.errors import InputError, require
+from aerotraj.geo import LocalFrame
+from aerotraj.model.assemble import PointModel
+
+_ORIGIN_VLR = ("aerotraj", 1)
+_PLY_TYPES = {"f8": "double", "f4": "float", "u2": "ushort", "u1": "uchar", "i4": "int"}
+_PLY_DTYPES = {v: k for k, v in _PLY_TYPES.items()} | {"float64": "f8", "float32": "f4", "uint16": "u2", "uint8": "u1", "int32": "i4"}
+
+
+def _atomic(path, write) -> Path:
+    """Call write(tmp_path), then rename over `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _check_model(model: PointModel) -> None:
+    require(len(model) > 0, "model", "0 points", "nothing to write")
+    if not np.isfinite(model.xyz).all():
+        raise InputError("model.xyz", "non-finite points", "must be finite (the assembler never lets NaN in)")
+
+
+def height_colours(z: np.ndarray, cmap: str = "viridis") -> np.ndarray:
+    """(N, 3) uint8 colours from the height, 2nd to 98th percentile stretched over a matplotlib map."""
+    from matplotlib import colormaps
+
+    lo, hi = np.percentile(z, [2, 98]) if len(z) else (0.0, 1.0)
+    u = np.clip((z - lo) / max(hi - lo, 1e-9), 0, 1)
+    return (colormaps[cmap](u)[:, :3] * 255).round().astype(np.uint8)
+
+
+def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False) -> Path:
+    """Write the model (ENU in `frame`) as LAZ in EPSG `epsg` (default: the origin's UTM zone)."""
+    import laspy
+    from pyproj import CRS
+
+    _check_model(model)
+    code = epsg or frame.utm_epsg
+    try:
+        crs = CRS.from_epsg(code)
+    except Exception as exc:
+        raise InputError("epsg", code, f"not a known EPSG code ({exc})") from None
+    require(crs.is_projected, "epsg", code, "must be a projected CRS (metres east/north)")
+    coords = frame.enu_to_crs(model.xyz, code)
+    header = laspy.LasHeader(point_format=7 if color_by_height else 6, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.floor(coords.min(axis=0))
+    header.add_extra_dim(laspy.ExtraBytesParams(name="session_id", type=np.uint16, description="SLAM session"))
+    header.add_crs(crs)
+    origin = json.dumps({"lat0": frame.lat0, "lon0": frame.lon0, "alt0": frame.alt0}).encode()
+    header.vlrs.append(laspy.VLR(user_id=_ORIGIN_VLR[0], record_id=_ORIGIN_VLR[1], description="ENU origin", record_data=origin))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = coords[:, 0], coords[:, 1], coords[:, 2]
+    las.gps_time = model.gps_time
+    las.session_id = model.session.astype(np.uint16)
+    if model.intensity is not None:
+        las.intensity = np.clip(np.round(model.intensity * 65535), 0, 65535).astype(np.uint16)
+    if color_by_height:
+        rgb = height_colours(model.xyz[:, 2]).astype(np.uint16) * 257
+        las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    return _atomic(path, lambda tmp: las.write(tmp, laz_backend=laspy.LazBackend.Lazrs))
+
+
+def read_laz(path, frame: LocalFrame | None = None) -> tuple[PointModel, LocalFrame, object]:
+    """Read a file from write_laz back to ENU: (model, frame, pyproj CRS). frame defaults to the stored origin."""
+    import laspy
+    from pyproj import Transformer
+
+    with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs) as f:
+        las = f.read()
+    crs = las.header.parse_crs()
+    require(crs is not None, "path", str(path), "file has no CRS")
+    if frame is None:
+        vlr = las.header.vlrs.get_by_id(_ORIGIN_VLR[0], [_ORIGIN_VLR[1]])
+        require(bool(vlr), "frame", None, "file has no aerotraj ENU origin; pass the LocalFrame")
+        frame = LocalFrame(**json.loads(vlr[0].record_data))
+    lon, lat = Transformer.from_crs(crs, "EPSG:4326", always_xy=True).transform(np.asarray(las.x), np.asarray(las.y))
+    xyz = frame.to_enu(lat, lon, np.asarray(las.z))
+    names = set(las.point_format.dimension_names)
+    session = np.asarray(las.session_id, np.uint16) if "session_id" in names else np.zeros(len(xyz), np.uint16)
+    intensity = np.asarray(las.intensity, np.float32) / 65535
+    return PointModel(xyz, np.asarray(las.gps_time, float), session, intensity), frame, crs
+
+
+def read_las_points(path) -> tuple[np.ndarray, object, np.ndarray]:
+    """Any LAS/LAZ tile -> (points in metres, pyproj CRS, classification).
+
+    Points are local: the header's minimum corner is subtracted (in the file's units), then the
+    units become metres via the CRS's axis unit (feet for US state-plane tiles). z is taken to share
+    the horizontal unit when the file names no vertical unit. Axes are the projection's grid axes
+    (ENU-like: grid north differs from true north by the meridian convergence).
+    """
+    import laspy
+
+    path = Path(path)
+    require(path.is_file(), "path", str(path), "no such file")
+    with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs) as f:
+        las = f.read()
+    crs = las.header.parse_crs()
+    factor = 1.0
+    if crs is not None and crs.axis_info:
+        factor = float(crs.axis_info[0].unit_conversion_factor)
+    xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]) - las.header.mins
+    return xyz * factor, crs, np.asarray(las.classification, np.uint8)
+
+
+def write_ply(path, model: PointModel, color_by_height: bool = False) -> Path:
+    """Binary little-endian PLY with x y z (double), gps_time, session, intensity, optional colour."""
+    _check_model(model)
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("gps_time", "<f8"), ("session", "<u2")]
+    if model.intensity is not None:
+        fields.append(("intensity", "<f4"))
+    if color_by_height:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    data = np.empty(len(model), dtype=fields)
+    data["x"], data["y"], data["z"] = model.xyz.T
+    data["gps_time"], data["session"] = model.gps_time, model.session
+    if model.intensity is not None:
+        data["intensity"] = model.intensity
+    if color_by_height:
+        rgb = height_colours(model.xyz[:, 2])
+        data["red"], data["green"], data["blue"] = rgb.T
+    props = "".join(f"property {_PLY_TYPES[np.dtype(t).str.lstrip('<|')]} {n}\n" for n, t in fields)
+    head = f"ply\nformat binary_little_endian 1.0\ncomment aerotraj model, ENU metres\nelement vertex {len(model)}\n{props}end_header\n"
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write(head.encode("ascii"))
+            f.write(data.tobytes())
+
+    return _atomic(path, write)
+
+
+def read_ply(path) -> tuple[PointModel, np.ndarray | None]:
+    """Read a binary little-endian vertex-only PLY (as write_ply makes): (model, colours or None)."""
+    raw = Path(path).read_bytes()
+    end = raw.find(b"end_header\n")
+    require(raw.startswith(b"ply\n") and end > 0, "path", str(path), "not a PLY file")
+    lines = raw[:end].decode("ascii").splitlines()
+    require("format binary_little_endian 1.0" in lines, "path", str(path), "only binary little-endian PLY is read")
+    n, fields = 0, []
+    for ln in lines:
+        parts = ln.split()
+        if parts[:2] == ["element", "vertex"]:
+            n = int(parts[2])
+        elif parts and parts[0] == "property":
+            require(parts[1] in _PLY_DTYPES, "ply property", ln, "list or unknown property types are not read")
+            fields.append((parts[2], "<" + _PLY_DTYPES[parts[1]]))
+        elif parts and parts[0] == "element" and parts[1] != "vertex":
+            raise InputError("ply element", parts[1], "only a vertex element is read")
+    data = np.frombuffer(raw, dtype=fields, count=n, offset=end + len(b"end_header\n"))
+    names = data.dtype.names
+    xyz = np.column_stack([data["x"], data["y"], data["z"]]).astype(float)
+    model = PointModel(
+        xyz,
+        data["gps_time"].astype(float) if "gps_time" in names else np.zeros(n),
+        data["session"].astype(np.uint16) if "session" in names else np.zeros(n, np.uint16),
+        data["intensity"].astype(np.float32) if "intensity" in names else None,
+    )
+    rgb = np.column_stack([data["red"], data["green"], data["blue"]]) if "red" in names else None
+    return model, rgb

@@ -1,0 +1,72 @@
+"""Model quality as the paper defines it (section "Measures of 3D Model Quality").
+
+accuracy(M, Mg)     = RMSE over the points of the model M of the distance to the nearest point of Mg;
+completeness(M, Mg) = RMSE over the points of the ground truth Mg of the distance to the nearest point of M.
+
+Nearest neighbours come from scipy's cKDTree (workers=1: the machines here are shared). Results are
+small objects with the usual statistics, like evo's metrics. Point-to-point distances: a model sampled
+more coarsely than the truth reads as incomplete by about half its spacing, so compare at matched
+densities.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from aerotraj.errors import InputError, require
+
+
+@dataclass(frozen=True)
+class DistanceStats:
+    """Statistics (metres) of nearest-neighbour distances from `count` query points."""
+
+    rmse: float
+    mean: float
+    median: float
+    max: float
+    count: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ModelQuality:
+    accuracy: DistanceStats  # model -> truth
+    completeness: DistanceStats  # truth -> model
+
+    def to_dict(self) -> dict:
+        return {"accuracy": self.accuracy.to_dict(), "completeness": self.completeness.to_dict()}
+
+
+def _points(name: str, pts) -> np.ndarray:
+    a = np.asarray(pts, dtype=float)
+    require(a.ndim == 2 and a.shape[1] == 3, f"{name}.shape", a.shape, "points must be an (N, 3) array")
+    require(len(a) > 0, name, "0 points", "must hold at least one point")
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        raise InputError(name, f"{int(bad.sum())} of {len(a)} points non-finite", "must be finite (no NaN or inf)")
+    return a
+
+
+def _nn_stats(query: np.ndarray, reference: np.ndarray) -> DistanceStats:
+    d, _ = cKDTree(reference).query(query, k=1, workers=1)
+    return DistanceStats(float(np.sqrt(np.mean(d**2))), float(d.mean()), float(np.median(d)), float(d.max()), len(d))
+
+
+def accuracy(model, truth) -> DistanceStats:
+    """How close the model is to the truth: RMSE of model -> nearest truth point distances."""
+    return _nn_stats(_points("model", model), _points("truth", truth))
+
+
+def completeness(model, truth) -> DistanceStats:
+    """How much of the truth the model covers: RMSE of truth -> nearest model point distances."""
+    return _nn_stats(_points("truth", truth), _points("model", model))
+
+
+def evaluate(model, truth) -> ModelQuality:
+    m, g = _points("model", model), _points("truth", truth)
+    return ModelQuality(_nn_stats(m, g), _nn_stats(g, m))

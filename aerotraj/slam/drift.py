@@ -1,0 +1,319 @@
+"""Drift detection against GPS: the paper's Algorithm 1 ("Detecting excessive drift"), run online.
+
+Algorithm 1 compares the *shape* of the SLAM trajectory with the GPS trajectory:
+TimeSynchronization (SLAM positions interpolated at the GPS fix times) -> GPSToMercator (here: a
+projection, ENU by default, see below) -> UmeyamaAlignment (SLAM onto GPS) -> TransformTrajectory ->
+per-segment RMSE -> IsExcessive (> rho) -> the list of imperfect regions.
+
+Choices (the paper does not state them):
+
+- Segments are fixed lengths of *path flown* (metres of SLAM path, numbered from the session start),
+  not seconds: drift grows with distance flown, and a hover or a slow turn would otherwise give a
+  segment with no shape to compare, only GPS noise. The SLAM path (cm-smooth) is measured, not the
+  GPS path, whose white noise inflates the length.
+- The alignment is over the whole session so far (what Algorithm 1 aligns), recomputed each check;
+  segments are numbered from the session start so they stay put as the trajectory grows. A trailing
+  segment counts once it holds half a segment length and `min_segment_points` fixes.
+- Projection: "enu" (exact local tangent frame, aerotraj.geo.LocalFrame) is the default. Web
+  Mercator (the paper's GPSToMercator) stretches x and y by 1/cos(lat) (1.21 at the default origin)
+  but not the altitude. A rigid alignment then leaves a residual of ~21 % of the distance from the
+  centroid, which fires on a clean flight; estimating a scale (with_scale) absorbs the horizontal
+  stretch but not the anisotropy (z is unscaled) and it also absorbs any SLAM scale error, so real
+  drift of that kind is hidden. Measured by `aerotraj bench drift` (8 seeds; 70 m square flown
+  twice at 1 m/s, 9.5 min; GPS as aerotraj.sim models it: Gauss-Markov bias 1.5 m per horizontal
+  axis, 3.0 m vertical, 120 s, white 0.3/0.5 m). Largest segment RMSE in m, worst seed for the
+  clean flight, weakest seed for the drifted ones (yaw bias 0.03 deg/s; scale error growing to 11 %):
+      variant                clean   yaw    scale
+      enu rigid, xy rmse      5.1    6.6    4.3   <- default (rho 6 m: quiet on clean, fires on yaw)
+      enu rigid, 3D rmse      9.0    6.8    5.1   (GPS vertical error swamps it: fires on clean)
+      enu scaled              5.0    6.6    2.8   (scale drift hidden)
+      mercator rigid         12.5   12.9    9.2   (the 1/cos(lat) stretch: fires on everything)
+      mercator scaled         6.0    8.1    3.5   (z anisotropy; scale drift hidden)
+      mercator cos(lat)       5.1    6.5    4.2   (same as ENU: the local scale correction works)
+  so ENU, rigid (the paper's "rigid transformation"), RMSE over the horizontal axes is the default;
+  "mercator" with `mercator_scale_correction` (x, y times cos(lat0)) is equivalent. The detector can
+  see drift only above the GPS error: metres, not centimetres (a scale error that stays under ~5 m
+  of residual on a 70 m loop is not seen).
+- Robustness: fixes without a valid status or with NaN are skipped; fixes whose SLAM neighbours are
+  more than `max_interp_gap_s` apart (SLAM outage) are not synchronised; a fix that disagrees with
+  the short-term SLAM motion is rejected: the GPS displacement from the last accepted fix must match
+  the SLAM displacement over the same interval within `jump_gate_m + jump_gate_rate * dt` (compared
+  as lengths, so no alignment is needed yet; this is a lower bound of the vector mismatch and rejects
+  a 50 m jump at once). After `jump_reset_s` of consecutive rejections the gate re-anchors on the
+  current fix: a GPS that stays off is then compared as drift (either GPS or SLAM is wrong).
+
+Cost: a check on a 9.5-minute flight (2850 fixes) takes 0.7 ms of CPU on average, 1.4 ms at the
+99th percentile (paper: 11.2 ms per check); `aerotraj bench drift` measures it.
+
+Umeyama is written here (20 lines of NumPy) rather than called from evo because the checks must run
+in a few ms and validate degenerate input with InputError; tests compare it with evo's.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from aerotraj.errors import InputError, require
+from aerotraj.frame import GpsFix
+from aerotraj.geo import LocalFrame
+
+
+def umeyama_alignment(x, y, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares (R, t, s) with y ≈ s R x + t for m×N point sets (Umeyama 1991; as evo does).
+
+    Raises InputError for non-finite input, N < 3, or point sets that are collinear (rotation about
+    the line undetermined) or coincident.
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    require(x.ndim == 2 and x.shape == y.shape, "x.shape", (x.shape, y.shape), "x and y must both be m×N, same shape")
+    m, n = x.shape
+    require(n >= 3, "N", n, "Umeyama alignment needs at least 3 point pairs")
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        raise InputError("x/y", f"array{x.shape}", "must be finite (no NaN or inf)")
+    mx, my = x.mean(axis=1), y.mean(axis=1)
+    xc, yc = x - mx[:, None], y - my[:, None]
+    for name, c in (("x", xc), ("y", yc)):
+        sv = np.linalg.svd(c, compute_uv=False)
+        if sv[0] <= 1e-12 * max(1.0, np.abs(c).max(initial=0.0)) or (m > 1 and sv[1] <= 1e-9 * sv[0]):
+            raise InputError(name, f"array{c.shape}", "points are collinear or coincident; alignment undetermined")
+    cov = yc @ xc.T / n
+    u, d, vt = np.linalg.svd(cov)
+    s_fix = np.ones(m)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        s_fix[-1] = -1.0
+    R = (u * s_fix) @ vt
+    s = float((d * s_fix).sum() / ((xc**2).sum() / n)) if with_scale else 1.0
+    t = my - s * R @ mx
+    return R, t, s
+
+
+class DriftConfig(BaseModel):
+    """Algorithm 1's parameters (JSON via model_dump_json). rho sits above the clean-flight segment
+    RMSE under the simulator's GPS (up to 5.1 m over the bench's 8 seeds); scale it with the GPS."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    segment_length_m: float = Field(20.0, gt=0, description="segment length in metres of SLAM path")
+    rho_m: float = Field(6.0, gt=0, description="segment RMSE above which drift is excessive")
+    check_period_s: float = Field(1.0, ge=0, description="run a check at most this often (SLAM time)")
+    min_segment_points: int = Field(10, ge=3)
+    min_align_points: int = Field(30, ge=3, description="no verdict before this many synchronised fixes")
+    projection: Literal["enu", "mercator"] = "enu"
+    with_scale: bool = False
+    mercator_scale_correction: bool = False
+    rmse_axes: Literal["xyz", "xy"] = Field("xy", description="xy: GPS vertical error (3 m) swamps the segment RMSE")
+    max_interp_gap_s: float = Field(0.5, gt=0, description="largest SLAM gap a fix may be interpolated across")
+    jump_gate_m: float = Field(5.0, gt=0)
+    jump_gate_rate: float = Field(0.1, ge=0, description="gate growth in m per second since the last accepted fix")
+    jump_reset_s: float = Field(10.0, gt=0)
+
+
+@dataclass
+class SegmentResult:
+    index: int
+    t_start: float
+    t_end: float
+    rmse: float
+    count: int
+    length_m: float
+    excessive: bool
+
+
+@dataclass
+class ImperfectRegion:
+    """A segment whose aligned RMSE exceeds rho; gps are its fixes in the projection frame (n, 3)."""
+
+    t_start: float
+    t_end: float
+    rmse: float
+    gps: np.ndarray
+
+
+@dataclass
+class DriftReport:
+    t: float
+    checked: bool
+    segments: list[SegmentResult] = field(default_factory=list)
+    imperfect: list[ImperfectRegion] = field(default_factory=list)
+    rmse_all: float = float("nan")
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    scale: float = 1.0
+    fixes_used: int = 0
+    fixes_invalid: int = 0
+    fixes_rejected: int = 0
+    fixes_unsynced: int = 0
+    slam_out_of_order: int = 0
+    check_ms: float = 0.0  # wall clock
+    check_cpu_ms: float = 0.0  # this thread's CPU time (what the check costs on a loaded machine)
+
+    @property
+    def excessive(self) -> bool:
+        return bool(self.imperfect)
+
+
+class _Buffer:
+    """Growing (n, k) float array with amortised O(1) append (the trajectory grows every frame)."""
+
+    def __init__(self, k: int):
+        self._a = np.empty((256, k))
+        self.n = 0
+
+    def extend(self, rows: np.ndarray) -> None:
+        need = self.n + len(rows)
+        if need > len(self._a):
+            grown = np.empty((max(need, 2 * len(self._a)), self._a.shape[1]))
+            grown[: self.n] = self._a[: self.n]
+            self._a = grown
+        self._a[self.n : need] = rows
+        self.n = need
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._a[: self.n]
+
+
+class DriftDetector:
+    """Algorithm 1 on a growing SLAM trajectory (one SLAM session). Feed it with `update`."""
+
+    def __init__(self, config: DriftConfig | None = None, frame: LocalFrame | None = None):
+        self.config = config or DriftConfig()
+        self.frame = frame  # None: the first valid fix becomes the origin
+        self._slam = _Buffer(4)  # t, x, y, z
+        self._pending: list[GpsFix] = []
+        self._pairs = _Buffer(7)  # t, slam xyz, gps xyz (projected)
+        self._anchor: tuple[float, np.ndarray, np.ndarray] | None = None  # last accepted (t, slam, gps)
+        self._rejected_since: float | None = None
+        self._counts = dict(fixes_invalid=0, fixes_rejected=0, fixes_unsynced=0, slam_out_of_order=0)
+        self._last_check_t = -np.inf
+        self.last_report = DriftReport(t=float("nan"), checked=False)
+
+    def _project(self, fixes: list[GpsFix]) -> np.ndarray:
+        lat = np.array([f.lat for f in fixes])
+        lon = np.array([f.lon for f in fixes])
+        alt = np.array([f.alt for f in fixes])
+        if self.config.projection == "enu":
+            return self.frame.to_enu(lat, lon, alt)
+        xy = self.frame.to_mercator(lat, lon) - self.frame.to_mercator(self.frame.lat0, self.frame.lon0)
+        if self.config.mercator_scale_correction:
+            xy = xy * np.cos(np.radians(self.frame.lat0))
+        return np.column_stack([xy, alt - self.frame.alt0])
+
+    def update(self, slam_t, slam_positions, gps_fixes=()) -> DriftReport:
+        """Append new SLAM samples (t, (n, 3)) and GPS fixes; run a check when the period is due."""
+        t = np.atleast_1d(np.asarray(slam_t, dtype=float))
+        p = np.asarray(slam_positions, dtype=float).reshape(-1, 3)
+        require(len(t) == len(p), "slam_positions", p.shape, f"need one position per timestamp ({len(t)})")
+        ok = np.isfinite(t) & np.isfinite(p).all(axis=1)
+        last = self._slam.view[-1, 0] if self._slam.n else -np.inf
+        # Keep strictly increasing times only (interpolation needs them); count what is dropped.
+        keep = ok & (t > np.maximum.accumulate(np.concatenate([[last], np.where(ok, t, -np.inf)]))[:-1])
+        self._counts["slam_out_of_order"] += int((~keep).sum())
+        if keep.any():
+            self._slam.extend(np.column_stack([t[keep], p[keep]]))
+        for f in gps_fixes:
+            if f.valid:
+                self._pending.append(f)
+            else:
+                self._counts["fixes_invalid"] += 1
+        now = self._slam.view[-1, 0] if self._slam.n else -np.inf
+        if now - self._last_check_t >= self.config.check_period_s:
+            return self.check()
+        return self.last_report
+
+    def _synchronise(self) -> None:
+        """TimeSynchronization + projection + jump gate for the fixes that SLAM now covers."""
+        if not self._pending or self._slam.n < 2:
+            return
+        s = self._slam.view
+        t_end = s[-1, 0]
+        self._pending.sort(key=lambda f: f.t)
+        ready = [f for f in self._pending if f.t <= t_end]
+        self._pending = [f for f in self._pending if f.t > t_end]
+        if not ready:
+            return
+        if self.frame is None:
+            self.frame = LocalFrame(ready[0].lat, ready[0].lon, ready[0].alt)
+        tg = np.array([f.t for f in ready])
+        i = np.clip(np.searchsorted(s[:, 0], tg), 1, len(s) - 1)
+        last_pair = self._pairs.view[-1, 0] if self._pairs.n else -np.inf  # late fixes would break the order
+        synced = (tg >= s[0, 0]) & (tg > last_pair) & (s[i, 0] - s[i - 1, 0] <= self.config.max_interp_gap_s)
+        self._counts["fixes_unsynced"] += int((~synced).sum())
+        if not synced.any():
+            return
+        tg, idx = tg[synced], np.flatnonzero(synced)
+        slam_at = np.column_stack([np.interp(tg, s[:, 0], s[:, k]) for k in (1, 2, 3)])
+        gps = self._project([ready[j] for j in idx])
+        accept = np.zeros(len(tg), dtype=bool)
+        c = self.config
+        for j in range(len(tg)):
+            if self._anchor is not None:
+                ta, sa, ga = self._anchor
+                mismatch = abs(np.linalg.norm(gps[j] - ga) - np.linalg.norm(slam_at[j] - sa))
+                if mismatch > c.jump_gate_m + c.jump_gate_rate * (tg[j] - ta):
+                    self._rejected_since = tg[j] if self._rejected_since is None else self._rejected_since
+                    if tg[j] - self._rejected_since < c.jump_reset_s:
+                        continue
+            accept[j] = True
+            self._anchor = (tg[j], slam_at[j], gps[j])
+            self._rejected_since = None
+        self._counts["fixes_rejected"] += int((~accept).sum())
+        self._pairs.extend(np.column_stack([tg, slam_at, gps])[accept])
+
+    def check(self) -> DriftReport:
+        """Run Algorithm 1 on everything synchronised so far."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        c = self.config
+        self._synchronise()
+        now = float(self._slam.view[-1, 0]) if self._slam.n else float("nan")
+        self._last_check_t = now
+        pairs = self._pairs.view
+        report = DriftReport(t=now, checked=True, fixes_used=len(pairs), **self._counts)
+        if len(pairs) < max(c.min_align_points, 3):
+            return self._done(report, t0, c0)
+        ts, S, G = pairs[:, 0], pairs[:, 1:4], pairs[:, 4:7]
+        try:
+            R, tr, sc = umeyama_alignment(S.T, G.T, with_scale=c.with_scale)
+        except InputError:  # e.g. a hover or a straight climb so far: no shape to compare yet
+            return self._done(report, t0, c0)
+        Sa = sc * S @ R.T + tr  # TransformTrajectory
+        res = Sa - G
+        sq = (res[:, :2] ** 2).sum(axis=1) if c.rmse_axes == "xy" else (res**2).sum(axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(S, axis=0), axis=1))])
+        seg = (cum // c.segment_length_m).astype(int)
+        nseg = seg[-1] + 1
+        count = np.bincount(seg, minlength=nseg)
+        rmse = np.sqrt(np.bincount(seg, weights=sq, minlength=nseg) / np.maximum(count, 1))
+        starts = np.searchsorted(seg, np.arange(nseg))
+        ends = np.searchsorted(seg, np.arange(nseg), side="right") - 1
+        length = cum[ends] - cum[starts]
+        report.rmse_all = float(np.sqrt(sq.mean()))
+        report.R, report.translation, report.scale = R, tr, sc
+        for k in range(nseg):
+            complete = k < nseg - 1 or length[k] >= 0.5 * c.segment_length_m
+            if count[k] < c.min_segment_points or not complete:
+                continue
+            bad = bool(rmse[k] > c.rho_m)  # IsExcessive
+            report.segments.append(SegmentResult(k, float(ts[starts[k]]), float(ts[ends[k]]), float(rmse[k]), int(count[k]), float(length[k]), bad))
+            if bad:
+                report.imperfect.append(ImperfectRegion(float(ts[starts[k]]), float(ts[ends[k]]), float(rmse[k]), G[starts[k] : ends[k] + 1].copy()))
+        return self._done(report, t0, c0)
+
+    def _done(self, report: DriftReport, t0: float, c0: float) -> DriftReport:
+        report.check_ms = (time.perf_counter() - t0) * 1e3
+        report.check_cpu_ms = (time.thread_time() - c0) * 1e3
+        self.last_report = report
+        return report
+
+
+def detect_excessive_drift(slam_t, slam_positions, gps_fixes, config: DriftConfig | None = None, frame: LocalFrame | None = None) -> DriftReport:
+    """Algorithm 1 once, offline, on a whole session (S: SLAM positions with times, G: GPS fixes)."""
+    det = DriftDetector(config, frame)
+    det.update(slam_t, slam_positions, gps_fixes)
+    return det.check()
