@@ -1,0 +1,439 @@
+"""`Building`: a footprint, an eave height and an OpenStreetMap roof shape -> planar faces, a watertight mesh.
+
+Uses shapely (validity, convexity, constrained Delaunay triangulation of each planar face),
+pyproj through `LocalFrame` (GeoJSON lon/lat <-> ENU) and the hand-written roof envelope in
+`roofs.py`. The surface is a set of planar polygons (walls, roof faces, the bottom); the mesh is
+those polygons triangulated after their vertices are merged and every vertex lying on another
+face's edge is inserted into that edge, which is what makes it watertight without a boolean
+mesh library.
+
+GeoJSON follows OSM tagging: `height` is the total height from the ground to the top of the roof,
+`min_height` lifts the walls' bottom (it becomes `base`), `roof:height` is the roof's own height,
+`roof:direction` (degrees clockwise from north) is the direction the roof faces, i.e. downhill,
+perpendicular to the ridge; `roof:orientation=across` turns the default ridge (along the
+footprint's longest side) by 90 degrees; `building:levels` gives 3 m per level when `height` is
+missing. `ridge_direction` is the ENU angle (from east, counter-clockwise) of the ridge; for a
+skillion the roof falls towards the right of that direction (its high edge is on the left).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from aerotraj.errors import InputError, require
+from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
+from aerotraj.world.mesh import ROOF, WALL, SceneMesh
+from aerotraj.world.roofs import envelope_regions, roof_planes
+
+ROOF_SHAPES = ("flat", "gabled", "hipped", "pyramidal", "skillion", "gambrel", "mansard")  # OSM roof:shape
+_SYMMETRIC = ("gabled", "gambrel")  # ridge direction only matters modulo pi
+_LEVEL_HEIGHT = 3.0
+_TOL = 1e-6  # metres: vertices closer than this are one vertex
+
+
+def newell_normal(polygon: np.ndarray) -> np.ndarray:
+    """Unit normal of a planar polygon (K,3), right-handed with its vertex order."""
+    p, q = polygon, np.roll(polygon, -1, axis=0)
+    n = np.array(
+        [
+            np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),
+            np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),
+            np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1])),
+        ]
+    )
+    return n / np.linalg.norm(n)
+
+
+@dataclass(frozen=True, eq=False)
+class Face:
+    """One planar polygon of a building's outer surface."""
+
+    polygon: np.ndarray  # (K,3) ENU metres, counter-clockwise seen from outside
+    normal: np.ndarray  # (3,) unit, pointing outwards
+    kind: str  # "wall" or "roof" ("bottom" for the closing face that only mesh() uses)
+    holes: tuple = ()  # (H,3) rings (flat roofs and bottoms of courtyard buildings)
+
+
+def _ring(points, field_name: str, dedupe: bool = True) -> np.ndarray:
+    """(M,2) float ring without a repeated closing vertex; >= 3 finite points (distinct in metres
+    when `dedupe`; lon/lat rings are deduplicated after projection)."""
+    try:
+        arr = np.asarray(points, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(field_name, points, "must be a list of [x, y] coordinate pairs") from None
+    require(arr.ndim == 2 and arr.shape[1] >= 2, field_name, points, "must be a list of [x, y] coordinate pairs")
+    arr = arr[:, :2]
+    if not np.all(np.isfinite(arr)):
+        raise InputError(field_name, "NaN/inf in coordinates", "must be finite (no NaN or inf)")
+    if len(arr) > 1 and np.array_equal(arr[0], arr[-1]):
+        arr = arr[:-1]
+    if dedupe:
+        arr = arr[np.linalg.norm(arr - np.roll(arr, -1, axis=0), axis=1) > _TOL]
+    require(len(arr) >= 3, field_name, points.tolist() if isinstance(points, np.ndarray) else points, "needs at least 3 distinct points")
+    return arr
+
+
+def _signed_area(ring: np.ndarray) -> float:
+    x, y = ring[:, 0], ring[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+@dataclass(frozen=True, eq=False)
+class Building:
+    """A building: footprint (CCW), walls from `base` to the roof, roof per OSM `roof:shape`."""
+
+    name: str
+    footprint: np.ndarray  # (M,2) ENU metres, CCW, no repeated closing vertex
+    height: float  # eave height above `base` (top of the walls), > 0
+    roof_shape: str = "flat"
+    roof_height: float = 0.0  # ridge/apex height above the eave (0 for flat)
+    ridge_direction: float | None = None  # rad from east CCW; None = along the min. rotated rectangle's long side
+    base: float = 0.0  # ground elevation under the building
+    holes: tuple = ()  # courtyards: (H,2) rings, flat roofs only; stored clockwise
+
+    def __post_init__(self):
+        from shapely.geometry import Polygon
+        from shapely.validation import explain_validity
+
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (frozen dataclass)
+        require(isinstance(self.name, str), "name", self.name, "must be a string")
+        fp = _ring(self.footprint, "footprint")
+        set_("footprint", fp if _signed_area(fp) > 0 else fp[::-1].copy())
+        holes = []
+        for k, h in enumerate(self.holes):
+            r = _ring(h, f"holes[{k}]")
+            holes.append(r if _signed_area(r) < 0 else r[::-1].copy())
+        set_("holes", tuple(holes))
+        poly = Polygon(self.footprint, self.holes)
+        require(poly.is_valid, "footprint", self.footprint.round(3).tolist(), f"must be a simple polygon ({explain_validity(poly)})")
+        for k in ("height", "roof_height", "base"):
+            v = getattr(self, k)
+            require(isinstance(v, (int, float, np.number)) and math.isfinite(v), k, v, "must be a finite number")
+            set_(k, float(v))
+        require(self.height > 0, "height", self.height, "eave height must be > 0 m")
+        require(self.roof_height >= 0, "roof_height", self.roof_height, "must be >= 0 m")
+        require(self.roof_shape in ROOF_SHAPES, "roof_shape", self.roof_shape, f"must be one of {list(ROOF_SHAPES)}")
+        if self.roof_shape == "flat":
+            require(self.roof_height == 0, "roof_height", self.roof_height, "must be 0 for a flat roof")
+        else:
+            require(self.roof_height > 0, "roof_height", self.roof_height, f"must be > 0 m for a {self.roof_shape} roof")
+            convex = poly.convex_hull.area - poly.area <= 1e-6 * poly.area
+            require(
+                convex and not self.holes, "roof_shape", self.roof_shape,
+                "pitched roofs need a convex footprint without holes; use 'flat' for this footprint",
+            )
+        if self.ridge_direction is not None:
+            r = self.ridge_direction
+            require(isinstance(r, (int, float, np.number)) and math.isfinite(r), "ridge_direction", r, "must be a finite angle in radians or None")
+            period = math.pi if self.roof_shape in _SYMMETRIC else 2 * math.pi
+            set_("ridge_direction", float(r) % period)
+
+    # --- geometry -------------------------------------------------------------------------
+    @property
+    def top(self) -> float:
+        return self.base + self.height + self.roof_height
+
+    @property
+    def eave(self) -> float:
+        """Absolute z of the top of the walls."""
+        return self.base + self.height
+
+    @cached_property
+    def ridge(self) -> float:
+        """Ridge direction in use (rad): the given one or the long side of the min. rotated rectangle."""
+        if self.ridge_direction is not None:
+            return self.ridge_direction
+        return default_ridge(self.footprint)
+
+    @cached_property
+    def polygon(self):
+        from shapely.geometry import Polygon
+
+        return Polygon(self.footprint, self.holes)
+
+    @cached_property
+    def _planes(self) -> np.ndarray:
+        if self.roof_shape == "flat":
+            return np.array([[0.0, 0.0, self.eave]])
+        return roof_planes(self.roof_shape, self.footprint, self.eave, self.roof_height, self.ridge)
+
+    def roof_z(self, x, y) -> np.ndarray:
+        """Height of the roof surface above (x, y) (the envelope, also valid outside the footprint)."""
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        p = self._planes
+        z = p[:, 0] * x[..., None] + p[:, 1] * y[..., None] + p[:, 2]
+        z = z.min(axis=-1)
+        return np.minimum(z, self.eave + self.roof_height) if self.roof_shape == "mansard" else z
+
+    @cached_property
+    def _faces(self) -> tuple[list[Face], list[Face]]:
+        roofs = []
+        if self.roof_shape == "flat":
+            lift = lambda r: np.column_stack([r, np.full(len(r), self.eave)])  # noqa: E731
+            roofs.append(Face(lift(self.footprint), np.array([0.0, 0.0, 1.0]), "roof", tuple(lift(h) for h in self.holes)))
+        else:
+            for i, reg in envelope_regions(self.footprint, self._planes):
+                a, b, c = self._planes[i]
+                poly3 = np.column_stack([reg, reg @ [a, b] + c])
+                roofs.append(Face(poly3, newell_normal(poly3), "roof"))
+        roof_vertices = np.vstack([f.polygon for f in roofs])
+        walls = []
+        for ring in (self.footprint, *self.holes):
+            for k in range(len(ring)):
+                p, q = ring[k], ring[(k + 1) % len(ring)]
+                d = q - p
+                L = float(np.linalg.norm(d))
+                # Roof vertices on this side become the wall's top breakpoints (watertight seam).
+                rel = roof_vertices[:, :2] - p
+                t = rel @ d / L**2
+                off = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0]) / L
+                on = (off < _TOL) & (t > _TOL / L) & (t < 1 - _TOL / L)
+                ts = np.unique(np.round(t[on], 12))
+                top_xy = np.vstack([q, p + ts[::-1, None] * d, p])
+                top = np.column_stack([top_xy, self.roof_z(top_xy[:, 0], top_xy[:, 1])])
+                poly3 = np.vstack([[p[0], p[1], self.base], [q[0], q[1], self.base], top])
+                walls.append(Face(poly3, np.array([d[1], -d[0], 0.0]) / L, "wall"))
+        return walls, roofs
+
+    def wall_faces(self) -> list[Face]:
+        return list(self._faces[0])
+
+    def roof_faces(self) -> list[Face]:
+        return list(self._faces[1])
+
+    def faces(self) -> list[Face]:
+        """Walls (vertical; gable walls reach the ridge) then roof faces; not the bottom."""
+        return self.wall_faces() + self.roof_faces()
+
+    def bottom_face(self) -> Face:
+        lift = lambda r: np.column_stack([r[::-1], np.full(len(r), self.base)])  # noqa: E731
+        return Face(lift(self.footprint), np.array([0.0, 0.0, -1.0]), "bottom", tuple(lift(h) for h in self.holes))
+
+    def mesh(self) -> SceneMesh:
+        """Closed (watertight) triangle mesh, labels WALL / ROOF (the bottom is labelled WALL)."""
+        faces = self.faces() + [self.bottom_face()]
+        return faces_to_mesh(faces, [ROOF if f.kind == "roof" else WALL for f in faces])
+
+    def contains(self, points: np.ndarray, margin: float = 1e-6) -> np.ndarray:
+        """Points strictly inside the solid (deeper than `margin`)."""
+        import shapely
+
+        pts = np.asarray(points, float).reshape(-1, 3)
+        inner = self.polygon.buffer(-margin)
+        inside = shapely.contains_xy(inner, pts[:, 0], pts[:, 1])
+        return inside & (pts[:, 2] > self.base + margin) & (pts[:, 2] < self.roof_z(pts[:, 0], pts[:, 1]) - margin)
+
+    # --- GeoJSON ---------------------------------------------------------------------------
+    @classmethod
+    def from_geojson_feature(cls, feature: dict, frame: LocalFrame = DEFAULT_ORIGIN, index: int = 0, prefix: str | None = None) -> "Building":
+        """Building from a GeoJSON Feature (Polygon in lon/lat, OSM tags in properties)."""
+        pre = prefix if prefix is not None else f"features[{index}]"
+        require(isinstance(feature, dict) and feature.get("type") == "Feature", pre, _short(feature), "must be a GeoJSON Feature object")
+        geom = feature.get("geometry")
+        require(isinstance(geom, dict), f"{pre}.geometry", geom, "must be a GeoJSON Polygon geometry")
+        gtype, coords = geom.get("type"), geom.get("coordinates")
+        if gtype == "MultiPolygon" and isinstance(coords, list) and len(coords) == 1:
+            gtype, coords = "Polygon", coords[0]
+        require(gtype == "Polygon", f"{pre}.geometry.type", gtype, "must be 'Polygon' (or a MultiPolygon of one polygon)")
+        require(isinstance(coords, list) and len(coords) >= 1, f"{pre}.geometry.coordinates", _short(coords), "must be a list of rings")
+        rings = []
+        for k, r in enumerate(coords):
+            ll = _ring(r, f"{pre}.geometry.coordinates[{k}]", dedupe=False)
+            require(np.all(np.abs(ll[:, 0]) <= 180) and np.all(np.abs(ll[:, 1]) <= 90), f"{pre}.geometry.coordinates[{k}]",
+                    _short(r), "must be [lon, lat] in WGS84 degrees")
+            rings.append(frame.to_enu(ll[:, 1], ll[:, 0], np.full(len(ll), frame.alt0))[:, :2])
+        props = feature.get("properties") or {}
+        require(isinstance(props, dict), f"{pre}.properties", _short(props), "must be an object")
+        P = f"{pre}.properties"
+        shape = props.get("roof:shape", "flat")
+        require(shape in ROOF_SHAPES, f"{P}.roof:shape", shape, f"must be one of {list(ROOF_SHAPES)}")
+        base = _number(props, "min_height", P, 0.0)
+        levels = _number(props, "building:levels", P, None)
+        roof_h = 0.0 if shape == "flat" else _number(props, "roof:height", P, None)
+        if roof_h is None:
+            roof_levels = _number(props, "roof:levels", P, None)
+            if roof_levels is not None:
+                roof_h = roof_levels * _LEVEL_HEIGHT
+            else:  # an OSM default: about a 27-degree pitch across the short side
+                import shapely
+
+                rect = np.asarray(shapely.minimum_rotated_rectangle(shapely.Polygon(rings[0])).exterior.coords)[:4]
+                roof_h = 0.25 * min(np.linalg.norm(rect[1] - rect[0]), np.linalg.norm(rect[2] - rect[1]))
+        total = _number(props, "height", P, None)
+        if total is None:
+            require(levels is not None, f"{P}.height", None, "height or building:levels is required")
+            eave = levels * _LEVEL_HEIGHT
+        else:
+            eave = total - base - roof_h
+            require(eave > 0, f"{P}.height", props.get("height"),
+                    f"total height must exceed min_height + roof:height = {base + roof_h:g} m (and be > 0)")
+        ridge = None
+        if "roof:direction" in props and shape != "flat":
+            ridge = math.pi - math.radians(_compass(props["roof:direction"], f"{P}.roof:direction"))
+        orient = props.get("roof:orientation", "along")
+        require(orient in ("along", "across"), f"{P}.roof:orientation", orient, "must be 'along' or 'across'")
+        if orient == "across" and ridge is None and shape != "flat":
+            ridge = default_ridge(rings[0]) + math.pi / 2
+        name = props.get("name", f"building-{index}")
+        fields = {"footprint": "geometry.coordinates", "holes": "geometry.coordinates", "height": "properties.height",
+                  "roof_shape": "properties.roof:shape", "roof_height": "properties.roof:height",
+                  "ridge_direction": "properties.roof:direction", "base": "properties.min_height", "name": "properties.name"}
+        try:
+            return cls(str(name), rings[0], eave, shape, roof_h, ridge, base, tuple(rings[1:]))
+        except InputError as e:
+            key = e.field.split("[")[0]
+            raise InputError(f"{pre}.{fields.get(key, key)}", e.value, e.limit) from None
+
+    def to_geojson_feature(self, frame: LocalFrame = DEFAULT_ORIGIN) -> dict:
+        def lonlat(ring):
+            lat, lon, _ = frame.to_wgs84(np.column_stack([ring, np.zeros(len(ring))]))
+            pts = [[float(a), float(b)] for a, b in zip(lon, lat)]
+            return pts + pts[:1]
+
+        props = {"name": self.name, "building": "yes", "height": round(self.top, 6), "roof:shape": self.roof_shape}
+        if self.base:
+            props["min_height"] = self.base
+        if self.roof_shape != "flat":
+            props["roof:height"] = self.roof_height
+            if self.ridge_direction is not None:
+                props["roof:direction"] = (180.0 - math.degrees(self.ridge_direction)) % 360.0
+        return {
+            "type": "Feature",
+            "properties": props,
+            "geometry": {"type": "Polygon", "coordinates": [lonlat(self.footprint)] + [lonlat(h) for h in self.holes]},
+        }
+
+
+def default_ridge(footprint: np.ndarray) -> float:
+    """Direction (rad, [0, pi)) of the longest side of the minimum rotated rectangle."""
+    import shapely
+
+    rect = np.asarray(shapely.minimum_rotated_rectangle(shapely.Polygon(footprint)).exterior.coords)[:4]
+    e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
+    e = e1 if np.linalg.norm(e1) >= np.linalg.norm(e2) else e2
+    return math.atan2(e[1], e[0]) % math.pi
+
+
+def _short(v):
+    s = repr(v)
+    return v if len(s) <= 80 else s[:77] + "..."
+
+
+_NUM = re.compile(r"^\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(m)?\s*$")
+
+
+def _number(props: dict, key: str, prefix: str, default):
+    """An OSM numeric tag: a number or a string like '12', '12.5 m'."""
+    if key not in props or props[key] is None:
+        return default
+    v = props[key]
+    if isinstance(v, str):
+        m = _NUM.match(v)
+        require(m is not None, f"{prefix}.{key}", v, "must be a number in metres")
+        v = float(m.group(1))
+    require(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), f"{prefix}.{key}", v, "must be a finite number")
+    return float(v)
+
+
+_CARDINAL = {n: 22.5 * k for k, n in enumerate("N NNE NE ENE E ESE SE SSE S SSW SW WSW W WNW NW NNW".split())}
+
+
+def _compass(v, field_name: str) -> float:
+    if isinstance(v, str) and v.strip().upper() in _CARDINAL:
+        return _CARDINAL[v.strip().upper()]
+    try:
+        d = float(v)
+    except (TypeError, ValueError):
+        raise InputError(field_name, v, "must be degrees clockwise from north or a cardinal direction (N, NE, ...)") from None
+    require(math.isfinite(d), field_name, v, "must be finite degrees")
+    return d
+
+
+def load_buildings(path_or_dict, frame: LocalFrame = DEFAULT_ORIGIN) -> list[Building]:
+    """Buildings from a GeoJSON Feature or FeatureCollection (a dict, a JSON string path or a Path)."""
+    if isinstance(path_or_dict, (str, Path)):
+        p = Path(path_or_dict)
+        require(p.is_file(), "path", str(p), "GeoJSON file does not exist")
+        try:
+            data = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError("path", str(p), f"is not valid JSON ({e})") from None
+    else:
+        data = path_or_dict
+    require(isinstance(data, dict), "geojson", _short(data), "must be a GeoJSON object")
+    if data.get("type") == "Feature":
+        return [Building.from_geojson_feature(data, frame, 0, prefix="feature")]
+    require(data.get("type") == "FeatureCollection", "type", data.get("type"), "must be 'Feature' or 'FeatureCollection'")
+    feats = data.get("features")
+    require(isinstance(feats, list) and len(feats) > 0, "features", _short(feats), "must be a non-empty list")
+    return [Building.from_geojson_feature(f, frame, i) for i, f in enumerate(feats)]
+
+
+# --- planar polygons -> triangle mesh ------------------------------------------------------
+def _plane_basis(n: np.ndarray) -> np.ndarray:
+    a = np.array([1.0, 0, 0]) if abs(n[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(n, a)
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(n, u)])  # (2,3): 2D coords, CCW seen from the +n side
+
+
+def faces_to_mesh(faces: list[Face], labels: list[int]) -> SceneMesh:
+    """Triangulate planar faces into one mesh whose shared edges share vertices (T-junctions fixed)."""
+    import shapely
+    from scipy.spatial import cKDTree
+
+    rings_per_face = [[f.polygon, *f.holes] for f in faces]
+    allv = np.vstack([r for rings in rings_per_face for r in rings])
+    tree = cKDTree(allv)
+    # Merge: each vertex maps to the lowest-index vertex within _TOL (clusters are tiny).
+    rep = np.arange(len(allv))
+    for i, j in sorted(tree.query_pairs(_TOL)):
+        rep[j] = min(rep[j], rep[i])
+    uniq, inv = np.unique(rep, return_inverse=True)
+    verts = allv[uniq]
+    tris, labs, pos = [], [], 0
+    for rings, face, lab in zip(rings_per_face, faces, labels):
+        idx_rings = []
+        for r in rings:
+            ids = inv[pos : pos + len(r)]
+            pos += len(r)
+            idx_rings.append(_insert_on_edges(ids, verts))
+        B = _plane_basis(face.normal)
+        shell = verts[idx_rings[0]] @ B.T
+        holes = [verts[h] @ B.T for h in idx_rings[1:]]
+        ids_all = np.concatenate(idx_rings)
+        lookup = {tuple(p): i for p, i in zip(np.vstack([shell, *holes]), ids_all)}
+        tri_geoms = shapely.constrained_delaunay_triangles(shapely.Polygon(shell, holes))
+        for g in tri_geoms.geoms:
+            c = np.asarray(g.exterior.coords)[:3]
+            t = [lookup[tuple(p)] for p in c]
+            if np.dot(np.cross(verts[t[1]] - verts[t[0]], verts[t[2]] - verts[t[0]]), face.normal) < 0:
+                t = t[::-1]
+            tris.append(t)
+            labs.append(lab)
+    return SceneMesh(verts, np.array(tris, dtype=np.int32), np.array(labs, dtype=np.uint8))
+
+
+def _insert_on_edges(ids: np.ndarray, verts: np.ndarray) -> np.ndarray:
+    """Ring of vertex ids with every mesh vertex that lies inside one of its edges inserted."""
+    ids = [i for k, i in enumerate(ids) if i != ids[k - 1]]
+    out = []
+    for k, a in enumerate(ids):
+        b = ids[(k + 1) % len(ids)]
+        out.append(a)
+        A, d = verts[a], verts[b] - verts[a]
+        L2 = float(d @ d)
+        rel = verts - A
+        t = rel @ d / L2
+        off = np.linalg.norm(rel - t[:, None] * d, axis=1)
+        L = math.sqrt(L2)
+        on = np.flatnonzero((off < _TOL) & (t > _TOL / L) & (t < 1 - _TOL / L))
+        out.extend(on[np.argsort(t[on])].tolist())
+    return np.array(out)

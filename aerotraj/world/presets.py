@@ -1,0 +1,97 @@
+"""Named buildings and scenes: the paper's six test buildings, two non-convex ones, one per roof shape.
+
+All footprints are centred on the ENU origin; sizes in metres (footprint x-extent by y-extent,
+eave height, roof height above the eave):
+
+  small-rect  50 x 50, 20, flat          large-rect  100 x 50, 20, flat
+  tall-rect   50 x 50, 40, flat          pentagon    regular, circumradius 32 (side 37.6), 20, flat
+  plus        60 span, arms 20 wide, 20, flat
+  gabled      50 x 30, eave 15, roof 8 (ridge along x, at 23 m)
+  l-shape     60 x 60 minus a 30 x 30 notch (north-east), 20, flat
+  courtyard   60 x 60 with a 24 x 24 central courtyard, 20, flat
+  hipped      30 x 20 house, eave 8, roof 5          pyramidal  20 x 20 pavilion, eave 10, roof 6
+  skillion    40 x 25 warehouse, eave 10, roof 4 (high edge on the north side)
+  gambrel     30 x 18 barn, eave 6, roof 7           mansard    40 x 30, eave 15, roof 5
+
+Scenes: every building name gives that building in textured surroundings (seed 0); `campus`
+puts l-shape (-135, 0), gabled (0, 0), hipped (120, 0) and pentagon (0, 130) >= 80 m
+apart, so trees fit between them; `flat-wall` is
+one 200 m long, 2 m thick, 40 m high wall on flat ground without detail, trees or relief (LiDAR
+density tests).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from aerotraj.errors import InputError
+from aerotraj.world.building import Building
+from aerotraj.world.scene import Scene, make_scene
+
+
+def rect(w: float, l: float, cx: float = 0.0, cy: float = 0.0) -> np.ndarray:
+    return np.array([[-w / 2, -l / 2], [w / 2, -l / 2], [w / 2, l / 2], [-w / 2, l / 2]]) + [cx, cy]
+
+
+def regular_polygon(n: int, radius: float) -> np.ndarray:
+    a = math.pi / 2 + np.arange(n) * 2 * math.pi / n
+    return radius * np.column_stack([np.cos(a), np.sin(a)])
+
+
+def plus_shape(span: float, arm: float) -> np.ndarray:
+    s, a = span / 2, arm / 2
+    return np.array([[-a, -s], [a, -s], [a, -a], [s, -a], [s, a], [a, a], [a, s], [-a, s], [-a, a], [-s, a], [-s, -a], [-a, -a]])
+
+
+_BUILDINGS = {
+    "small-rect": lambda: Building("small-rect", rect(50, 50), 20.0),
+    "large-rect": lambda: Building("large-rect", rect(100, 50), 20.0),
+    "tall-rect": lambda: Building("tall-rect", rect(50, 50), 40.0),
+    "pentagon": lambda: Building("pentagon", regular_polygon(5, 32.0), 20.0),
+    "plus": lambda: Building("plus", plus_shape(60, 20), 20.0),
+    "gabled": lambda: Building("gabled", rect(50, 30), 15.0, "gabled", 8.0),
+    "l-shape": lambda: Building("l-shape", np.array([[-30, -30], [30, -30], [30, 0], [0, 0], [0, 30], [-30, 30]], float), 20.0),
+    "courtyard": lambda: Building("courtyard", rect(60, 60), 20.0, holes=(rect(24, 24)[::-1],)),
+    "hipped": lambda: Building("hipped", rect(30, 20), 8.0, "hipped", 5.0),
+    "pyramidal": lambda: Building("pyramidal", rect(20, 20), 10.0, "pyramidal", 6.0),
+    "skillion": lambda: Building("skillion", rect(40, 25), 10.0, "skillion", 4.0, 0.0),
+    "gambrel": lambda: Building("gambrel", rect(30, 18), 6.0, "gambrel", 7.0),
+    "mansard": lambda: Building("mansard", rect(40, 30), 15.0, "mansard", 5.0),
+}
+BUILDING_PRESETS = tuple(_BUILDINGS)
+
+
+def _moved(b: Building, dx: float, dy: float) -> Building:
+    return Building(b.name, b.footprint + [dx, dy], b.height, b.roof_shape, b.roof_height, b.ridge_direction, b.base,
+                    tuple(h + [dx, dy] for h in b.holes))
+
+
+def _campus() -> Scene:
+    bs = [
+        _moved(building_preset("l-shape"), -135.0, 0.0),
+        building_preset("gabled"),
+        _moved(building_preset("hipped"), 120.0, 0.0),
+        _moved(building_preset("pentagon"), 0.0, 130.0),
+    ]
+    return make_scene(bs, "campus")
+
+
+_SCENES = {name: (lambda n=name: make_scene([building_preset(n)], n)) for name in BUILDING_PRESETS}
+_SCENES["campus"] = _campus
+_SCENES["flat-wall"] = lambda: make_scene([Building("flat-wall", rect(200, 2), 40.0)], "flat-wall",
+                                          terrain=False, trees=False, detail=False)
+SCENE_PRESETS = tuple(_SCENES)
+
+
+def building_preset(name: str) -> Building:
+    if name not in _BUILDINGS:
+        raise InputError("building", name, f"unknown building preset; one of {list(BUILDING_PRESETS)}")
+    return _BUILDINGS[name]()
+
+
+def scene_preset(name: str) -> Scene:
+    if name not in _SCENES:
+        raise InputError("scene", name, f"unknown scene preset; one of {list(SCENE_PRESETS)}")
+    return _SCENES[name]()
