@@ -1,0 +1,116 @@
+"""Simulated GNSS and IMU from the true motion (aerotraj/sim/kinematics.py).
+
+GPS (single-frequency code GNSS of a survey drone, no RTK)
+----------------------------------------------------------
+fix = truth + bias(t) + white noise, at `rate_hz` (default 5 Hz; 5-10 Hz in receivers of this kind).
+
+* bias: first-order Gauss-Markov per axis (east, north, up), stationary 1-sigma `bias_h` = 1.5 m on
+  each horizontal axis and `bias_v` = 3.0 m vertical, correlation time `tau` = 120 s (atmospheric and
+  multipath errors that wander over minutes);
+* white noise: `noise_h` = 0.3 m per horizontal axis, `noise_v` = 0.5 m vertical;
+* outages: intervals [start, end) with no fix (status -1, NaN coordinates);
+* jumps: at time t the bias steps by (de, dn, du) metres and stays (a satellite change or relock).
+
+Fixes are reported in WGS84 through the mission's LocalFrame; std_h / std_v carry the model's total
+1-sigma per axis.
+
+IMU (consumer MEMS, e.g. Bosch BMI088 / TDK ICM-42688 class)
+------------------------------------------------------------
+At `rate_hz` (default 200 Hz), in the body frame: specific force f = R^T (a - g) and angular rate
+w = log(R_k^T R_k+1) / dt (the rotation over [t_k, t_k+1], so integrating the gyro recovers the
+attitude). Errors per axis:
+
+* white noise density: accel 0.002 m/s²/sqrt(Hz), gyro 0.0003 rad/s/sqrt(Hz)
+  (per sample: density * sqrt(rate));
+* turn-on bias: accel 0.05 m/s², gyro 0.002 rad/s (1-sigma, constant per flight);
+* bias random walk: accel 0.0003 m/s³/sqrt(Hz), gyro 0.00002 rad/s²/sqrt(Hz).
+
+Hand-written: the models are a few lines of NumPy each; pyproj (via LocalFrame) does the geodesy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydantic import BaseModel, Field
+from scipy.spatial.transform import Rotation
+
+from aerotraj.frame import GpsFix
+from aerotraj.geo import LocalFrame
+from aerotraj.sim.kinematics import GRAVITY, Motion, ar1
+
+
+class GpsJump(BaseModel):
+    t: float
+    offset: tuple[float, float, float]
+
+
+class GpsConfig(BaseModel):
+    rate_hz: float = Field(5.0, gt=0, le=20)
+    bias_h: float = Field(1.5, ge=0, description="m, 1-sigma per horizontal axis")
+    bias_v: float = Field(3.0, ge=0, description="m, 1-sigma vertical")
+    tau: float = Field(120.0, gt=0, description="s, bias correlation time")
+    noise_h: float = Field(0.3, ge=0)
+    noise_v: float = Field(0.5, ge=0)
+    outages: list[tuple[float, float]] = Field(default_factory=list, description="[start, end) s without fix")
+    jumps: list[GpsJump] = Field(default_factory=list)
+
+
+class ImuConfig(BaseModel):
+    rate_hz: float = Field(200.0, ge=50)
+    accel_noise: float = Field(0.002, ge=0, description="m/s²/sqrt(Hz)")
+    gyro_noise: float = Field(0.0003, ge=0, description="rad/s/sqrt(Hz)")
+    accel_bias: float = Field(0.05, ge=0, description="m/s², turn-on 1-sigma")
+    gyro_bias: float = Field(0.002, ge=0, description="rad/s, turn-on 1-sigma")
+    accel_walk: float = Field(0.0003, ge=0, description="m/s³/sqrt(Hz)")
+    gyro_walk: float = Field(0.00002, ge=0, description="rad/s²/sqrt(Hz)")
+
+
+def gps_errors(cfg: GpsConfig, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """ENU error (N, 3) at times t (uniform at cfg.rate_hz): bias + jumps + white noise."""
+    sig_b = np.array([cfg.bias_h, cfg.bias_h, cfg.bias_v])
+    sig_w = np.array([cfg.noise_h, cfg.noise_h, cfg.noise_v])
+    err = ar1(rng, len(t), 1.0 / cfg.rate_hz, 1.0, cfg.tau, (3,)) * sig_b
+    err += rng.standard_normal((len(t), 3)) * sig_w
+    for j in cfg.jumps:
+        err[t >= j.t] += j.offset
+    return err
+
+
+def simulate_gps(cfg: GpsConfig, motion: Motion, frame: LocalFrame, rng: np.random.Generator) -> list[GpsFix]:
+    n = int(math.floor(motion.duration * cfg.rate_hz + 1e-9)) + 1
+    t = np.arange(n) / cfg.rate_hz
+    truth = motion.position[motion.index(t)]
+    enu = truth + gps_errors(cfg, t, rng)
+    lat, lon, alt = frame.to_wgs84(enu)
+    std_h = math.hypot(cfg.bias_h, cfg.noise_h)
+    std_v = math.hypot(cfg.bias_v, cfg.noise_v)
+    out = np.zeros(n, bool)
+    for a, b in cfg.outages:
+        out |= (t >= a) & (t < b)
+    nan = float("nan")
+    return [
+        GpsFix(float(ti), nan, nan, nan, std_h, std_v, -1) if o else GpsFix(float(ti), float(la), float(lo), float(al), std_h, std_v, 0)
+        for ti, la, lo, al, o in zip(t, lat, lon, alt, out)
+    ]
+
+
+def true_imu(motion: Motion) -> np.ndarray:
+    """Noise-free IMU samples (N, 7) in IMU_COLUMNS order on the motion's grid."""
+    R = motion.rotation
+    f = np.einsum("nji,nj->ni", R, motion.accel + [0.0, 0.0, GRAVITY])  # R^T (a - g), g = -9.81 up
+    dR = np.einsum("nji,njk->nik", R[:-1], R[1:])  # R_k^T R_k+1
+    w = Rotation.from_matrix(dR).as_rotvec() * motion.rate
+    w = np.vstack([w, w[-1:]])
+    return np.column_stack([motion.t, f, w])
+
+
+def simulate_imu(cfg: ImuConfig, motion: Motion, rng: np.random.Generator) -> np.ndarray:
+    imu = true_imu(motion)
+    n = len(imu)
+    dt = 1.0 / motion.rate
+    for cols, white, turn_on, walk in ((slice(1, 4), cfg.accel_noise, cfg.accel_bias, cfg.accel_walk), (slice(4, 7), cfg.gyro_noise, cfg.gyro_bias, cfg.gyro_walk)):
+        bias = rng.standard_normal(3) * turn_on + np.cumsum(rng.standard_normal((n, 3)) * walk * math.sqrt(dt), axis=0)
+        imu[:, cols] += bias + rng.standard_normal((n, 3)) * white * math.sqrt(motion.rate)
+    return imu
