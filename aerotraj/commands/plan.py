@@ -1,0 +1,116 @@
+"""`aerotraj plan` (model collection around one building) and `aerotraj plan-recon` (lawnmower over an area).
+
+Each writes a run folder: plan.json (FlightPlan.save, what `aerotraj simulate --plan` flies), the
+autopilot/GIS exports, config.json and plan.png.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from aerotraj.commands import friendly_errors
+
+
+def _building(spec: str):
+    """A preset name or a GeoJSON file (its first building)."""
+    if spec.lower().endswith((".geojson", ".json")) or Path(spec).is_file():
+        from aerotraj.world.building import load_buildings
+
+        return load_buildings(spec)[0]
+    from aerotraj.world.presets import building_preset
+
+    return building_preset(spec)
+
+
+def _area(path: str):
+    """Buildings (features with building tags) or the first polygon of a GeoJSON file, in ENU."""
+    import numpy as np
+
+    from aerotraj.errors import InputError, require
+    from aerotraj.geo import DEFAULT_ORIGIN
+
+    p = Path(path)
+    require(p.is_file(), "area", path, "GeoJSON file does not exist")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError("area", path, f"is not valid JSON ({e})") from None
+    feats = data.get("features", [data]) if isinstance(data, dict) else []
+    if feats and all(isinstance(f, dict) and any(k in (f.get("properties") or {}) for k in ("height", "building", "building:levels")) for f in feats):
+        from aerotraj.world.building import load_buildings
+
+        return load_buildings(p)
+    for f in feats:
+        g = (f or {}).get("geometry") or {}
+        if g.get("type") == "Polygon" and g.get("coordinates"):
+            ll = np.asarray(g["coordinates"][0], float)
+            return DEFAULT_ORIGIN.to_enu(ll[:, 1], ll[:, 0], np.zeros(len(ll)))[:, :2]
+    raise InputError("area", path, "needs a Polygon feature (lon/lat) or building features")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("plan")
+    @friendly_errors
+    def plan_cmd(
+        building: str = typer.Option(..., "--building", help="preset name (small-rect, gabled, ...) or a GeoJSON file"),
+        lidar: str = typer.Option("ouster-os1-64", help="LiDAR preset"),
+        density: float = typer.Option(7.5, help="target points/m² per frame"),
+        distance: float = typer.Option(20.0, help="metres from each face"),
+        speed: float = typer.Option(1.0, help="m/s"),
+        parallel_penalty: float = typer.Option(5.0, help="lambda: metres per non-parallel edge"),
+        margin: float = typer.Option(2.0, help="clearance margin: never closer than distance - margin"),
+        solver: str = typer.Option("auto", help="TSP method: auto, dfj, mtz, heuristic"),
+        out: Path = typer.Option(..., "--out", help="run folder"),
+    ):
+        """Plan the model-collection flight around one building."""
+        from aerotraj.lidar import preset
+        from aerotraj.plan.collection import PlannerConfig, min_clearance, run_collection
+        from aerotraj.plan.export import export_all
+        from aerotraj.plan.figures import plot_collection
+
+        b = _building(building)
+        spec = preset(lidar)
+        cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty, margin=margin, solver=solver)
+        run = run_collection(b, spec, cfg)
+        out.mkdir(parents=True, exist_ok=True)
+        run.plan.meta["min_clearance_m"] = min_clearance(run.plan, b)
+        run.plan.save(out / "plan.json")
+        export_all(run.plan, out)
+        (out / "config.json").write_text(json.dumps({"building": building, "lidar": spec.to_dict(), "planner": cfg.to_dict()}, indent=1))
+        plot_collection(run, b, out / "plan.png")
+        m = run.plan.meta
+        typer.echo(f"{b.name}: {m['length_m']:.0f} m, {m['duration_s']:.0f} s at {speed:g} m/s, "
+                   f"{sum(t['cells'] for t in m['tours'].values())} cells, planned in {m['planning_s']:.2f} s -> {out}")
+
+    @app.command("plan-recon")
+    @friendly_errors
+    def plan_recon_cmd(
+        area: str = typer.Option(..., "--area", help="GeoJSON: an area polygon or building footprints"),
+        lidar: str = typer.Option("ouster-os1-64", help="LiDAR preset"),
+        roof_height: float = typer.Option(20.0, help="nominal roof height (m above ground)"),
+        altitude: float = typer.Option(60.0, help="metres above the nominal roof"),
+        speed: float = typer.Option(4.0, help="m/s"),
+        density: float = typer.Option(1.0, help="recon points/m² per frame on the roof plane"),
+        max_duration: float = typer.Option(1500.0, help="battery limit (s)"),
+        out: Path = typer.Option(..., "--out", help="run folder"),
+    ):
+        """Plan the recon lawnmower over an area."""
+        from aerotraj.lidar import preset
+        from aerotraj.plan.export import export_all
+        from aerotraj.plan.figures import plot_plan
+        from aerotraj.plan.recon import area_polygon, plan_recon
+
+        a = _area(area)
+        spec = preset(lidar)
+        plan = plan_recon(a, spec, roof_height, altitude, speed, density, max_duration)
+        out.mkdir(parents=True, exist_ok=True)
+        plan.save(out / "plan.json")
+        export_all(plan, out)
+        (out / "config.json").write_text(json.dumps({"area": area, "lidar": spec.to_dict(), "roof_height": roof_height, "altitude": altitude,
+                                                     "speed": speed, "density": density, "max_duration": max_duration}, indent=1))
+        buildings = a if isinstance(a, list) else []
+        plot_plan(plan, out / "plan.png", buildings, area_polygon(a))
+        typer.echo(f"recon: {plan.meta['lines']} lines, {plan.length:.0f} m, {plan.duration:.0f} s -> {out}")

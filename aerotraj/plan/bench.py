@@ -1,0 +1,94 @@
+"""`aerotraj bench plan`: the planner per preset building, next to the paper's and the issue's goals.
+
+Per building: graph nodes, tour length, flight duration at 1 m/s, planning time, proven TSP gap,
+the paper's MTZ ILP on the same sub-graphs (tsp.benchmark_tsp), the recon flight over the building,
+the AeroTraj-st rectilinear baseline, and the minimum clearance. Paper (Table "Trajectory
+planning"): small building 50x50x20 m: AeroTraj 864 s total (including recon and re-calibration,
+about 150 s), AeroTraj-st 900 s; large building 100x50x20 m: 1430 s and 1520 s.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+PAPER = {
+    "small-rect": {"aerotraj_total_s": 864, "aerotraj_st_s": 900, "recon_and_recalibration_s": 150},
+    "large-rect": {"aerotraj_total_s": 1430, "aerotraj_st_s": 1520},
+}
+GOALS = {"planning_s": 2.0, "gap": 0.01, "speedup_vs_mtz": 10.0}
+
+
+def bench_building(name: str, lidar: str = "ouster-os1-64", mtz_time_limit: float = 20.0) -> dict:
+    from aerotraj.lidar import preset
+    from aerotraj.plan.baseline import plan_rectilinear
+    from aerotraj.plan.collection import PlannerConfig, min_clearance, run_collection
+    from aerotraj.plan.recon import plan_recon
+    from aerotraj.plan.tsp import benchmark_tsp
+    from aerotraj.world.presets import building_preset
+
+    b = building_preset(name)
+    spec = preset(lidar)
+    t0 = time.perf_counter()
+    run = run_collection(b, spec, PlannerConfig())
+    planning = time.perf_counter() - t0
+    plan = run.plan
+    tours = {}
+    for g, tour in zip(run.graphs, run.tours):
+        mtz = benchmark_tsp(g.cost, mtz_time_limit=mtz_time_limit)
+        tours[g.surface] = {
+            "nodes": g.n_nodes,
+            "edges": len(g.edges),
+            "flown_length_m": plan.meta["tours"][g.surface]["length_m"],
+            "tsp_objective": tour.objective,
+            "tsp_gap": tour.gap,
+            "tsp_s": tour.seconds,
+            "mtz_objective": mtz["mtz"]["objective"],
+            "mtz_gap": mtz["mtz"]["gap"],
+            "mtz_s": mtz["mtz"]["seconds"],
+            "mtz_optimal": mtz["mtz"]["optimal"],
+            "speedup_vs_mtz": mtz["speedup"],
+            "default_no_longer_than_mtz": mtz["default_no_longer"],
+        }
+    recon = plan_recon([b], spec, nominal_roof_height=b.top)
+    base = plan_rectilinear(b, spec)
+    parallel = run_collection(b, spec, PlannerConfig(parallel_penalty=20.0)).plan
+    out = {
+        "graph_nodes": sum(t["nodes"] for t in tours.values()),
+        "length_m": plan.length,
+        "duration_s_at_1mps": plan.length / 1.0,
+        "planning_s": planning,
+        "max_gap": max(t["tsp_gap"] for t in tours.values()),
+        "parallel_fraction": plan.parallel_fraction(),
+        "min_clearance_m": min_clearance(plan, b),
+        "unreachable_cells": sum(len(g.unreachable) for g in run.graphs),
+        "recon_s": recon.duration,
+        "collection_plus_recon_s": plan.duration + recon.duration,
+        "rectilinear_st_s": base.duration,
+        "rectilinear_st_parallel_fraction": base.parallel_fraction(),
+        "lambda20_s": parallel.duration,
+        "lambda20_parallel_fraction": parallel.parallel_fraction(),
+        "tours": tours,
+    }
+    if name in PAPER:
+        out["paper"] = PAPER[name]
+    return out
+
+
+def run() -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from aerotraj.world.presets import BUILDING_PRESETS
+
+    per = {name: bench_building(name) for name in BUILDING_PRESETS}
+    t = [tt for b in per.values() for tt in b["tours"].values()]
+    return {
+        "goals": GOALS,
+        "buildings": per,
+        "summary": {
+            "max_planning_s": max(b["planning_s"] for b in per.values()),
+            "max_gap": max(b["max_gap"] for b in per.values()),
+            "min_speedup_vs_mtz": min(x["speedup_vs_mtz"] for x in t),
+            "default_never_longer_than_mtz": all(x["default_no_longer_than_mtz"] for x in t),
+            "small_rect_total_s_vs_paper_864": per["small-rect"]["collection_plus_recon_s"] if "small-rect" in per else None,
+        },
+    }

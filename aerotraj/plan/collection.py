@@ -1,0 +1,430 @@
+"""Model-collection planning (paper, "Optimized Trajectory Generation"): the stages and their glue.
+
+`plan_collection(building, lidar, ...)` runs, per sub-graph (sides, then roof), the stages
+
+    unfold (unfold.py) -> mesh (unfold.py) -> graph (graph.py) -> route (tsp.solve_tsp) -> refold/path (here)
+
+each a small function taking the previous stage's output, in the style of Fields2Cover's
+decompose -> swaths -> route -> path with an `Objective` (graph.py). The LiDAR mount is fixed per
+sub-tour: the sides with the spin axis vertical (scan plane horizontal, perpendicular to every
+wall; legs along the walls are parallel), the roof with the spin axis horizontal and perpendicular
+to the roof's dominant direction (the ridge, or the long side of the footprint's minimum rotated
+rectangle), azimuth zero pointing down. Both tours start and end at the origin (loop closure).
+
+Safety: every waypoint and every straight leg stays at least `distance - margin` from the
+building. Waypoints are the cell centres refolded along the face's stand-off, pushed out where
+another face is nearer (concave corners); edges that would cut a corner follow the footprint
+offset by `distance` (shapely mitre buffer), and edges that would cross the roof climb to
+`top + distance` first. `min_clearance(plan, building)` checks a plan by sampling every leg
+(exact point-to-polygon distances with shapely, per face).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from aerotraj.errors import require, require_finite
+from aerotraj.lidar import LidarSpec, Orientation, scan_footprint
+from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
+from aerotraj.plan.graph import CellGraph, Objective, close_graph, neighbour_pairs, non_parallel
+from aerotraj.plan.unfold import (
+    Chart,
+    footprint_on_face,
+    mesh_chart,
+    roof_spin_axis,
+    standoff,
+    surface_density,
+    unfold_roof,
+    unfold_sides,
+)
+
+_VERTICAL = np.array([0.0, 0.0, 1.0])
+ORIGIN_LINKS = 8  # cells the origin node is joined to directly
+
+
+@dataclass
+class PlannerConfig:
+    """Everything `plan_collection` takes besides the building and the LiDAR; saves to JSON."""
+
+    density: float = 7.5  # points/m² per frame
+    distance: float = 20.0  # m from each face
+    speed: float = 1.0  # m/s
+    parallel_penalty: float = 5.0  # lambda, metres per non-parallel edge
+    margin: float = 2.0  # m: clearance >= distance - margin everywhere
+    solver: str = "auto"
+    time_limit: float = 30.0  # s per TSP
+    cell_fraction: float = 0.5  # cell = fraction x (scan length, scan width); the paper's 1/2
+    neighbourhood: int = 8
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------------------------ clearance
+
+def face_plane(face):
+    """(o, B (2,3) in-plane axes, n, shapely polygon in those axes) of a planar face."""
+    import shapely
+
+    n = np.asarray(face.normal, float)
+    u = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    B = np.stack([u, np.cross(n, u)])
+    o = np.asarray(face.polygon, float)[0]
+    return o, B, n, shapely.Polygon((face.polygon - o) @ B.T, [(h - o) @ B.T for h in getattr(face, "holes", ())])
+
+
+class Clearance:
+    """Exact distance from points to a building's faces (walls and roof; not the ground)."""
+
+    def __init__(self, building):
+        import shapely
+
+        self.building = building
+        self._faces = [face_plane(f) for f in building.faces()]
+        for *_, poly in self._faces:
+            shapely.prepare(poly)
+
+    def distance(self, points) -> np.ndarray:
+        import shapely
+
+        p = np.atleast_2d(np.asarray(points, float))
+        best = np.full(len(p), np.inf)
+        for o, B, n, poly in self._faces:
+            rel = p - o
+            h = np.abs(rel @ n)
+            near = np.flatnonzero(h < best)  # the plane distance bounds the face distance from below
+            if len(near):
+                d2 = shapely.distance(shapely.points(rel[near] @ B.T), poly)
+                best[near] = np.minimum(best[near], np.hypot(h[near], d2))
+        return best
+
+    def nearest(self, point) -> np.ndarray:
+        """Nearest point of the building's surface to one point."""
+        import shapely
+
+        best, arg = np.inf, None
+        for o, B, n, poly in self._faces:
+            rel = np.asarray(point, float) - o
+            q = np.asarray(shapely.shortest_line(shapely.Point(rel @ B.T), poly).coords)[-1]
+            c = o + q @ B
+            d = np.linalg.norm(point - c)
+            if d < best:
+                best, arg = d, c
+        return arg
+
+
+def sample_legs(points: np.ndarray, step: float) -> np.ndarray:
+    """Points every `step` metres (at most) along the polyline, ends included."""
+    points = np.asarray(points, float)
+    out = [points[:1]]
+    for a, b in zip(points[:-1], points[1:]):
+        k = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+        t = np.arange(1, k + 1)[:, None] / k
+        out.append(a + t * (b - a))
+    return np.vstack(out)
+
+
+def min_clearance(plan: FlightPlan, building, step: float = 0.25) -> float:
+    """Smallest distance from any point of the plan's legs (sampled every `step` m) to the building."""
+    return float(Clearance(building).distance(sample_legs(plan.waypoints, step)).min())
+
+
+class SafeConnector:
+    """Via points between two waypoints so that the path keeps `limit` from the building."""
+
+    def __init__(self, building, clearance: Clearance, distance: float, margin: float):
+        import shapely
+
+        self.building, self.clearance = building, clearance
+        self.limit = distance - margin
+        self.distance = distance
+        self.top = max(float(np.max(f.polygon[:, 2])) for f in building.faces())
+        self.ring = shapely.Polygon(building.footprint).buffer(distance, join_style="mitre", mitre_limit=4.0).exterior
+
+    def segments_ok(self, A: np.ndarray, B: np.ndarray, step: float = 0.5) -> np.ndarray:
+        """For each segment A[k] -> B[k]: whether it keeps the limit (one batched query)."""
+        L = np.linalg.norm(B - A, axis=1)
+        k = np.maximum(1, np.ceil(L / step).astype(int))
+        seg = np.repeat(np.arange(len(A)), k + 1)
+        t = np.concatenate([np.arange(m + 1) / m for m in k])
+        pts = A[seg] + t[:, None] * (B[seg] - A[seg])
+        d = self.clearance.distance(pts)
+        ok = np.ones(len(A), bool)
+        np.logical_and.at(ok, seg, d >= self.limit)
+        return ok
+
+    def _around(self, a, b) -> np.ndarray:
+        """Along the footprint offset by `distance`, the shorter way, height interpolated."""
+        import shapely
+
+        r = self.ring
+        L = r.length
+        sa, sb = r.project(shapely.Point(a[:2])), r.project(shapely.Point(b[:2]))
+        coords = np.asarray(r.coords)[:-1]
+        sv = np.array([r.project(shapely.Point(c)) for c in coords])
+        fwd = (sb - sa) % L
+        if fwd <= L / 2:
+            rel = (sv - sa) % L
+            pick = np.argsort(rel[rel < fwd])
+            xy = coords[rel < fwd][pick]
+            s = rel[rel < fwd][pick]
+            total = fwd
+        else:
+            rel = (sa - sv) % L
+            pick = np.argsort(rel[rel < L - fwd])
+            xy = coords[rel < L - fwd][pick]
+            s = rel[rel < L - fwd][pick]
+            total = L - fwd
+        pa, pb = np.asarray(r.interpolate(sa).coords)[0], np.asarray(r.interpolate(sb).coords)[0]
+        xy = np.vstack([pa, xy, pb])
+        s = np.concatenate([[0.0], s, [total]])
+        z = a[2] + (b[2] - a[2]) * s / max(total, 1e-9)
+        via = np.column_stack([xy, z])
+        keep = np.r_[np.linalg.norm(via[0] - a) > 1e-6, np.linalg.norm(np.diff(via, axis=0), axis=1) > 1e-6]
+        via = via[keep]
+        if len(via) and np.linalg.norm(via[-1] - b) < 1e-6:
+            via = via[:-1]
+        return via
+
+    def _over(self, a, b) -> np.ndarray:
+        """Climb to top + distance, cross, descend."""
+        z = self.top + self.distance
+        return np.array([[a[0], a[1], max(z, a[2])], [b[0], b[1], max(z, b[2])]])
+
+    def via(self, a, b) -> np.ndarray:
+        """Via points for a -> b (empty when the straight segment is safe)."""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        candidates = []
+        if max(a[2], b[2]) < self.top + self.limit:
+            candidates.append(self._around(a, b))
+        candidates.append(self._over(a, b))
+        paths = [np.vstack([a, via, b]) for via in candidates]
+        for k in np.argsort([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths]):
+            if self.segments_ok(paths[k][:-1], paths[k][1:]).all():  # the shortest safe one
+                return candidates[k]
+        raise RuntimeError(f"no safe path from {a.round(2)} to {b.round(2)}")
+
+
+# ----------------------------------------------------------------------------------- the stages
+
+def validate_inputs(building, lidar: LidarSpec, cfg: PlannerConfig):
+    """Check the inputs; returns the scan footprint (parallel orientation) at the distance."""
+    fp = np.asarray(building.footprint)
+    require(fp.ndim == 2 and len(fp) >= 3, "footprint", fp.tolist(), "needs at least 3 points")
+    for name in ("density", "distance", "speed", "margin", "parallel_penalty"):
+        require_finite(name, getattr(cfg, name))
+    require(cfg.density > 0, "density", cfg.density, "target density must be > 0 points/m²")
+    require(0 <= cfg.margin < cfg.distance, "margin", cfg.margin, f"must be in [0, distance = {cfg.distance:g}) m")
+    require(cfg.parallel_penalty >= 0, "parallel_penalty", cfg.parallel_penalty, "must be >= 0 m")
+    require(0 < cfg.cell_fraction <= 1, "cell_fraction", cfg.cell_fraction, "must be in (0, 1]")
+    require(cfg.neighbourhood in (4, 8), "neighbourhood", cfg.neighbourhood, "must be 4 or 8")
+    return scan_footprint(lidar, cfg.distance, cfg.density, Orientation.PARALLEL, cfg.speed)
+
+
+def default_origin(building, distance: float) -> np.ndarray:
+    """On the ground, `distance` outside the footprint's bounding-box corner (south-west)."""
+    lo = np.asarray(building.footprint).min(axis=0)
+    return np.array([lo[0] - distance, lo[1] - distance, building.base])
+
+
+def mesh_stage(charts: list[Chart], spin_axis, lidar: LidarSpec, cfg: PlannerConfig):
+    """Cells of every chart, sized by the density footprint on that face."""
+    cells, sizes = [], []
+    for k, c in enumerate(charts):
+        f = footprint_on_face(lidar, c, spin_axis, cfg.distance, cfg.density)
+        cu, cv = cfg.cell_fraction * f.length, cfg.cell_fraction * f.width
+        sizes.append((f.length, f.width))
+        cells += mesh_chart(k, c, cu, cv)
+    return cells, sizes
+
+
+def refold_points(charts, cells, spin_axis, distance: float, clearance: Clearance, limit: float):
+    """Cell centres on the faces, their waypoints at `distance` (pushed out of concave corners), and
+    which waypoints keep `limit` (a courtyard narrower than twice the distance cannot be entered)."""
+    surf = np.array([charts[c.chart].to_3d(c.uv)[0] for c in cells])
+    offs = np.array([standoff(charts[c.chart], spin_axis, distance) for c in cells])
+    wp = surf + offs
+    for _ in range(8):
+        d = clearance.distance(wp)
+        bad = np.flatnonzero(d < distance * (1 - 1e-3))
+        if not len(bad):
+            break
+        for k in bad:
+            q = clearance.nearest(wp[k])
+            wp[k] = q + (wp[k] - q) / max(np.linalg.norm(wp[k] - q), 1e-9) * distance
+    return surf, wp, clearance.distance(wp) >= limit
+
+
+def graph_stage(surface, charts, cells, spin_axis, origin, cfg, connector: SafeConnector, objective: Objective) -> CellGraph:
+    require(len(cells) > 0, f"{surface}.cells", 0, "no cells to plan (empty faces)")
+    surf, wp, ok = refold_points(charts, cells, spin_axis, cfg.distance, connector.clearance, connector.limit)
+    unreachable = [cells[k] for k in np.flatnonzero(~ok)]
+    cells, surf, wp = [c for c, k in zip(cells, ok) if k], surf[ok], wp[ok]
+    require(len(cells) > 0, f"{surface}.cells", 0, f"no face can be scanned from {cfg.distance:g} m with the clearance; fly closer")
+    points = np.vstack([origin, wp])
+    g = CellGraph(surface, spin_axis, charts, cells, points, surf, unreachable=unreachable)
+    pairs = [(i + 1, j + 1) for i, j in neighbour_pairs(cells, surf, cfg.neighbourhood)]
+    # The origin links to its nearest cells; the closure reaches the rest through the graph.
+    near = np.argsort(np.linalg.norm(wp - origin, axis=1))[:ORIGIN_LINKS]
+    pairs += [(0, int(k) + 1) for k in near]
+    while pairs:
+        P = np.array(pairs)
+        ok = connector.segments_ok(points[P[:, 0]], points[P[:, 1]])
+        for (i, j), straight in zip(pairs, ok):
+            via = np.zeros((0, 3)) if straight else connector.via(points[i], points[j])
+            legs = np.diff(np.vstack([points[i], via, points[j]]), axis=0)
+            p = 0 if i == 0 else int(any(non_parallel(d, spin_axis) for d in legs))
+            g.edges[(i, j)] = (via, float(np.linalg.norm(legs, axis=1).sum()), p)
+        close_graph(g, objective)
+        # A part of the graph that the origin's links do not reach gets its own link.
+        pairs = [(0, int(k)) for k in np.flatnonzero(~np.isfinite(g.cost[0]))[:1]]
+    return g
+
+
+def route_stage(graph: CellGraph, cfg: PlannerConfig):
+    """TSP over the metric closure (penalties folded into the costs)."""
+    from aerotraj.plan.tsp import solve_tsp
+
+    return solve_tsp(graph.cost, method=cfg.solver, time_limit=cfg.time_limit)
+
+
+def path_stage(graph: CellGraph, order: list[int]) -> tuple[np.ndarray, list[Segment]]:
+    """Closed tour origin -> ... -> origin as waypoints with a label per leg."""
+    nodes = [0]
+    for a, b in zip(order, list(order[1:]) + [0]):
+        nodes += graph.path(a, b)[1:]
+    pts, segs = [graph.points[0]], []
+    for a, b in zip(nodes[:-1], nodes[1:]):
+        chain = np.vstack([graph.leg(a, b), graph.points[b]])
+        for q in chain:
+            d = q - pts[-1]
+            if np.linalg.norm(d) < 1e-6:  # a via point on a waypoint: no leg
+                continue
+            if a == 0 or b == 0:
+                segs.append(Segment("transit", "transit"))
+            else:
+                segs.append(Segment(graph.surface, "perpendicular" if non_parallel(d, graph.spin_axis) else "parallel"))
+            pts.append(q)
+    return np.array(pts), segs
+
+
+@dataclass
+class CollectionRun:
+    """What the stages made: the plan, and per sub-graph the graph (charts, cells) and the TSP result."""
+
+    plan: FlightPlan
+    graphs: list[CellGraph]
+    tours: list  # TourResult per sub-graph
+
+
+def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None) -> CollectionRun:
+    """The stages for both sub-graphs (sides, then roof), each a tour from and back to the origin."""
+    t0 = time.perf_counter()
+    fp = validate_inputs(building, lidar, cfg)
+    origin = default_origin(building, cfg.distance) if origin is None else np.asarray(origin, float).reshape(3)
+    clearance = Clearance(building)
+    limit = cfg.distance - cfg.margin
+    require(clearance.distance(origin)[0] >= limit, "origin", origin.tolist(), f"must be at least distance - margin = {limit:g} m from the building")
+    connector = SafeConnector(building, clearance, cfg.distance, cfg.margin)
+    objective = Objective(cfg.parallel_penalty)
+    roof_axis = roof_spin_axis(building)
+    stages = [("sides", unfold_sides(building), _VERTICAL, np.array([1.0, 0.0, 0.0])),
+              ("roof", unfold_roof(building, roof_axis), roof_axis, np.array([0.0, 0.0, -1.0]))]
+    waypoints, segments, subtours, graphs, results, meta_tours = [], [], [], [], [], {}
+    for surface, charts, axis, zero in [s for s in stages if s[1]]:
+        cells, sizes = mesh_stage(charts, axis, lidar, cfg)
+        g = graph_stage(surface, charts, cells, axis, origin, cfg, connector, objective)
+        tour = route_stage(g, cfg)
+        pts, segs = path_stage(g, tour.order)
+        first = len(waypoints) - 1 if waypoints else 0
+        waypoints = list(pts) if not waypoints else waypoints + list(pts[1:])
+        segments += segs
+        subtours.append(SubTour(surface, surface, first, len(waypoints) - 1, tuple(map(float, axis)), tuple(map(float, zero)), cfg.speed))
+        lengths = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        meta_tours[surface] = {
+            **g.summary(),
+            "face_footprints_m": [[round(a, 3), round(b, 3)] for a, b in sizes],
+            "unreachable_cells": [{"chart": c.chart, "kind": g.charts[c.chart].kind, "uv": c.uv.round(2).tolist()} for c in g.unreachable],
+            "tsp": {k: v for k, v in tour.to_dict().items() if k != "order"},
+            "objective": objective.evaluate(lengths, [s.orientation == "perpendicular" for s in segs]),
+            "length_m": float(lengths.sum()),
+            "duration_s": float(lengths.sum() / cfg.speed),
+        }
+        graphs.append(g)
+        results.append(tour)
+    plan = FlightPlan(np.array(waypoints), segments, subtours, yaw=0.0, speed=cfg.speed, origin=origin)
+    plan.meta = {
+        "kind": "collection",
+        "building": building.name,
+        "lidar": lidar.name,
+        "config": cfg.to_dict(),
+        "scan_width_m": fp.scan_width,
+        "scan_length_m": fp.scan_length,
+        "tours": meta_tours,
+        "length_m": plan.length,
+        "duration_s": plan.duration,
+        "parallel_fraction": plan.parallel_fraction(),
+        "planning_s": time.perf_counter() - t0,
+    }
+    return CollectionRun(plan, graphs, results)
+
+
+def plan_collection(
+    building,
+    lidar: LidarSpec,
+    density: float = 7.5,
+    distance: float = 20.0,
+    speed: float = 1.0,
+    parallel_penalty: float = 5.0,
+    origin=None,
+    solver: str = "auto",
+    margin: float = 2.0,
+    **options,
+) -> FlightPlan:
+    """Minimum-length model-collection plan: a sides tour then a roof tour, both from the origin.
+
+    `options` are the other `PlannerConfig` fields (time_limit, cell_fraction, neighbourhood).
+    """
+    cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty,
+                        margin=margin, solver=solver, **options)
+    return run_collection(building, lidar, cfg, origin).plan
+
+
+# ------------------------------------------------------------------------------------- coverage
+
+def surface_samples(building, cell: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (and normals) of the cell x cell ground-truth cells on every face."""
+    import shapely
+
+    pts, normals = [], []
+    for f in building.faces():
+        o, B, n, poly = face_plane(f)
+        lo, hi = np.asarray(poly.bounds[:2]), np.asarray(poly.bounds[2:])
+        gu, gv = np.meshgrid(np.arange(lo[0] + cell / 2, hi[0], cell), np.arange(lo[1] + cell / 2, hi[1], cell), indexing="ij")
+        uv = np.column_stack([gu.ravel(), gv.ravel()])
+        uv = uv[shapely.contains_xy(poly, uv[:, 0], uv[:, 1])]
+        pts.append(o + uv @ B)
+        normals.append(np.repeat(n[None], len(uv), axis=0))
+    return np.vstack(pts), np.vstack(normals)
+
+
+def analytic_coverage(plan: FlightPlan, building, lidar: LidarSpec, step: float | None = None, cell: float = 1.0) -> np.ndarray:
+    """Best single-frame density each 1 m² surface cell gets along the plan (no occlusion).
+
+    Frames are taken every `step` m along the legs (default: the LiDAR's frame spacing at the speed).
+    """
+    pts, normals = surface_samples(building, cell)
+    best = np.zeros(len(pts))
+    for t in plan.tours:
+        R = t.rotation()
+        poses = sample_legs(plan.waypoints[t.first : t.last + 1], step or t.speed / lidar.rate_hz)
+        for chunk in np.array_split(poses, max(1, len(poses) // 200)):
+            rho = surface_density(lidar, chunk[:, None, :], R, pts[None], normals[None])
+            best = np.maximum(best, rho.max(axis=0))
+    return best
+
+
