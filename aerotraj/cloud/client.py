@@ -50,6 +50,7 @@ class DroneClient:
         self._ended_seq: int | None = None
         self._closing = False
         self._fatal: str | None = None
+        self._connected = threading.Event()
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
 
@@ -69,6 +70,10 @@ class DroneClient:
             self._unacked[msg["seq"]] = data
         self._loop.call_soon_threadsafe(self._poke)
         return True
+
+    def wait_connected(self, timeout: float = 60.0) -> bool:
+        """Block until the service has welcomed this drone (its pipeline is running); False on timeout or refusal."""
+        return self._connected.wait(timeout) and not self._fatal
 
     def poll_commands(self) -> list[dict]:
         out = []
@@ -107,6 +112,8 @@ class DroneClient:
             self._wake.set()
 
     async def _finish(self, last_seq: int) -> dict:
+        if self._fatal:  # refused before finish was asked for: say so instead of timing out
+            raise ClientError(self._fatal)
         self._done = self._loop.create_future()
         self._ended_seq = last_seq
         self._poke()
@@ -129,6 +136,7 @@ class DroneClient:
                         for seq in [s for s in self._unacked if s <= welcome["last_seq"]]:
                             del self._unacked[seq]
                     delay = 0.2
+                    self._connected.set()
                     tasks = [asyncio.ensure_future(self._sender(ws)), asyncio.ensure_future(self._receiver(ws))]
                     done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
                     for t in pending:
@@ -147,6 +155,7 @@ class DroneClient:
 
     def _fail(self, reason: str) -> None:
         self._fatal = reason
+        self._connected.set()  # wake wait_connected, which then reports the refusal
         self.stats.errors.append(reason)
         if self._done is not None and not self._done.done():
             self._done.set_exception(ClientError(reason))

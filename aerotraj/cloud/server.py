@@ -27,7 +27,8 @@ from aerotraj.cloud.log import SessionLog
 log = logging.getLogger("aerotraj.cloud")
 
 # WebSocket close codes (4000-4999 are the application's).
-CLOSE_UNAUTHENTICATED, CLOSE_FORBIDDEN, CLOSE_POLICY = 4001, 4003, 1008
+CLOSE_UNAUTHENTICATED, CLOSE_FORBIDDEN, CLOSE_POLICY, CLOSE_UNAVAILABLE = 4001, 4003, 1008, 1013
+WORKER_START_TIMEOUT_S = 120.0
 
 
 @dataclass
@@ -43,10 +44,20 @@ class ServiceConfig:
 
 def _worker(pipeline_path: str, session_dir: str, config: dict, inbox, outbox) -> None:
     """Worker process: one pipeline, frames in sequence order."""
+    import queue
+
     module, name = pipeline_path.split(":")
     pipeline = getattr(importlib.import_module(module), name)(Path(session_dir), config)
+    outbox.put(("ready", {}, False))
+    parent = mp.parent_process()
     while True:
-        item = inbox.get()
+        try:
+            item = inbox.get(timeout=1.0)
+        except queue.Empty:
+            # A service killed with SIGKILL cannot stop its workers: don't outlive it.
+            if parent is not None and not parent.is_alive():
+                return
+            continue
         if item[0] == "frame":
             _, raw, replay = item
             msg = protocol.unpack(raw)
@@ -75,6 +86,8 @@ class Session:
         self.commands: list[dict] = []
         self.last_status: dict = {}
         self.done: asyncio.Future | None = None
+        self.loop = asyncio.get_running_loop()
+        self.ready = self.loop.create_future()  # set when the worker has built its pipeline
         ctx = mp.get_context("spawn")
         self.inbox, self.outbox = ctx.Queue(), ctx.Queue()
         self.worker = ctx.Process(
@@ -83,7 +96,6 @@ class Session:
             daemon=True,
         )
         self.worker.start()
-        self.loop = asyncio.get_running_loop()
         threading.Thread(target=self._drain, daemon=True).start()
         logged = self.log.read()
         for seq in sorted(logged):
@@ -91,9 +103,19 @@ class Session:
         self.last_seq = max(logged, default=-1)
 
     def _drain(self) -> None:
+        import queue
+
         while True:
             try:
-                item = self.outbox.get()
+                item = self.outbox.get(timeout=1.0)
+            except queue.Empty:
+                if not self.worker.is_alive():
+                    # The pipeline process died (crash, OOM kill): fail the session loudly.
+                    reason = f"pipeline worker exited with code {self.worker.exitcode}"
+                    log.error("session %s: %s", self.id, reason)
+                    self.loop.call_soon_threadsafe(self._on_result, "done", {"error": reason}, False)
+                    return
+                continue
             except (EOFError, OSError):
                 return
             self.loop.call_soon_threadsafe(self._on_result, *item)
@@ -101,7 +123,13 @@ class Session:
                 return
 
     def _on_result(self, kind: str, result: dict, replay: bool) -> None:
+        if kind == "ready":
+            if not self.ready.done():
+                self.ready.set_result(True)
+            return
         if kind == "done":
+            if not self.ready.done():
+                self.ready.set_exception(RuntimeError(result.get("error", "pipeline worker ended")))
             if self.done is not None and not self.done.done():
                 self.done.set_result(result)
             return
@@ -269,6 +297,12 @@ class CloudService:
         if session.connection is not None:
             await self._refuse(session.connection, "replaced", "a newer connection took over this session", CLOSE_POLICY)
         session.connection = ws
+        try:
+            # Welcome only once the pipeline runs, so the first frames don't wait on its start-up.
+            await asyncio.wait_for(asyncio.shield(session.ready), WORKER_START_TIMEOUT_S)
+        except Exception:
+            await self._refuse(ws, "unavailable", "the session's pipeline did not start", CLOSE_UNAVAILABLE)
+            return None
         await ws.send(protocol.pack({"type": "welcome", "session": session_id, "last_seq": session.last_seq}))
         return session
 

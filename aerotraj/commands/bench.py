@@ -10,7 +10,15 @@ import typer
 from aerotraj.commands import friendly_errors
 
 # Benchmark name -> "module:function"; the function takes no arguments and returns a JSON-able dict.
-BENCHMARKS: dict[str, str] = {}
+BENCHMARKS: dict[str, str] = {
+    "compress": "aerotraj.compress.bench:run",
+    "drift": "aerotraj.slam.bench_drift:run",
+    "plan": "aerotraj.plan.bench:run",
+    "recon": "aerotraj.recon.bench:run",
+    "sim": "aerotraj.sim.bench:run",
+    "slam": "aerotraj.slam.bench_odometry:run",
+    "tsp": "aerotraj.plan.tsp:bench_tsp",
+}
 
 
 def register(app: typer.Typer) -> None:

@@ -70,3 +70,24 @@ def completeness(model, truth) -> DistanceStats:
 def evaluate(model, truth) -> ModelQuality:
     m, g = _points("model", model), _points("truth", truth)
     return ModelQuality(_nn_stats(m, g), _nn_stats(g, m))
+
+
+def building_region(points, buildings, margin: float = 2.0, ground_clearance: float = 0.5) -> np.ndarray:
+    """Mask of the points that belong to the evaluated buildings' neighbourhood.
+
+    The ground truth holds building surfaces only (not terrain or trees), so the model is compared
+    inside the region a building occupies: its footprint grown by `margin`, from `ground_clearance`
+    above its base to `margin` above its top. Points outside (terrain, trees, other buildings) are
+    neither counted for nor against the model.
+    """
+    import shapely
+
+    pts = _points("model", points)
+    keep = np.zeros(len(pts), bool)
+    for b in buildings:
+        zone = b.polygon.buffer(margin, join_style="mitre")
+        lo, hi = b.base + ground_clearance, b.top + margin
+        inz = (pts[:, 2] >= lo) & (pts[:, 2] <= hi)
+        idx = np.flatnonzero(inz & ~keep)
+        keep[idx[shapely.contains_xy(zone, pts[idx, 0], pts[idx, 1])]] = True
+    return keep

@@ -1,0 +1,202 @@
+"""TSP solvers: TSPLIB optima, MTZ vs DFJ, brute force, the parallel penalty, bad input."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from aerotraj.errors import InputError
+from aerotraj.plan.tsp import benchmark_tsp, solve_tsp
+from aerotraj.plan.tsplib import read_tsplib
+
+TSPLIB = Path("/work/shared/testdata/tsplib")
+
+
+def _points(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(0, 100, size=(n, 2))
+
+
+def _euclid(p: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(p[:, None] - p[None], axis=-1)
+
+
+def _check_tour(r, n: int) -> None:
+    assert r.order[0] == 0
+    assert sorted(r.order) == list(range(n))
+    assert r.lower_bound <= r.objective + 1e-9  # the bound is on the objective (length + penalties)
+    assert r.objective >= r.length - 1e-9
+
+
+@pytest.mark.parametrize(
+    "name, optimum, time_limit",
+    # pr76 needs branching beyond the subtour + blossom bound (2 % gap at the root): 10-35 s here.
+    [("st70", 675, 30.0), pytest.param("pr76", 108159, 170.0, marks=pytest.mark.slow)],
+)
+def test_tsplib_optimum_default_method(name, optimum, time_limit):
+    inst = read_tsplib(TSPLIB / f"{name}.tsp")
+    d = inst.distances()
+    assert d.shape == (int(name[2:]),) * 2
+    r = solve_tsp(d, time_limit=time_limit)
+    _check_tour(r, len(d))
+    assert r.length == optimum
+    assert r.optimal and r.gap == 0.0 and r.lower_bound == optimum
+    # the reported length is the closed tour's length
+    o = np.asarray(r.order)
+    assert d[o, np.roll(o, -1)].sum() == optimum
+
+
+def test_brute_force_agreement_8_nodes():
+    d = _euclid(_points(8, 3))
+    best = min(
+        d[0, p[0]] + sum(d[p[k], p[k + 1]] for k in range(6)) + d[p[-1], 0] for p in itertools.permutations(range(1, 8))
+    )
+    for method in ("auto", "dfj", "mtz", "heuristic"):
+        r = solve_tsp(d, method=method)
+        _check_tour(r, 8)
+        assert r.length == pytest.approx(best, rel=1e-9), method
+    assert solve_tsp(d, method="dfj").optimal
+
+
+def test_mtz_equals_dfj_on_13_points():
+    d = np.round(_euclid(_points(13, 7)))
+    mtz = solve_tsp(d, method="mtz", time_limit=60)
+    dfj = solve_tsp(d, method="dfj")
+    assert mtz.optimal and dfj.optimal
+    assert mtz.length == dfj.length
+    _check_tour(mtz, 13)
+
+
+def test_heuristic_reports_a_proven_gap():
+    d = read_tsplib(TSPLIB / "st70.tsp").distances()
+    r = solve_tsp(d, method="heuristic")
+    _check_tour(r, 70)
+    assert r.lower_bound <= 675 <= r.length
+    assert r.gap == pytest.approx((r.objective - r.lower_bound) / r.objective)
+    assert r.gap < 0.05
+
+
+def _ladder():
+    """Two rows of 4 points: rows 1 m apart, columns 1.2 m apart (legs run along x)."""
+    pts = np.array([(x * 1.2, y) for y in (0.0, 1.0) for x in range(4)])
+    d = _euclid(pts)
+    along_y = np.abs(pts[:, None, 1] - pts[None, :, 1]) > 1e-9  # edge not parallel to x
+    return pts, d, along_y.astype(float)
+
+
+def test_parallel_penalty_shifts_the_tour():
+    pts, d, p = _ladder()
+    free = solve_tsp(d, method="dfj")
+
+    def cross(order):  # number of tour edges between the rows (the penalised, non-parallel ones)
+        o = np.asarray(order)
+        return int(p[o, np.roll(o, -1)].sum())
+
+    # A tour must change row at least twice; with a strong penalty it does exactly that.
+    pen = solve_tsp(d, method="dfj", penalties=p, parallel_penalty=10.0)
+    assert cross(pen.order) == 2
+    assert pen.objective == pytest.approx(pen.length + 10.0 * 2)
+    # Make diagonal hops cheap so the unpenalised optimum changes rows more than twice.
+    d2 = d.copy()
+    d2[p == 1] *= 0.3
+    short = solve_tsp(d2, method="dfj")
+    longer = solve_tsp(d2, method="dfj", penalties=p, parallel_penalty=5.0)
+    assert cross(short.order) > 2 and cross(longer.order) == 2
+    assert longer.length > short.length  # longer but more parallel
+    for method in ("mtz", "heuristic", "auto"):
+        assert solve_tsp(d2, method=method, penalties=p, parallel_penalty=5.0).objective == pytest.approx(longer.objective)
+    assert free.optimal and pen.optimal and longer.optimal
+
+
+def test_result_to_dict_round_trips():
+    d = _euclid(_points(10, 1))
+    r = solve_tsp(d)
+    dct = r.to_dict()
+    assert dct["order"] == r.order and dct["length"] == r.length and dct["method"] == "auto"
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (np.ones((3, 4)), "square"),
+        (np.ones((2, 2)), "at least 3"),
+        (np.array([[0, 1, np.nan], [1, 0, 1], [np.nan, 1, 0]]), "finite"),
+        (np.array([[0, -1, 1], [-1, 0, 1], [1, 1, 0]]), ">= 0"),
+        (np.array([[0, 1, 2], [5, 0, 1], [2, 1, 0]]), "symmetric"),
+    ],
+)
+def test_bad_input_names_distances(bad, match):
+    with pytest.raises(InputError, match=match) as err:
+        solve_tsp(bad)
+    assert err.value.field == "distances"
+
+
+def test_asymmetric_input_is_solved_by_mtz():
+    d = np.round(_euclid(_points(7, 5)))
+    d[0, 1] += 50.0  # going 0 -> 1 is expensive, 1 -> 0 is not
+    r = solve_tsp(d, method="mtz")
+    _check_tour(r, 7)
+    best = min(
+        d[0, p[0]] + sum(d[p[k], p[k + 1]] for k in range(5)) + d[p[-1], 0] for p in itertools.permutations(range(1, 7))
+    )
+    assert r.length == best and r.optimal
+
+
+def test_other_bad_arguments():
+    d = _euclid(_points(5, 0))
+    with pytest.raises(InputError) as err:
+        solve_tsp(d, method="lkh")
+    assert err.value.field == "method"
+    with pytest.raises(InputError) as err:
+        solve_tsp(d, penalties=np.full((5, 5), 0.5))
+    assert err.value.field == "penalties"
+    with pytest.raises(InputError) as err:
+        solve_tsp(d, parallel_penalty=-1.0)
+    assert err.value.field == "parallel_penalty"
+
+
+def test_benchmark_compares_default_and_mtz():
+    d = np.round(_euclid(_points(12, 11)))
+    b = benchmark_tsp(d, mtz_time_limit=30)
+    assert b["nodes"] == 12
+    assert b["mtz"]["optimal"] and b["default"]["optimal"]
+    assert b["default"]["length"] == b["mtz"]["length"] and b["default_no_longer"]
+    assert b["speedup"] > 0 and b["highs_version"].count(".") == 2
+
+
+def _held_karp_dp(d: np.ndarray) -> float:
+    """Exact optimum by the Held-Karp dynamic programme (independent of the solvers under test)."""
+    n = len(d)
+    full = 1 << (n - 1)
+    best = np.full((full, n - 1), np.inf)
+    for j in range(n - 1):
+        best[1 << j, j] = d[0, j + 1]
+    for mask in range(1, full):
+        for j in range(n - 1):
+            if not (mask >> j) & 1 or not np.isfinite(best[mask, j]):
+                continue
+            rest = ~mask & (full - 1)
+            for k in range(n - 1):
+                if (rest >> k) & 1:
+                    nm = mask | (1 << k)
+                    best[nm, k] = min(best[nm, k], best[mask, j] + d[j + 1, k + 1])
+    return float(min(best[full - 1, j] + d[j + 1, 0] for j in range(n - 1)))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_default_method_matches_exact_dp(seed):
+    d = np.round(_euclid(_points(10, 100 + seed)))
+    r = solve_tsp(d)
+    assert r.optimal and r.length == _held_karp_dp(d)
+
+
+def test_claimed_optimum_is_never_beaten_by_the_heuristic():
+    # Regression: reduced-cost fixing from stale duals once returned 505 as "optimal" here (optimum 504).
+    rng = np.random.default_rng(0)
+    for n in (20, 40):
+        d = np.floor(_euclid(rng.uniform(0.0, 100.0, size=(n, 2))) + 0.5)
+        best = solve_tsp(d)
+        assert best.optimal
+        assert best.length <= solve_tsp(d, method="heuristic").length
