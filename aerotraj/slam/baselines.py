@@ -1,0 +1,138 @@
+"""Baselines of the paper's comparisons, with the same frame-step API as `Odometry`.
+
+* `KissIcpOdometry`: unmodified KISS-ICP 1.3.0 (`kiss_icp.kiss_icp.KissICP`) with its default
+  configuration (`kiss_icp.config.load_config(None)`: 100 m range, 1 m voxels, adaptive threshold).
+  The only settings touched are the thread count (one core, for the timing) and the start pose
+  (KISS-ICP starts at the identity; its poses are mapped into the world by the session pose).
+  Frames here are instantaneous, so no per-point timestamps are passed and KISS-ICP does not deskew.
+* `GpsOdometry`: GPS-only positioning. Position = the GPS fix in the local ENU frame, moved from
+  the body origin to the sensor by the mount; attitude = the plan's yaw (the drone never yaws
+  within a tour) with roll and pitch from the gravity direction in the frame's accelerometer
+  samples, then the body <- sensor mount. Frames without a valid fix hold the last pose.
+
+Bad input is handled as in `Odometry`: non-finite or non-increasing frame times are skipped and
+counted, NaN points dropped; neither baseline emits a NaN.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from aerotraj.frame import Frame
+from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
+from aerotraj.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+
+class _FrameStepper:
+    """Trajectory bookkeeping and the time checks shared by the baselines."""
+
+    def __init__(self):
+        self.stats = {"frames": 0, "skipped_out_of_order": 0, "skipped_bad_time": 0, "nan_points_dropped": 0, "held": 0}
+        self._t: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._last_t = -np.inf
+
+    def _accept_time(self, frame: Frame) -> bool:
+        self.stats["frames"] += 1
+        t = float(frame.t)
+        if not np.isfinite(t):
+            self.stats["skipped_bad_time"] += 1
+            log.warning("frame %s: time %r is not finite; skipped", frame.seq, frame.t)
+            return False
+        if t <= self._last_t:
+            self.stats["skipped_out_of_order"] += 1
+            log.warning("frame %s: time %.3f s is not after %.3f s; skipped", frame.seq, t, self._last_t)
+            return False
+        return True
+
+    def _record(self, t: float, pose: np.ndarray) -> np.ndarray:
+        self._last_t = t
+        self._t.append(t)
+        self._poses.append(pose.copy())
+        return pose.copy()
+
+    @property
+    def trajectory(self) -> Trajectory:
+        if not self._t:
+            return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+        return Trajectory(np.array(self._t), np.array(self._poses))
+
+
+class KissIcpOdometry(_FrameStepper):
+    """Unmodified KISS-ICP behind `register_frame(frame) -> world <- sensor`."""
+
+    def __init__(self, start_pose: np.ndarray | None = None, num_threads: int = 1):
+        super().__init__()
+        self._threads = num_threads
+        self.start_session(np.eye(4) if start_pose is None else start_pose)
+
+    def start_session(self, pose: np.ndarray) -> None:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+
+        config = load_config(None)
+        config.registration.max_num_threads = self._threads
+        self.config = config
+        self._pipeline = KissICP(config)
+        self._session_pose = np.asarray(pose, float).copy()
+
+    def register_frame(self, frame: Frame) -> np.ndarray:
+        if not self._accept_time(frame):
+            return self._poses[-1].copy() if self._poses else self._session_pose.copy()
+        pts = np.asarray(frame.points, dtype=np.float64).reshape(-1, 3)
+        finite = np.isfinite(pts).all(axis=1)
+        self.stats["nan_points_dropped"] += int((~finite).sum())
+        pts = pts[finite]
+        if len(pts) == 0:
+            # KISS-ICP has no motion model to fall back on here; hold the pose.
+            self.stats["held"] += 1
+            pose = self._poses[-1] if self._poses else self._session_pose
+            return self._record(float(frame.t), pose)
+        self._pipeline.register_frame(pts, np.zeros(0))
+        pose = self._session_pose @ self._pipeline.last_pose
+        if not np.isfinite(pose).all():
+            self.stats["held"] += 1
+            pose = self._poses[-1] if self._poses else self._session_pose
+        return self._record(float(frame.t), pose)
+
+
+class GpsOdometry(_FrameStepper):
+    """GPS-only positioning behind `register_frame(frame) -> world <- sensor`."""
+
+    def __init__(self, origin: LocalFrame = DEFAULT_ORIGIN, yaw: float = 0.0):
+        super().__init__()
+        self.origin = origin
+        self.yaw = float(yaw)
+
+    def start_session(self, pose: np.ndarray) -> None:
+        """GPS has no session state; kept so all estimators share one interface."""
+
+    def _body_rotation(self, frame: Frame) -> np.ndarray:
+        imu = np.asarray(frame.imu, float).reshape(-1, 7)
+        imu = imu[np.isfinite(imu).all(axis=1)]
+        R_yaw = Rotation.from_euler("z", self.yaw).as_matrix()
+        if len(imu) == 0:
+            return R_yaw
+        f = imu[:, 1:4].mean(axis=0)  # specific force ~ up in the body frame when not accelerating
+        roll = np.arctan2(f[1], f[2])
+        pitch = np.arctan2(-f[0], np.hypot(f[1], f[2]))
+        return R_yaw @ Rotation.from_euler("xyz", [roll, pitch, 0.0]).as_matrix()
+
+    def register_frame(self, frame: Frame) -> np.ndarray:
+        if not self._accept_time(frame):
+            return self._poses[-1].copy() if self._poses else np.eye(4)
+        fix = frame.gps
+        if fix is None or not fix.valid:
+            self.stats["held"] += 1
+            return self._record(float(frame.t), self._poses[-1] if self._poses else np.eye(4))
+        body = np.eye(4)
+        body[:3, :3] = self._body_rotation(frame)
+        body[:3, 3] = self.origin.to_enu(fix.lat, fix.lon, fix.alt)[0]
+        mount = np.asarray(frame.mount, float)
+        pose = body @ mount if np.isfinite(mount).all() else body
+        return self._record(float(frame.t), pose)

@@ -1,0 +1,150 @@
+"""`aerotraj bench slam`: odometry speed and drift on a simulated collection flight.
+
+The flight: the simulator (`aerotraj.sim.fly`) flies a loop around the "small-rect" preset at 20 m
+from its walls (`aerotraj.sim.flight.standin_plan`: take-off, the loop, 1 m/s) with an OS1-64 whose
+spin axis is vertical (the sides tour's mount), 200 Hz IMU and GPS with its bias. Three estimators
+fly it frame by frame: `aerotraj.slam.odometry.Odometry` (ours), unmodified KISS-ICP and GPS-only
+(`aerotraj.slam.baselines`). Figures: ms/frame on one core (goal <= 33 ms, the paper's per-frame
+reconstruction time) and drift in % of distance flown (goal <= 1 %).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from aerotraj.frame import Frame
+from aerotraj.geo import LocalFrame
+from aerotraj.plan.flightplan import FlightPlan
+from aerotraj.trajectory import Trajectory
+
+
+@dataclass
+class SimulatedFlight:
+    """Frames of a simulated flight plus what the estimators are judged against."""
+
+    frames: list[Frame]
+    truth: Trajectory  # world <- sensor at each frame
+    origin: LocalFrame
+    plan: FlightPlan
+
+
+def loop_plan(scene, distance: float = 20.0, speed: float = 1.0, lead_in: float | None = None) -> FlightPlan:
+    """The simulator's stand-in loop around `scene`; with `lead_in` (m) the take-off and transit are
+    left out and the flight starts at the loop's altitude `lead_in` metres before its first corner,
+    so a short flight scans walls and turns a corner."""
+    from aerotraj.plan.flightplan import Segment, SubTour
+    from aerotraj.sim.flight import standin_plan
+
+    plan = standin_plan(scene, distance, speed)
+    if lead_in is None:
+        return plan
+    loop = plan.waypoints[2:-2]  # entry, corners..., entry
+    d = loop[0] - loop[1]
+    start = loop[1] + d / np.linalg.norm(d) * min(lead_in, float(np.linalg.norm(d)))
+    wp = np.vstack([start, loop[1:]])
+    n = len(wp) - 1
+    return FlightPlan(wp, [Segment("sides", "parallel") for _ in range(n)], [SubTour("sides", "sides", 0, n, speed=speed)], speed=speed, meta={"kind": "loop without take-off"})
+
+
+def loop_flight(duration: float, seed: int = 0, scene: str = "small-rect", lead_in: float | None = None, gps=None) -> SimulatedFlight:
+    """Simulate the first `duration` s of `loop_plan` around a preset scene (one ray-casting thread)."""
+    from aerotraj.lidar import preset
+    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.world.presets import scene_preset
+
+    world = scene_preset(scene)
+    plan = loop_plan(world, lead_in=lead_in)
+    config = SimConfig(duration=duration, nthreads=1) if gps is None else SimConfig(duration=duration, nthreads=1, gps=gps)
+    flight = fly(world, plan, preset("ouster-os1-64"), seed=seed, config=config)
+    return SimulatedFlight(list(flight.frames()), flight.trajectory(), flight.frame, plan)
+
+
+def drift_figures(estimate: Trajectory, truth: Trajectory) -> dict:
+    """Drift as % of distance flown: end-point error and the worst error along the way."""
+    n = min(len(estimate), len(truth))
+    err = np.linalg.norm(estimate.positions[:n] - truth.positions[:n], axis=1)
+    flown = truth.select(slice(0, n)).path_length
+    return {
+        "distance_flown_m": round(flown, 3),
+        "distance_estimated_m": round(estimate.select(slice(0, n)).path_length, 3),
+        "end_error_m": round(float(err[-1]), 4),
+        "max_error_m": round(float(err.max()), 4),
+        "rmse_m": round(float(np.sqrt(np.mean(err**2))), 4),
+        "drift_pct": round(100 * float(err[-1]) / max(flown, 1e-9), 3),
+        "max_drift_pct": round(100 * float(err.max()) / max(flown, 1e-9), 3),
+    }
+
+
+def _score(estimator, seconds: list[float], truth: Trajectory) -> dict:
+    ms = 1000 * np.asarray(seconds)
+    out = {"frames": len(ms), "ms_per_frame_mean": round(float(ms.mean()), 2), "ms_per_frame_p95": round(float(np.percentile(ms, 95)), 2)}
+    out.update(drift_figures(estimator.trajectory, truth))
+    return out
+
+
+def run_estimators(estimators: dict, frames, truth: Trajectory, until: dict | None = None) -> dict:
+    """Feed each frame to every estimator (those in `until` only up to that time), timing each
+    register_frame on this process's CPU clock; frames are consumed as they come (a 5-minute flight
+    does not fit in memory twice)."""
+    until = until or {}
+    seconds = {name: [] for name in estimators}
+    for f in frames:
+        for name, est in estimators.items():
+            if f.t <= until.get(name, np.inf):
+                c0 = time.process_time()
+                est.register_frame(f)
+                seconds[name].append(time.process_time() - c0)
+    return {name: _score(est, seconds[name], truth) for name, est in estimators.items()}
+
+
+def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
+    """The `bench slam` figures on `duration` s of the flight (default: the 5-minute collection flight).
+
+    Unmodified KISS-ICP costs several times our time per frame on one core, so it flies the first
+    `kiss_duration` seconds only (ours is scored on the same stretch too, for the comparison).
+    """
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from aerotraj.lidar import preset
+    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.slam.baselines import GpsOdometry, KissIcpOdometry
+    from aerotraj.slam.odometry import Odometry, OdometryConfig
+    from aerotraj.world.presets import scene_preset
+
+    world = scene_preset("small-rect")
+    plan = loop_plan(world)
+    flight = fly(world, plan, preset("ouster-os1-64"), seed=0, config=SimConfig(duration=duration, nthreads=1))
+    truth = flight.trajectory()
+    start = truth.poses[0]
+    estimators = {
+        "aerotraj_lio": Odometry(OdometryConfig(), start_pose=start, plan=plan),
+        "gps_only": GpsOdometry(flight.frame, yaw=plan.yaw),
+        "kiss_icp_unmodified": KissIcpOdometry(start_pose=start),
+    }
+    c0 = time.perf_counter()
+    results = run_estimators(estimators, flight.frames(), truth, until={"kiss_icp_unmodified": kiss_duration})
+    # Ours on KISS-ICP's stretch, from the trajectory it already has.
+    n = results["kiss_icp_unmodified"]["frames"]
+    results[f"aerotraj_lio_first_{kiss_duration:g}s"] = drift_figures(estimators["aerotraj_lio"].trajectory.select(slice(0, n)), truth)
+    ours = results["aerotraj_lio"]
+    return {
+        "flight": {
+            "scene": "small-rect",
+            "plan": "simulator's stand-in loop at 20 m, 1 m/s, take-off included",
+            "duration_s": duration,
+            "frames": len(truth),
+            "kiss_icp_flies_first_s": kiss_duration,
+            "lidar": "ouster-os1-64 1024x10, spin axis vertical",
+            "simulate_and_estimate_s": round(time.perf_counter() - c0, 1),
+        },
+        "goals": {"ms_per_frame": 33.0, "drift_pct": 1.0},
+        "meets_goals": {"ms_per_frame": ours["ms_per_frame_mean"] <= 33.0, "drift_pct": ours["drift_pct"] <= 1.0},
+        "results": results,
+        "odometry_stats": estimators["aerotraj_lio"].stats,
+        "clock": "time.process_time per register_frame call, one thread; the machine's load inflates it",
+        "load_average_1min": round(os.getloadavg()[0], 2),
+        "cpu_count": os.cpu_count(),
+    }

@@ -1,0 +1,303 @@
+"""LiDAR-inertial odometry for drone LiDAR: scan-to-local-map GICP with an IMU motion prior.
+
+Why not plain LiDAR odometry: on a drone 20 m from a wall the sweep holds a small fraction of the
+returns a car-mounted LiDAR gets (paper, "SLAM"), and much of it is planar (walls, ground), so
+registration is weak along the wall. Unmodified KISS-ICP barely moves on such a flight and
+frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
+
+* **Scan-to-local-map registration** (small_gicp GICP, one thread): the target is the last
+  `local_map_keyframes` keyframes of the current session, in the session's world frame, merged and
+  voxelised by `small_gicp.preprocess_points`; a keyframe is taken every `keyframe_distance` metres
+  or `keyframe_angle` radians.
+* **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
+  (through the body <- sensor mount), velocity from the previous estimate propagated with the
+  gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
+* **Fusion** of registration and prior: small_gicp returns the Gauss-Newton Hessian H of the GICP
+  cost at its solution (6x6, [rotation, translation], right perturbation T exp(delta)). The prior
+  enters as a Gaussian on the same perturbation, and one information-weighted step
+  ``delta = (s H + P)^-1 P delta_prior`` moves the pose towards the prior only along the directions
+  the scan does not constrain (sliding along a flat wall). This one-step fusion is written here
+  because small_gicp's Python API has no custom factors; it is the update of an error-state filter
+  with the registration as the measurement.
+* **Sessions**: `start_session(pose)` drops the map and restarts from a known pose (the origin at
+  recalibration); the trajectory keeps every session, `session_ids` says which pose is whose.
+* **Bad input** never reaches the estimate: frames with a non-finite or non-increasing time are
+  skipped (logged, counted in `stats`, not in the trajectory), NaN/inf points are dropped, a frame
+  with too few points or a registration that fails its checks falls back to the motion prior.
+
+Uses small_gicp (registration, voxelisation, covariances) and SciPy (rotations).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
+
+from aerotraj.errors import InputError
+from aerotraj.frame import Frame
+from aerotraj.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+GRAVITY = np.array([0.0, 0.0, -9.80665])
+
+
+class OdometryConfig(BaseModel):
+    """Odometry settings; lengths in metres, angles in radians, times in seconds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    downsampling_resolution: float = Field(1.0, gt=0, description="voxel size of the scan used for registration")
+    map_resolution: float = Field(0.5, gt=0, description="voxel size of the local map")
+    num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
+    max_correspondence_distance: float = Field(1.0, gt=0)
+    max_iterations: int = Field(20, ge=1)
+    min_range: float = Field(1.0, ge=0, description="returns closer than this are the drone itself")
+    max_range: float = Field(100.0, gt=0)
+    min_points: int = Field(200, ge=10, description="fewer registrable points than this: use the motion prior")
+    keyframe_distance: float = Field(2.0, gt=0)
+    keyframe_angle: float = Field(0.17, gt=0)
+    local_map_keyframes: int = Field(10, ge=1)
+    registration_information_scale: float = Field(0.02, gt=0, description="scale from small_gicp's H to information (1/m², 1/rad²)")
+    prior_sigma_translation: float = Field(0.02, gt=0, description="1-sigma of the predicted translation per frame")
+    prior_sigma_rotation: float = Field(0.002, gt=0, description="1-sigma of the gyro-predicted rotation per frame")
+    velocity_gain: float = Field(0.3, gt=0, le=1, description="weight of the measured velocity against the IMU-propagated one")
+    commanded_velocity_weight: float = Field(0.0, ge=0, le=1, description="weight of the plan's commanded velocity in the prediction")
+    max_correction: float = Field(1.0, gt=0, description="a registration moving the pose further than this from the prior is rejected")
+    min_inlier_fraction: float = Field(0.3, gt=0, le=1)
+    max_frame_gap: float = Field(1.0, gt=0, description="longer gaps between frames drop the velocity")
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.write_text(self.model_dump_json(indent=2))
+        return path
+
+    @classmethod
+    def load(cls, path) -> "OdometryConfig":
+        path = Path(path)
+        try:
+            return cls.model_validate_json(path.read_text())
+        except FileNotFoundError:
+            raise InputError("odometry config", str(path), "file does not exist") from None
+        except ValueError as exc:
+            raise InputError("odometry config", str(path), f"not a valid config: {exc}") from None
+
+
+def _compose(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """T exp(delta) with delta = [rotation vector, translation] in T's own frame (first order in SE(3))."""
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(delta[:3]).as_matrix()
+    out[:3, 3] = T[:3, 3] + T[:3, :3] @ delta[3:]
+    return out
+
+
+def _difference(T: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """delta with T exp(delta) = U (the inverse of `_compose`)."""
+    rot = Rotation.from_matrix(T[:3, :3].T @ U[:3, :3]).as_rotvec()
+    return np.concatenate([rot, T[:3, :3].T @ (U[:3, 3] - T[:3, 3])])
+
+
+class Odometry:
+    """Frame-by-frame LiDAR-inertial odometry; `register_frame` returns world <- sensor (4x4).
+
+    `plan` (a FlightPlan) supplies the commanded velocity of each frame's leg when
+    `config.commanded_velocity_weight` > 0 and frames carry their leg index.
+    """
+
+    def __init__(self, config: OdometryConfig | None = None, start_pose: np.ndarray | None = None, plan=None):
+        import small_gicp
+
+        self._sg = small_gicp
+        self.config = config or OdometryConfig()
+        self.plan = plan
+        self.stats = {"frames": 0, "registered": 0, "skipped_out_of_order": 0, "skipped_bad_time": 0, "nan_points_dropped": 0, "prior_only": 0, "registration_rejected": 0}
+        self._t: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._sessions: list[int] = []
+        self._session = -1
+        self._last_t = -np.inf
+        self.start_session(np.eye(4) if start_pose is None else start_pose)
+
+    # ---- sessions ----------------------------------------------------------------------------
+    def start_session(self, pose: np.ndarray, velocity=None) -> None:
+        """Start a new map at a known world <- sensor `pose` (e.g. the origin at recalibration)."""
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise InputError("pose", f"array{pose.shape}", "a finite 4x4 world <- sensor matrix")
+        self._session += 1
+        self._pose = pose.copy()
+        self._velocity = np.zeros(3) if velocity is None else np.asarray(velocity, float).reshape(3)
+        self._keyframes: deque[np.ndarray] = deque(maxlen=self.config.local_map_keyframes)
+        self._last_keyframe_pose: np.ndarray | None = None
+        self._target = None
+        self._target_tree = None
+        self._fresh_session = True
+
+    @property
+    def session(self) -> int:
+        return self._session
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._pose.copy()
+
+    @property
+    def trajectory(self) -> Trajectory:
+        if not self._t:
+            return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+        return Trajectory(np.array(self._t), np.array(self._poses))
+
+    @property
+    def session_ids(self) -> np.ndarray:
+        return np.array(self._sessions, dtype=int)
+
+    # ---- the frame step ----------------------------------------------------------------------
+    def register_frame(self, frame: Frame) -> np.ndarray:
+        self.stats["frames"] += 1
+        t = float(frame.t)
+        if not np.isfinite(t):
+            self.stats["skipped_bad_time"] += 1
+            log.warning("frame %s: time %r is not finite; skipped", frame.seq, frame.t)
+            return self.pose
+        if t <= self._last_t:
+            self.stats["skipped_out_of_order"] += 1
+            log.warning("frame %s: time %.3f s is not after the last frame's %.3f s; skipped", frame.seq, t, self._last_t)
+            return self.pose
+        dt = t - self._last_t if np.isfinite(self._last_t) else 0.0
+        if dt > self.config.max_frame_gap:
+            self._velocity = np.zeros(3)
+            dt_motion = 0.0
+        else:
+            dt_motion = dt
+        points = self._clean_points(frame)
+        mount_R = np.asarray(frame.mount, float)[:3, :3] if np.isfinite(frame.mount).all() else np.eye(3)
+        if self._fresh_session:
+            predicted, velocity = self._pose, self._velocity
+        else:
+            predicted, velocity = self._predict(frame, dt_motion, mount_R)
+        pose = self._correct(points, predicted) if len(points) >= self.config.min_points else None
+        if pose is None:
+            if len(points) < self.config.min_points:
+                self.stats["prior_only"] += 1
+                log.info("frame %s: %d usable points; pose from the motion prior", frame.seq, len(points))
+            pose = predicted
+        else:
+            self.stats["registered"] += 1
+        if not np.isfinite(pose).all():  # cannot happen with finite inputs; keep the promise anyway
+            pose = self._pose
+        if dt_motion > 0 and not self._fresh_session:  # a session's first pose is given, not measured
+            measured = (pose[:3, 3] - self._pose[:3, 3]) / dt_motion
+            g = self.config.velocity_gain
+            velocity = (1 - g) * velocity + g * measured
+        self._pose, self._velocity, self._last_t = pose, velocity, t
+        if self._fresh_session or self._is_keyframe(pose):
+            if len(points) >= self.config.min_points:
+                self._add_keyframe(points, pose)
+        self._fresh_session = False
+        self._t.append(t)
+        self._poses.append(pose.copy())
+        self._sessions.append(self._session)
+        return pose.copy()
+
+    # ---- pieces ------------------------------------------------------------------------------
+    def _clean_points(self, frame: Frame) -> np.ndarray:
+        pts = np.asarray(frame.points, dtype=np.float64).reshape(-1, 3)
+        finite = np.isfinite(pts).all(axis=1)
+        if not finite.all():
+            self.stats["nan_points_dropped"] += int((~finite).sum())
+            pts = pts[finite]
+        r = np.linalg.norm(pts, axis=1)
+        return pts[(r >= self.config.min_range) & (r <= self.config.max_range)]
+
+    def _predict(self, frame: Frame, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pose and velocity at the frame's time from the IMU (and the plan's commanded velocity)."""
+        R_ws = self._pose[:3, :3]
+        R_wb = R_ws @ mount_R.T
+        imu = np.asarray(frame.imu, float).reshape(-1, 7)
+        imu = imu[np.isfinite(imu).all(axis=1) & (imu[:, 0] > self._last_t) & (imu[:, 0] <= frame.t)] if len(imu) else imu
+        velocity = self._velocity.copy()
+        position = self._pose[:3, 3].copy()
+        if len(imu) >= 2 and dt > 0:
+            # Each sample holds over the interval that ends at its time stamp.
+            steps = np.diff(np.concatenate([[frame.t - dt], imu[:, 0]]))
+            R = R_wb.copy()
+            for (_, ax, ay, az, gx, gy, gz), h in zip(imu, steps):
+                acc = R @ np.array([ax, ay, az]) + GRAVITY
+                position += velocity * h + 0.5 * acc * h * h
+                velocity = velocity + acc * h
+                R = R @ Rotation.from_rotvec(np.array([gx, gy, gz]) * h).as_matrix()
+            R_ws_new = R @ mount_R
+        else:
+            position += velocity * dt
+            R_ws_new = R_ws
+        w = self.config.commanded_velocity_weight
+        command = self._commanded_velocity(frame)
+        if w > 0 and command is not None:
+            blended = (1 - w) * velocity + w * command
+            position += (blended - velocity) * dt
+            velocity = blended
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_ws_new, position
+        return T, velocity
+
+    def _commanded_velocity(self, frame: Frame) -> np.ndarray | None:
+        if self.plan is None or not 0 <= frame.leg < len(self.plan.waypoints) - 1:
+            return None
+        a, b = self.plan.waypoints[frame.leg], self.plan.waypoints[frame.leg + 1]
+        n = np.linalg.norm(b - a)
+        return (b - a) / n * self.plan.tour_of_leg(frame.leg).speed if n > 0 else np.zeros(3)
+
+    def _correct(self, points: np.ndarray, predicted: np.ndarray) -> np.ndarray | None:
+        """Register the scan to the local map from the prediction; fuse with the prior. None: no usable result."""
+        if self._target is None:
+            return None
+        c = self.config
+        source, _ = self._sg.preprocess_points(points, downsampling_resolution=c.downsampling_resolution, num_neighbors=c.num_neighbors, num_threads=1)
+        if source.size() < c.min_points:
+            return None
+        result = self._sg.align(
+            self._target,
+            source,
+            self._target_tree,
+            init_T_target_source=predicted,
+            registration_type="GICP",
+            max_correspondence_distance=c.max_correspondence_distance,
+            num_threads=1,
+            max_iterations=c.max_iterations,
+        )
+        T_reg = np.asarray(result.T_target_source)
+        H = np.asarray(result.H)
+        if not (np.isfinite(T_reg).all() and np.isfinite(H).all()) or result.num_inliers < c.min_inlier_fraction * source.size():
+            self.stats["registration_rejected"] += 1
+            return None
+        delta_prior = _difference(T_reg, predicted)
+        if np.linalg.norm(delta_prior[3:]) > c.max_correction:
+            self.stats["registration_rejected"] += 1
+            log.warning("registration moved %.2f m from the prior; rejected", np.linalg.norm(delta_prior[3:]))
+            return None
+        P = np.diag([c.prior_sigma_rotation**-2] * 3 + [c.prior_sigma_translation**-2] * 3)
+        delta = np.linalg.solve(c.registration_information_scale * H + P, P @ delta_prior)
+        return _compose(T_reg, delta)
+
+    def _is_keyframe(self, pose: np.ndarray) -> bool:
+        if self._last_keyframe_pose is None:
+            return True
+        d = _difference(self._last_keyframe_pose, pose)
+        return bool(np.linalg.norm(d[3:]) >= self.config.keyframe_distance or np.linalg.norm(d[:3]) >= self.config.keyframe_angle)
+
+    def _add_keyframe(self, points: np.ndarray, pose: np.ndarray) -> None:
+        c = self.config
+        down = np.asarray(self._sg.voxelgrid_sampling(points, c.map_resolution, num_threads=1).points())[:, :3]
+        self._keyframes.append(down @ pose[:3, :3].T + pose[:3, 3])
+        self._last_keyframe_pose = pose.copy()
+        self._target, self._target_tree = self._sg.preprocess_points(
+            np.concatenate(self._keyframes), downsampling_resolution=c.map_resolution, num_neighbors=c.num_neighbors, num_threads=1
+        )
+
+    def summary(self) -> dict:
+        return {"config": json.loads(self.config.model_dump_json()), "sessions": self._session + 1, **self.stats}

@@ -1,0 +1,139 @@
+"""LiDAR-inertial odometry and its baselines on short simulated flights around small-rect.
+
+One 16 s flight (a wall, a stop-and-turn corner, the next wall; OS1-64, spin axis vertical, 20 m)
+is simulated once per module and shared; the KISS-ICP comparison is slow (KISS-ICP needs ~10x our
+time per frame) and marked so.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from aerotraj.errors import InputError
+from aerotraj.frame import Frame
+from aerotraj.slam.baselines import GpsOdometry, KissIcpOdometry
+from aerotraj.slam.bench_odometry import drift_figures, loop_flight
+from aerotraj.slam.odometry import Odometry, OdometryConfig
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return loop_flight(16.0, seed=3, lead_in=6.0)
+
+
+def _run(estimator, frames):
+    return np.array([estimator.register_frame(f) for f in frames])
+
+
+@pytest.fixture(scope="module")
+def ours(flight):
+    odo = Odometry(OdometryConfig(), start_pose=flight.truth.poses[0], plan=flight.plan)
+    poses = _run(odo, flight.frames)
+    return odo, poses
+
+
+def test_tracks_a_simulated_flight(flight, ours):
+    odo, poses = ours
+    fig = drift_figures(odo.trajectory, flight.truth)
+    assert fig["distance_flown_m"] > 9  # the flight really moved along the walls and round the corner
+    assert fig["max_drift_pct"] < 2.0, fig
+    assert abs(fig["distance_estimated_m"] - fig["distance_flown_m"]) < 0.05 * fig["distance_flown_m"]
+    assert np.isfinite(poses).all()
+    # Orientation too: within a degree of the truth throughout.
+    R_err = np.einsum("nji,njk->nik", flight.truth.poses[:, :3, :3], odo.trajectory.poses[:, :3, :3])
+    angle = np.degrees(np.arccos(np.clip((np.trace(R_err, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert angle.max() < 1.0
+    assert odo.stats["registered"] == len(flight.frames) - 1  # every frame but the first (it seeds the map)
+
+
+def test_gps_only_is_metres_off(flight):
+    gps = GpsOdometry(flight.origin, yaw=flight.plan.yaw)
+    _run(gps, flight.frames)
+    err = np.linalg.norm(gps.trajectory.positions - flight.truth.positions, axis=1)
+    assert 0.3 < err.mean() < 10  # the simulator's GPS: metre-level bias plus noise
+    # Attitude from the accelerometer's gravity direction: level within a few degrees.
+    tilt = np.degrees(np.arccos(np.clip(gps.trajectory.poses[:, 2, 2], -1, 1)))
+    assert tilt.max() < 5
+
+
+@pytest.mark.slow
+def test_beats_unmodified_kiss_icp(flight, ours):
+    odo, _ = ours
+    # The first 8 s (KISS-ICP takes up to seconds per frame on one core here).
+    n = 80
+    kiss = KissIcpOdometry(start_pose=flight.truth.poses[0])
+    _run(kiss, flight.frames[:n])
+    truth = flight.truth.select(slice(0, n))
+    k = drift_figures(kiss.trajectory, truth)
+    o = drift_figures(odo.trajectory.select(slice(0, n)), truth)
+    assert o["max_error_m"] < k["max_error_m"] / 2, (o, k)
+
+
+def test_bad_frames_never_give_nan(flight):
+    frames = [copy.copy(f) for f in flight.frames[:24]]
+    good = len(frames)
+    nan_pts = frames[10].points.copy()
+    nan_pts[::3] = np.nan
+    frames[10] = Frame(frames[10].seq, frames[10].t, nan_pts, imu=frames[10].imu, mount=frames[10].mount)
+    frames[15] = Frame(frames[15].seq, frames[15].t, np.zeros((0, 3)), imu=frames[15].imu, mount=frames[15].mount)
+    frames[18] = Frame(frames[18].seq, frames[18].t, np.full((500, 3), np.inf), imu=np.full((3, 7), np.nan), mount=frames[18].mount)
+    stream = frames[:20] + [frames[5], Frame(999, float("nan"), frames[19].points)] + frames[20:]
+    odo = Odometry(start_pose=flight.truth.poses[0])
+    poses = _run(odo, stream)
+    assert np.isfinite(poses).all()
+    assert np.isfinite(odo.trajectory.poses).all()
+    assert len(odo.trajectory) == good  # the out-of-order and NaN-time frames are not in it
+    assert odo.stats["skipped_out_of_order"] == 1 and odo.stats["skipped_bad_time"] == 1
+    assert odo.stats["prior_only"] == 2  # the empty frame and the all-inf one
+    assert odo.stats["nan_points_dropped"] == len(nan_pts[::3]) + 500
+    # Tracking carried on through them.
+    err = np.linalg.norm(odo.trajectory.positions - flight.truth.positions[:good], axis=1)
+    assert err.max() < 0.2
+    for est in (KissIcpOdometry(start_pose=flight.truth.poses[0]), GpsOdometry(flight.origin)):
+        assert np.isfinite(_run(est, stream[17:24])).all()
+
+
+def test_sessions_restart_at_the_given_pose(flight):
+    frames, truth = flight.frames, flight.truth.poses
+    odo = Odometry(start_pose=truth[0])
+    _run(odo, frames[:30])
+    # Recalibration: the session restarts at a known pose; the first pose of the session is it.
+    restart = truth[30].copy()
+    odo.start_session(restart)
+    first = odo.register_frame(frames[30])
+    np.testing.assert_allclose(first, restart)
+    _run(odo, frames[31:60])
+    assert odo.session == 1
+    assert (odo.session_ids == np.r_[np.zeros(30), np.ones(30)]).all()
+    err = np.linalg.norm(odo.trajectory.positions - flight.truth.positions[:60], axis=1)
+    assert err.max() < 0.2
+    # A wrong start pose shifts the new session's trajectory by that offset: the map was rebuilt.
+    shifted = truth[30].copy()
+    shifted[:3, 3] += [5.0, 0.0, 0.0]
+    odo2 = Odometry(start_pose=shifted)
+    p2 = _run(odo2, frames[30:45])
+    np.testing.assert_allclose(p2[:, :3, 3] - truth[30:45, :3, 3], np.tile([5.0, 0, 0], (15, 1)), atol=0.2)
+    with pytest.raises(InputError):
+        odo.start_session(np.full((4, 4), np.nan))
+
+
+def test_deterministic(flight):
+    a = _run(Odometry(start_pose=flight.truth.poses[0]), flight.frames[:15])
+    b = _run(Odometry(start_pose=flight.truth.poses[0]), flight.frames[:15])
+    np.testing.assert_array_equal(a, b)
+
+
+def test_config_round_trips_through_json(tmp_path):
+    cfg = OdometryConfig(downsampling_resolution=0.7, local_map_keyframes=7)
+    path = cfg.save(tmp_path / "odo.json")
+    assert json.loads(path.read_text())["local_map_keyframes"] == 7
+    assert OdometryConfig.load(path) == cfg
+    (tmp_path / "bad.json").write_text('{"downsampling_resolution": -1}')
+    with pytest.raises(InputError):
+        OdometryConfig.load(tmp_path / "bad.json")
+    with pytest.raises(InputError):
+        OdometryConfig.load(tmp_path / "missing.json")
