@@ -1,0 +1,75 @@
+"""`aerotraj recon FLIGHT.mcap --out DIR`: buildings (GeoJSON, OSM tags) and a picture from a recon flight."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from aerotraj.commands import friendly_errors
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    @friendly_errors
+    def recon(
+        flight: Path = typer.Argument(..., help="recorded flight (.mcap, as `aerotraj simulate` writes)"),
+        out: Path = typer.Option(..., "--out", help="output folder: buildings.geojson, recon.png"),
+        every: int = typer.Option(1, "--every", help="keep every N-th frame (10 -> 1 Hz at 10 Hz)"),
+        truth: str = typer.Option("", "--truth", help="ground truth for the picture and scores: a GeoJSON file or a scene preset name"),
+        position: str = typer.Option("gps", "--position", help="'gps' (what the drone has) or 'true' (simulation truth)"),
+    ):
+        """Discover buildings and their rooftop geometry from a recon flight."""
+        import json
+
+        import numpy as np
+
+        from aerotraj.errors import require
+        from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
+        from aerotraj.recon.pipeline import ReconConfig, ReconPipeline, plot, sensor_pose, write_geojson
+        from aerotraj.sim.recording import read_frames, read_metadata
+
+        require(every >= 1, "every", every, "must be >= 1")
+        meta = read_metadata(str(flight))
+        o = meta.get("origin")
+        origin = LocalFrame(o["lat"], o["lon"], o["alt"]) if o else DEFAULT_ORIGIN
+        recon_legs = None
+        if "plan" in meta:
+            segs = meta["plan"].get("segments", [])
+            recon_legs = {k for k, s in enumerate(segs) if s.get("surface") == "recon"} or None
+        cfg = ReconConfig(position=position)
+        pipe = ReconPipeline(cfg, origin)
+        shown, n = [], 0
+        for frame in read_frames(str(flight)):
+            if recon_legs is not None and frame.leg not in recon_legs:
+                continue
+            n += 1
+            if (n - 1) % every:
+                continue
+            pipe.feed(frame)
+            T = sensor_pose(frame, origin, position)
+            if T is not None and pipe.frames % 10 == 1:
+                shown.append((frame.points[::4].astype(float) @ T[:3, :3].T + T[:3, 3]))
+        result = pipe.result()
+        gt = _truth(truth, origin) if truth else None
+        out.mkdir(parents=True, exist_ok=True)
+        write_geojson(result, out / "buildings.geojson", origin)
+        pts = np.vstack(shown) if shown else None
+        plot(result, out / "recon.png", pts, gt)
+        typer.echo(result.message + f"; {result.ms_per_frame:.1f} ms per frame")
+        if gt:
+            from aerotraj.recon.bench import score
+
+            s = score(result, gt)
+            typer.echo(json.dumps({k: v for k, v in s.items() if k != "per_building"}))
+        typer.echo(f"wrote {out / 'buildings.geojson'} and {out / 'recon.png'}")
+
+
+def _truth(spec: str, origin):
+    from aerotraj.world.building import load_buildings
+
+    if Path(spec).is_file():
+        return load_buildings(spec, origin)
+    from aerotraj.world.presets import scene_preset
+
+    return scene_preset(spec).buildings

@@ -1,0 +1,205 @@
+"""`aerotraj bench recon`: per-frame time on one core and boundary scores per building, paper beside.
+
+Two kinds of input: stitched clouds sampled from buildings seen from above (`synthetic_cloud`:
+roof surfaces, bumpy ground, noisy tree crowns; no simulator needed), and, when the simulator and
+the recon planner are there, real simulated recon flights (OS1-64, 60 m above the roofs, 4 m/s).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, as the goal is stated
+
+import numpy as np  # noqa: E402
+
+PAPER = {"accuracy_m": 1.42, "completeness_m": 1.25, "ms_per_frame": 93.0, "note": "real-world, 70x60x20 m building, GPU normals"}
+GOAL = {"accuracy_m": 0.5, "completeness_m": 0.5, "eave_m": 0.5, "ms_per_frame": 30.0}
+
+
+def synthetic_cloud(buildings, trees=(), area=None, density: float = 6.0, noise: float = 0.03, seed: int = 0) -> np.ndarray:
+    """Points (N, 3) seen from straight above: the roof where a building stands, else the ground
+    (gentle bumps) and, under a tree crown (x, y, radius, top), a rough crown surface.
+    `area` = (xmin, ymin, xmax, ymax); default: the buildings' extent plus 20 m."""
+    import shapely
+
+    rng = np.random.default_rng(seed)
+    if area is None:
+        b = np.array([shapely.Polygon(bd.footprint).bounds for bd in buildings] + [[t[0] - t[2], t[1] - t[2], t[0] + t[2], t[1] + t[2]] for t in trees])
+        area = (b[:, 0].min() - 20, b[:, 1].min() - 20, b[:, 2].max() + 20, b[:, 3].max() + 20)
+    x0, y0, x1, y1 = area
+    n = int(density * (x1 - x0) * (y1 - y0))
+    xy = rng.uniform([x0, y0], [x1, y1], size=(n, 2))
+    z = 0.3 * np.sin(xy[:, 0] / 17.0) * np.cos(xy[:, 1] / 23.0) + rng.normal(0, 0.05, n)
+    for bd in buildings:
+        inside = shapely.contains_xy(bd.polygon, xy[:, 0], xy[:, 1])
+        z[inside] = bd.roof_z(xy[inside, 0], xy[inside, 1])
+    for tx, ty, r, top in trees:
+        d = np.hypot(xy[:, 0] - tx, xy[:, 1] - ty)
+        crown = d < r
+        # A rough dome: leaves at random depth below the crown surface.
+        dome = top - (top * 0.4) * (d[crown] / r) ** 2 - rng.exponential(0.6, crown.sum())
+        z[crown] = np.maximum(z[crown], dome)
+    return np.column_stack([xy, z + rng.normal(0, noise, n)])
+
+
+def example_buildings():
+    """A small campus: flat rectangle, L-shape, courtyard, gabled, hipped, pyramidal (ENU metres)."""
+    from aerotraj.world.building import Building
+
+    sq = lambda x, y, w, h: np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]], float)  # noqa: E731
+    return [
+        Building("flat", sq(0, 0, 30, 20), 12.0),
+        Building("l-shape", np.array([[50, 0], [80, 0], [80, 12], [62, 12], [62, 30], [50, 30]], float), 9.0),
+        Building("courtyard", sq(0, 40, 36, 36), 15.0, holes=(sq(10, 50, 16, 16)[::-1],)),
+        Building("gabled", sq(50, 45, 24, 12), 6.0, "gabled", 4.0, 0.0),
+        Building("hipped", sq(90, 40, 20, 14), 7.0, "hipped", 3.5, 0.0),
+        Building("pyramidal", sq(95, 5, 14, 14), 8.0, "pyramidal", 4.0, 0.0),
+    ]
+
+
+def example_trees():
+    return [(40.0, 10.0, 4.0, 9.0), (44.0, 60.0, 5.0, 12.0), (85.0, 28.0, 3.5, 8.0), (120.0, 70.0, 6.0, 14.0), (-10.0, 30.0, 4.0, 10.0)]
+
+
+def match(found, truth) -> list[dict]:
+    """Per true building: the found building overlapping it most, with boundary and eave scores."""
+    from aerotraj.recon.metrics import boundary_scores
+
+    out = []
+    for t in truth:
+        best = max(found, key=lambda f: f.polygon.intersection(t.polygon).area, default=None)
+        if best is None or best.polygon.intersection(t.polygon).area <= 0:
+            out.append({"name": t.name, "found": False})
+            continue
+        s = boundary_scores([best.polygon], [t.polygon])
+        out.append(
+            {
+                "name": t.name,
+                "found": True,
+                **{k: round(v, 3) for k, v in s.items()},
+                "eave_error_m": round(best.height - t.height, 3),
+                "roof_shape": best.roof_shape,
+                "true_shape": t.roof_shape,
+                "roof_height_error_m": round(best.roof_height - t.roof_height, 3),
+            }
+        )
+    return out
+
+
+def run() -> dict:
+    import time
+
+    from aerotraj.recon.metrics import boundary_scores
+    from aerotraj.recon.pipeline import recon_cloud
+
+    truth = example_buildings()
+    cloud = synthetic_cloud(truth, example_trees())
+    t0 = time.process_time()
+    res = recon_cloud(cloud)
+    cpu = time.process_time() - t0
+    scores = boundary_scores([b.polygon for b in res.buildings], [b.polygon for b in truth])
+    out = {
+        "goal": GOAL,
+        "paper": PAPER,
+        "synthetic_campus": {
+            "buildings_true": len(truth),
+            "buildings_found": len(res.buildings),
+            "trees": len(example_trees()),
+            **{k: round(v, 3) for k, v in scores.items()},
+            "per_building": match(res.buildings, truth),
+            "tiles": res.frames,
+            "ms_per_tile": round(res.ms_per_frame, 1),
+            "cpu_s": round(cpu, 2),
+        },
+    }
+    out.update(_flights())
+    return out
+
+
+def recon_flight(scene, lidar: str = "ouster-os1-64", seed: int = 0, every: int = 1, profile: str | None = None, config=None):
+    """Plan the paper's recon flight over `scene` (60 m above the roofs, 4 m/s, perpendicular),
+    simulate it frame by frame and feed the recon legs' frames to the pipeline (every `every`-th;
+    through `encode(frame, profile)` / `decode` when a compression profile is given)."""
+    from dataclasses import replace
+
+    from aerotraj.lidar import preset
+    from aerotraj.plan.recon import plan_recon
+    from aerotraj.recon.pipeline import ReconPipeline
+    from aerotraj.sim.flight import fly
+
+    spec = preset(lidar)
+    ground = float(scene.origin[2])
+    top = max(b.top for b in scene.buildings)
+    plan = plan_recon(scene.buildings, spec, nominal_roof_height=top - ground, origin=scene.origin, ground=ground)
+    flight = fly(scene, plan, spec, seed)
+    pipe = ReconPipeline(config, scene.frame)
+    legs = [k for k, s in enumerate(plan.segments) if s.surface == "recon"]
+    on_leg = [k for k in range(len(flight)) if int(flight.motion.leg[flight.motion.index(flight.frame_times[k])]) in legs]
+    for n, k in enumerate(on_leg):
+        if n % every:
+            continue
+        frame = flight.simulate(k)[0]
+        if profile is not None:
+            from aerotraj.compress import decode, encode
+
+            d = decode(encode(frame, profile))
+            frame = replace(frame, points=d.points, ring=d.ring, column=d.column, intensity=d.intensity)
+        pipe.feed(frame)
+    return pipe.result(), plan
+
+
+def score(result, truth) -> dict:
+    """Boundary scores over all buildings, per-building matches, and what was missed or invented."""
+    from aerotraj.recon.metrics import boundary_scores
+
+    per = match(result.buildings, truth)
+    s = boundary_scores([b.polygon for b in result.buildings], [b.polygon for b in truth])
+    phantom = sum(1 for f in result.buildings if all(f.polygon.intersection(t.polygon).area <= 0 for t in truth))
+    return {
+        "found": f"{sum(m['found'] for m in per)}/{len(truth)}",
+        "phantom": phantom,
+        **{k: round(v, 3) for k, v in s.items()},
+        "ms_per_frame": round(result.ms_per_frame, 1),
+        "frames": result.frames,
+        "per_building": per,
+    }
+
+
+def _flights() -> dict:
+    """Simulated recon flights over presets (GPS-posed, then with the true position for the
+    share of the error that is GPS bias), at 1 Hz and through the `high` compression profile."""
+    from aerotraj.recon.pipeline import ReconConfig
+    from aerotraj.world.presets import scene_preset
+
+    out = {}
+    true = ReconConfig(position="true")
+    # Presets at 5 Hz (every other frame) to keep the benchmark to minutes.
+    for name in ("small-rect", "gabled", "l-shape", "courtyard", "hipped", "pyramidal", "skillion", "gambrel", "mansard"):
+        sc = scene_preset(name)
+        out[name] = {"gps": score(recon_flight(sc, every=2)[0], sc.buildings), "true": score(recon_flight(sc, every=2, config=true)[0], sc.buildings)}
+    sc = scene_preset("campus")
+    out["campus"] = {
+        "gps": score(recon_flight(sc)[0], sc.buildings),
+        "gps_1hz": score(recon_flight(sc, every=10)[0], sc.buildings),
+        "gps_1hz_high": score(recon_flight(sc, every=10, profile="high")[0], sc.buildings),
+        "true_1hz_high": score(recon_flight(sc, every=10, profile="high", config=true)[0], sc.buildings),
+    }
+    ms = [v["ms_per_frame"] for runs in out.values() for v in runs.values()]
+    return {"flights": out, "ms_per_frame_median": float(np.median(ms))}
+
+
+
+
+
+def read_las(path) -> np.ndarray:
+    """A LAS tile's points (N, 3) in metres (the header CRS's linear unit), shifted so the tile's
+    lower-left corner is the origin: a stitched cloud in a local frame."""
+    import laspy
+
+    las = laspy.read(str(path))
+    crs = las.header.parse_crs()
+    unit = crs.axis_info[0].unit_conversion_factor if crs is not None else 1.0
+    pts = np.column_stack([las.x, las.y, las.z]).astype(float) * unit
+    pts[:, :2] -= pts[:, :2].min(axis=0)
+    return pts

@@ -1,0 +1,212 @@
+"""Stitching, majority voting, clustering into buildings and the alpha-shape boundary.
+
+Stitching (paper, "Estimating the Boundary"): every frame's points are placed by its GPS pose and
+tallied on one 2D grid (cell = the voxel size). Per cell the grid counts the frames that saw the
+cell and the frames that called it roof; a cell is roof when most frames that saw it say so (the
+paper's majority voting across frames). Voting is also what keeps GPS noise from widening the
+boundary: a cell near a roof edge is called roof in the frames whose fix is off one way and ground
+in the others, and the vote puts the edge at the median. Per cell the grid also sums roof heights
+(above the frame's own ground), the mean height of all points, and absolute ground heights, for
+eave height, the walls-all-around test and the base.
+
+Clustering: connected components of the roof cells (scipy.ndimage.label after a one-cell closing);
+on a grid this is DBSCAN with eps = one diagonal cell, exact and without a neighbour search.
+
+Boundary: the alpha shape of each cluster's cell centres, written here on scipy's Delaunay
+triangulation (keep triangles whose edges are all shorter than `alpha_edge`, union them with
+shapely) because shapely.concave_hull's `ratio` is relative to the cloud's own edge lengths and so
+changes meaning with building size, and the `alphashape` package is slow and unmaintained. The
+shape is not grown by default: a cell straddling the roof edge is called roof by any roof return,
+and from recon altitude the ground just beyond a wall is mostly hidden behind it, so the centres
+of the outermost roof cells already lie on the edge (measured: growing by half a cell put the
+boundary 0.3 m outside on simulated flights). Then it is simplified.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Columns of the grid tally.
+SEEN, ROOF, ROOF_H, ROOF_HN, GROUND_N, GROUND_Z, ALL_H, ROOF_Z = range(8)
+_NCOL = 8
+_OFF = 1 << 30  # cell indices within +-2^30; keys stay positive int64
+
+
+def cell_keys(xy: np.ndarray, cell: float) -> np.ndarray:
+    """int64 key per point for the grid cell holding it."""
+    ij = np.floor(np.asarray(xy, float)[:, :2] / cell).astype(np.int64) + _OFF
+    return (ij[:, 0] << 32) | ij[:, 1]
+
+
+def key_ij(keys: np.ndarray) -> np.ndarray:
+    return np.stack([(keys >> 32) - _OFF, (keys & 0xFFFFFFFF) - _OFF], axis=1)
+
+
+@dataclass
+class GridTally:
+    """Sparse per-cell sums, merged in batches so that memory stays bounded over a long flight."""
+
+    cell: float
+    keys: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    values: np.ndarray = field(default_factory=lambda: np.zeros((0, _NCOL)))
+    _pending: list = field(default_factory=list)
+
+    def add(self, keys: np.ndarray, values: np.ndarray) -> None:
+        self._pending.append((keys, values))
+        if len(self._pending) >= 32:
+            self.compact()
+
+    def compact(self) -> None:
+        if not self._pending:
+            return
+        keys = np.concatenate([self.keys] + [k for k, _ in self._pending])
+        vals = np.concatenate([self.values] + [v for _, v in self._pending])
+        self._pending = []
+        self.keys, inv = np.unique(keys, return_inverse=True)
+        self.values = np.zeros((len(self.keys), _NCOL))
+        np.add.at(self.values, inv, vals)
+
+    def add_frame(self, points: np.ndarray, roof: np.ndarray, height: np.ndarray, ground: np.ndarray, rim: np.ndarray | None = None) -> None:
+        """One frame's vote: each cell it saw counts once as seen, once as roof if any roof (or rim)
+        point; heights from roof points only. A frame without a ground plane (heights NaN) has no
+        opinion and is left out."""
+        if len(points) == 0 or not np.isfinite(height).all():
+            return
+        keys = cell_keys(points, self.cell)
+        uk, inv = np.unique(keys, return_inverse=True)
+        v = np.zeros((len(uk), _NCOL))
+        v[:, SEEN] = 1.0
+        r = np.bincount(inv[roof], minlength=len(uk)).astype(float)
+        hsum = np.bincount(inv[roof], weights=height[roof], minlength=len(uk))
+        zsum = np.bincount(inv[roof], weights=points[roof, 2], minlength=len(uk))
+        vote = roof if rim is None else roof | rim
+        v[np.bincount(inv[vote], minlength=len(uk)) > 0, ROOF] = 1.0
+        has = r > 0
+        # One height per roof cell per frame, so a frame with many points there does not dominate.
+        v[has, ROOF_H] = hsum[has] / r[has]
+        v[has, ROOF_HN] = 1.0
+        v[has, ROOF_Z] = zsum[has] / r[has]
+        cnt = np.bincount(inv, minlength=len(uk))
+        v[:, ALL_H] = np.bincount(inv, weights=height, minlength=len(uk)) / cnt
+        np.add.at(v[:, GROUND_N], inv[ground], 1.0)
+        np.add.at(v[:, GROUND_Z], inv[ground], points[ground, 2])
+        self.add(uk, v)
+
+
+@dataclass
+class RoofCluster:
+    """One building's roof cells: centres (K, 2), mean height above ground and mean absolute z
+    (K,; NaN where only rim points voted), votes (K,)."""
+
+    xy: np.ndarray
+    height: np.ndarray
+    z: np.ndarray
+    votes: np.ndarray
+    polygon: object  # shapely Polygon
+
+
+def roof_cells(tally: GridTally, min_seen: int, vote: float) -> tuple[np.ndarray, np.ndarray]:
+    """Keys and rows of the cells that the majority of frames seeing them called roof."""
+    tally.compact()
+    v = tally.values
+    ok = (v[:, SEEN] >= min_seen) & (v[:, ROOF] >= vote * v[:, SEEN]) & (v[:, ROOF] > 0)
+    return tally.keys[ok], v[ok]
+
+
+def alpha_shape(xy: np.ndarray, alpha_edge: float, grow: float, simplify: float, min_hole: float = 0.0):
+    """Concave boundary of 2D points: Delaunay triangles with all edges <= alpha_edge, unioned,
+    grown by `grow` and simplified; holes under `min_hole` m² (roof clutter that hid the roof)
+    are filled. Returns the largest polygon (shapely), or None."""
+    import shapely
+    from scipy.spatial import Delaunay
+
+    if len(xy) < 3:
+        return None
+    try:
+        tri = Delaunay(xy)
+    except Exception:  # collinear cells: no area to bound
+        return None
+    t = xy[tri.simplices]
+    edges = np.linalg.norm(t - np.roll(t, 1, axis=1), axis=2)
+    keep = t[(edges <= alpha_edge).all(axis=1)]
+    if len(keep) == 0:
+        return None
+    polys = shapely.polygons(np.concatenate([keep, keep[:, :1]], axis=1))
+    shape = shapely.union_all(polys).buffer(grow, join_style="mitre").simplify(simplify)
+    parts = [g for g in getattr(shape, "geoms", [shape]) if g.geom_type == "Polygon" and not g.is_empty]
+    if not parts:
+        return None
+    best = max(parts, key=lambda g: g.area)
+    best = shapely.Polygon(best.exterior, [r for r in best.interiors if shapely.Polygon(r).area >= min_hole])
+    return shapely.geometry.polygon.orient(best, 1.0)
+
+
+def cluster_roofs(keys: np.ndarray, rows: np.ndarray, cell: float, alpha_edge: float, min_area: float, min_hole: float = 0.0,
+                  grow: float = 0.0) -> list[RoofCluster]:
+    """Split roof cells into buildings and give each its boundary polygon."""
+    from scipy import ndimage
+
+    if len(keys) == 0:
+        return []
+    ij = key_ij(keys)
+    lo = ij.min(axis=0) - 2
+    shape = tuple(ij.max(axis=0) - lo + 3)
+    mask = np.zeros(shape, bool)
+    loc = ij - lo
+    mask[loc[:, 0], loc[:, 1]] = True
+    # Closing bridges single missed cells inside a roof before labelling.
+    closed = ndimage.binary_closing(mask, structure=np.ones((3, 3), bool)) | mask
+    labels, count = ndimage.label(closed, structure=np.ones((3, 3), bool))
+    lab = labels[loc[:, 0], loc[:, 1]]
+    centres = (ij + 0.5) * cell
+    # Rim-only cells (parapets) shape the boundary but have no roof height (NaN).
+    hn = np.where(rows[:, ROOF_HN] > 0, rows[:, ROOF_HN], np.nan)
+    mean_h, mean_z = rows[:, ROOF_H] / hn, rows[:, ROOF_Z] / hn
+    votes = rows[:, ROOF] / rows[:, SEEN]
+    out = []
+    for k in range(1, count + 1):
+        sel = lab == k
+        if sel.sum() * cell * cell < min_area:
+            continue
+        poly = alpha_shape(centres[sel], alpha_edge, grow, cell * 0.5, min_hole)
+        if poly is None or poly.area < min_area:
+            continue
+        out.append(RoofCluster(centres[sel], mean_h[sel], mean_z[sel], votes[sel], poly))
+    return out
+
+
+def drop_around(tally: GridTally, polygon, eave: float, ring: tuple[float, float] = (0.5, 4.0)) -> float:
+    """Share of the seen cells in a ring outside a footprint that lie below half the eave height:
+    a building has walls, so the ground drops all around it; a terrace or an embankment does not."""
+    import shapely
+
+    tally.compact()
+    v = tally.values
+    xy = (key_ij(tally.keys) + 0.5) * tally.cell
+    zone = polygon.buffer(ring[1]).difference(polygon.buffer(ring[0]))
+    inside = shapely.contains_xy(zone, xy[:, 0], xy[:, 1]) & (v[:, SEEN] > 0)
+    if not inside.any():
+        return 0.0
+    h = v[inside, ALL_H] / v[inside, SEEN]
+    return float(np.mean(h < 0.5 * eave))
+
+
+def ground_height_near(tally: GridTally, polygon, ring: tuple[float, float] = (1.0, 8.0), low: float = 2.5) -> tuple[float, float] | None:
+    """Ground around a footprint (a ring): the median absolute height (ENU z) of its ground-plane
+    cells, and the median height above the frames' ground planes of its low cells (all points,
+    below `low`): how far uneven terrain here sits off those planes, which fit the whole frame."""
+    import shapely
+
+    tally.compact()
+    v = tally.values
+    xy = (key_ij(tally.keys) + 0.5) * tally.cell
+    zone = polygon.buffer(ring[1]).difference(polygon.buffer(ring[0]))
+    inside = shapely.contains_xy(zone, xy[:, 0], xy[:, 1])
+    g = inside & (v[:, GROUND_N] > 0)
+    if not g.any():
+        return None
+    h = v[inside & (v[:, SEEN] > 0), ALL_H] / v[inside & (v[:, SEEN] > 0), SEEN]
+    h = h[h < low]
+    return float(np.median(v[g, GROUND_Z] / v[g, GROUND_N])), float(np.median(h)) if len(h) else 0.0

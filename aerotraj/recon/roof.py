@@ -1,0 +1,148 @@
+"""Per building: eave height, roof shape (OSM `roof:shape`), ridge direction and roof height.
+
+Input is one building's stitched roof cells: centre (x, y) and mean height above the ground of the
+frames that saw it. Planes are found with Open3D's RANSAC (segment_plane), one after another; the
+shape follows from how many distinct downslope directions the sloped planes face and how many
+slopes each direction has:
+
+  no sloped plane                       flat
+  one direction                         skillion
+  two opposite directions, one slope    gabled      (two slopes each: gambrel)
+  three or more directions              hipped, or pyramidal when all faces pass through one
+                                        point above the centre, or mansard when there is a flat
+                                        top or a second, shallower slope
+
+Eave height is a low percentile (the 25th) of the heights of the cells along the boundary (eaves are the
+lowest roof edges); roof height is the top minus the eave, the top being where the main planes
+stand above the footprint's centre (ridge or apex) for gabled, hipped and pyramidal roofs, else
+a high percentile of the cell heights.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class RoofConfig:
+    plane_threshold: float = 0.25  # m; cell heights are means over frames, ridges are smoothed
+    min_plane_share: float = 0.08  # planes with fewer of the cells are details (chimneys, HVAC)
+    flat_slope: float = math.radians(8.0)
+    same_direction: float = math.radians(35.0)
+    distinct_slope: float = math.radians(10.0)
+    edge_band: float = 0.8  # m inside the boundary that counts as "along the boundary"
+    eave_percentile: float = 25.0  # of the band's heights: low (eaves are the low edges), not so low that noise rules
+    pyramid_spread: float = 0.25  # faces' heights over the centre agree to this share of the roof height
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class RoofEstimate:
+    shape: str
+    eave: float  # m above the base
+    roof_height: float  # m, ridge above eave (0 for flat)
+    ridge_direction: float  # rad from east, in [0, pi)
+    planes: list  # (normal (3,), share) of the planes found
+
+
+def _planes(xyz: np.ndarray, cfg: RoofConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Sequential RANSAC: (plane (a, b, c, d) with unit upward normal, inlier mask) per plane
+    holding enough cells."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(cfg.seed)
+    n = len(xyz)
+    left = np.arange(n)
+    out = []
+    while len(left) >= max(3, cfg.min_plane_share * n):
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[left]))
+        model, inl = pc.segment_plane(cfg.plane_threshold, 3, 300)
+        inl = np.asarray(inl, int)
+        if len(inl) < cfg.min_plane_share * n:
+            break
+        m = np.asarray(model, float)
+        m = m / np.linalg.norm(m[:3])
+        if m[2] < 0:
+            m = -m
+        mask = np.zeros(n, bool)
+        mask[left[inl]] = True
+        out.append((m, mask))
+        left = np.delete(left, inl)
+    return out
+
+
+def _angle_diff(a: float, b: float) -> float:
+    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+
+
+def _long_axis(polygon) -> float:
+    """Direction (rad, [0, pi)) of the footprint's minimum rotated rectangle's long side."""
+    from aerotraj.world.building import default_ridge
+
+    return default_ridge(np.asarray(polygon.exterior.coords)[:-1])
+
+
+def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig = RoofConfig()) -> RoofEstimate:
+    import shapely
+
+    xyz = np.column_stack([xy, height])
+    planes = _planes(xyz, cfg)
+    n = len(xyz)
+    axis = _long_axis(polygon)
+    # Eave: the low edge of the roof, read along the boundary.
+    dist = shapely.distance(polygon.exterior, shapely.points(xy))
+    band = height[dist <= cfg.edge_band]
+    band = band if len(band) >= 3 else height
+    eave = float(np.percentile(band, cfg.eave_percentile))
+    top = float(np.percentile(height, 98))
+
+    sloped = [(pl, m) for pl, m in planes if math.acos(min(1.0, pl[2])) > cfg.flat_slope]
+    flat_share = sum(m.sum() for pl, m in planes if math.acos(min(1.0, pl[2])) <= cfg.flat_slope) / n
+    plane_info = [(pl[:3].tolist(), float(m.sum() / n)) for pl, m in planes]
+    if not sloped or sum(m.sum() for _, m in sloped) < 0.3 * n:
+        return RoofEstimate("flat", float(np.median(height)), 0.0, axis, plane_info)
+
+    # Group sloped planes by the direction they face (downslope azimuth of the upward normal).
+    # The height of each group's main plane above the footprint's centre: ridges of gabled and
+    # hipped roofs and the apex of a pyramid lie there, so the lowest of them is the top.
+    cx, cy = polygon.centroid.x, polygon.centroid.y
+    groups: list[list[tuple[float, float, float, float]]] = []  # (azimuth, slope, share, z at centre)
+    for pl, m in sorted(sloped, key=lambda p: -p[1].sum()):
+        az, slope, share = math.atan2(pl[1], pl[0]), math.acos(min(1.0, pl[2])), m.sum() / n
+        zc = -(pl[0] * cx + pl[1] * cy + pl[3]) / pl[2]
+        for g in groups:
+            if _angle_diff(g[0][0], az) <= cfg.same_direction:
+                g.append((az, slope, share, zc))
+                break
+        else:
+            groups.append([(az, slope, share, zc)])
+
+    def two_slopes(g):
+        s = [p[1] for p in g]
+        return max(s) - min(s) > cfg.distinct_slope
+
+    main = groups[0][0][0]
+    ridge = (main + math.pi / 2) % math.pi
+    roof_height = max(0.0, top - eave)
+    centre_z = [g[0][3] for g in groups]
+    if len(groups) == 1:
+        # Building convention: a skillion falls towards the right of its ridge direction.
+        return RoofEstimate("skillion", eave, roof_height, (main + math.pi / 2) % (2 * math.pi), plane_info)
+    if len(groups) == 2 and _angle_diff(groups[0][0][0], groups[1][0][0]) > math.pi - cfg.same_direction:
+        if any(two_slopes(g) for g in groups):
+            return RoofEstimate("gambrel", eave, roof_height, ridge, plane_info)
+        return RoofEstimate("gabled", eave, max(0.0, min(centre_z) - eave), ridge, plane_info)
+    if flat_share >= 0.1 or any(two_slopes(g) for g in groups):
+        return RoofEstimate("mansard", eave, roof_height, axis, plane_info)
+    # A pyramid's faces all pass through the apex above the centre; a hipped roof's end faces
+    # would meet higher than its ridge there.
+    apex = min(centre_z)
+    spread = (max(centre_z) - apex) / max(apex - eave, 1e-6)
+    shape = "pyramidal" if spread < cfg.pyramid_spread else "hipped"
+    return RoofEstimate(shape, eave, max(0.0, apex - eave), axis, plane_info)

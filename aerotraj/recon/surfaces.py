@@ -1,0 +1,205 @@
+"""Per-frame surface extraction (paper, "Surface Extraction"): which points of one sweep are rooftop.
+
+Steps, as the paper describes them: voxel downsample (so normals stay cheap on one core), surface
+normals, RANSAC plane segmentation, removal of the plane furthest from the drone (the ground),
+removal of planes whose points' normals disagree with the plane (trees), and what is left is roof.
+Each RANSAC plane is split into connected patches (DBSCAN), because one plane can cut several roofs
+or tree crowns at the same height, and each patch is judged on its own.
+
+Heights are kept *relative to this frame's ground plane*: the GPS vertical error (metres) is common
+to the roof and the ground of one frame, so it cancels, and eave heights stay within centimetres.
+
+Libraries: Open3D (estimate_normals with KDTreeSearchParamHybrid, segment_plane, cluster_dbscan),
+scipy (cKDTree for the rim). By hand: the per-patch tests, and the voxel downsample (one NumPy
+unique; Open3D's voxel_down_sample cost more than half the per-frame budget).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from aerotraj.errors import require
+
+
+@dataclass(frozen=True)
+class SurfaceConfig:
+    """Per-frame extraction settings (metres, radians)."""
+
+    voxel: float = 0.5  # downsample before normals; also the stitching grid cell
+    crop_radius: float = 75.0  # m from the sensor, horizontally: half the recon line spacing and a margin
+    ground_sample: int = 4000  # points RANSAC sees when looking for the ground plane
+    normal_radius: float = 1.5
+    normal_max_nn: int = 16
+    ground_threshold: float = 0.5  # RANSAC inlier distance for the ground plane (terrain relief)
+    plane_threshold: float = 0.2  # RANSAC inlier distance for roof planes
+    ransac_iterations: int = 200
+    ransac_confidence: float = 0.999  # RANSAC stops early once this sure (few iterations on roofs)
+    max_planes: int = 8
+    ground_max_tilt: float = math.radians(15.0)
+    roof_max_slope: float = math.radians(75.0)  # steeper planes are walls (mansard sides reach 70)
+    min_height: float = 2.5  # roof patches lie at least this far above the ground plane
+    min_patch_points: int = 12
+    min_patch_area: float = 4.0  # m²
+    rim: float = 0.75  # m: high points this close to a roof patch (parapets, edges) vote roof too
+    normal_agree_angle: float = math.radians(20.0)
+    min_normal_agreement: float = 0.75  # share of a patch's point normals near the plane normal
+    seed: int = 0
+
+    def __post_init__(self):
+        require(self.voxel > 0, "voxel", self.voxel, "must be > 0 m")
+        require(self.normal_radius > self.voxel, "normal_radius", self.normal_radius, f"must exceed the voxel size {self.voxel} m")
+        require(self.min_height > 0, "min_height", self.min_height, "must be > 0 m")
+        require(0 < self.min_normal_agreement <= 1, "min_normal_agreement", self.min_normal_agreement, "must be in (0, 1]")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class FrameSurfaces:
+    """What one frame says. `points`: all downsampled points (world ENU); `roof`: boolean mask of
+    rooftop points; `rim`: high points next to them (parapets, roof edges) that count as roof
+    for the boundary but not for heights; `height`: each point's height above this frame's ground
+    plane; `ground`: mask of ground-plane inliers; counts of patches rejected as trees and walls."""
+
+    points: np.ndarray
+    roof: np.ndarray
+    height: np.ndarray
+    ground: np.ndarray
+    ground_plane: np.ndarray | None
+    tree_patches: int = 0
+    wall_planes: int = 0
+    rim: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls, points: np.ndarray | None = None) -> "FrameSurfaces":
+        pts = np.zeros((0, 3)) if points is None else points
+        n = len(pts)
+        return cls(pts, np.zeros(n, bool), np.full(n, np.nan), np.zeros(n, bool), None)
+
+
+def _o3d():
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    return o3d
+
+
+def _cloud(o3d, pts: np.ndarray):
+    pc = o3d.geometry.PointCloud()
+    pc.points = o3d.utility.Vector3dVector(np.ascontiguousarray(pts, dtype=np.float64))
+    return pc
+
+
+def _unit_up(model: np.ndarray) -> np.ndarray:
+    """Plane (a, b, c, d) scaled so that (a, b, c) is a unit normal pointing up."""
+    m = np.asarray(model, float).reshape(4)
+    m = m / np.linalg.norm(m[:3])
+    return -m if m[2] < 0 else m
+
+
+def _height_above(plane: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Vertical height of points above a non-vertical plane."""
+    return (pts @ plane[:3] + plane[3]) / plane[2]
+
+
+def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg: SurfaceConfig = SurfaceConfig()) -> FrameSurfaces:
+    """Classify one frame's points (already in world ENU) into ground, roof and the rest."""
+    o3d = _o3d()
+    o3d.utility.random.seed(cfg.seed)
+    pts = np.asarray(world_points, float).reshape(-1, 3)
+    sensor_position = np.asarray(sensor_position, float)
+    keep = np.isfinite(pts).all(axis=1) & (np.hypot(*(pts[:, :2] - sensor_position[:2]).T) <= cfg.crop_radius)
+    pts = pts[keep]
+    if len(pts) < 3 * cfg.min_patch_points:
+        return FrameSurfaces.empty()
+    # Voxel downsample: one point per occupied voxel. Written with NumPy because Open3D's
+    # voxel_down_sample (which also averages) took 18 ms of the 30 ms budget on a 16k-point frame.
+    _, first = np.unique(np.floor(pts / cfg.voxel).astype(np.int64) @ np.array([1 << 42, 1 << 21, 1], np.int64), return_index=True)
+    pts = pts[first]
+    n = len(pts)
+    if n < 3 * cfg.min_patch_points:
+        return FrameSurfaces.empty(pts)
+
+    # Ground: the plane furthest from the drone. A large flat roof can win RANSAC first; it is
+    # recognised by the many points lying well below it, and the search goes on without it.
+    # RANSAC sees a random subsample (the ground is most of the frame, so it still wins).
+    ground_plane, ground_mask = None, np.zeros(n, bool)
+    rng = np.random.default_rng(cfg.seed)
+    left = np.sort(rng.choice(n, cfg.ground_sample, replace=False)) if n > cfg.ground_sample else np.arange(n)
+    for _ in range(3):
+        if len(left) < 3 * cfg.min_patch_points:
+            break
+        model, inl = _cloud(o3d, pts[left]).segment_plane(cfg.ground_threshold, 3, cfg.ransac_iterations, cfg.ransac_confidence)
+        plane = _unit_up(model)
+        inl = left[np.asarray(inl, int)]
+        h = _height_above(plane, pts) if plane[2] > 1e-6 else np.zeros(n)
+        if math.acos(min(1.0, plane[2])) <= cfg.ground_max_tilt and np.mean(h < -cfg.min_height) < 0.05 and np.dot(plane[:3], sensor_position) + plane[3] > 0:
+            ground_plane = plane
+            ground_mask = np.abs(h) <= cfg.ground_threshold
+            break
+        left = np.setdiff1d(left, inl, assume_unique=True)
+    if ground_plane is None:
+        return FrameSurfaces.empty(pts)
+    height = _height_above(ground_plane, pts)
+
+    # Roof candidates: everything well above the ground. Normals only for those (cheaper).
+    cand = np.flatnonzero((height >= cfg.min_height) & ~ground_mask)
+    roof = np.zeros(n, bool)
+    out = FrameSurfaces(pts, roof, height, ground_mask, ground_plane)
+    if len(cand) < cfg.min_patch_points:
+        return out
+    cpc = _cloud(o3d, pts[cand])
+    cpc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.normal_radius, max_nn=cfg.normal_max_nn))
+    normals = np.asarray(cpc.normals)
+    cos_agree = math.cos(cfg.normal_agree_angle)
+    tree = np.zeros(len(cand), bool)
+    min_pts = max(cfg.min_patch_points, int(math.ceil(cfg.min_patch_area / cfg.voxel**2)))
+    left = np.arange(len(cand))
+    idle = 0  # planes in a row that gave no roof: what is left is trees and clutter
+    for _ in range(cfg.max_planes):
+        if idle >= 2:
+            break
+        if len(left) < min_pts:
+            break
+        sub = _cloud(o3d, pts[cand[left]])
+        model, inl = sub.segment_plane(cfg.plane_threshold, 3, cfg.ransac_iterations, cfg.ransac_confidence)
+        inl = np.asarray(inl, int)
+        if len(inl) < min_pts:
+            break
+        plane = _unit_up(model)
+        members = left[inl]
+        left = np.delete(left, inl)
+        idle += 1
+        if math.acos(min(1.0, abs(plane[2]))) > cfg.roof_max_slope:
+            out.wall_planes += 1
+            continue
+        labels = np.asarray(_cloud(o3d, pts[cand[members]]).cluster_dbscan(eps=2.1 * cfg.voxel, min_points=3))
+        for lab in np.unique(labels[labels >= 0]):
+            patch = members[labels == lab]
+            if len(patch) < min_pts:
+                continue
+            # Trees: a RANSAC plane through a crown catches points whose own normals scatter.
+            agree = np.mean(np.abs(normals[patch] @ plane[:3]) >= cos_agree)
+            if agree < cfg.min_normal_agreement:
+                out.tree_patches += 1
+                tree[patch] = True
+                continue
+            roof[cand[patch]] = True
+            idle = 0
+    # Parapets and the last returns at a roof edge fit no roof plane; the boundary needs them.
+    rest = np.flatnonzero(~roof[cand] & ~tree)
+    out.rim = np.zeros(n, bool)
+    if roof.any() and len(rest):
+        from scipy.spatial import cKDTree
+
+        roof_idx = np.flatnonzero(roof)
+        d, j = cKDTree(pts[roof_idx, :2]).query(pts[cand[rest], :2], distance_upper_bound=cfg.rim)
+        near = np.isfinite(d)
+        # Only at or above the roof beside them: a parapet, not a slope falling away from a terrace.
+        up = height[cand[rest[near]]] >= height[roof_idx[j[near]]] - cfg.plane_threshold
+        out.rim[cand[rest[near][up]]] = True
+    return out

@@ -1,0 +1,187 @@
+"""Recon: rooftop extraction, boundaries, roof shapes, clustering, trees, empty input, the Autzen
+tile, and (slow) simulated recon flights at 1 Hz and through the `high` compression profile."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from aerotraj.errors import InputError  # noqa: E402
+from aerotraj.recon.bench import example_buildings, example_trees, match, read_las, recon_flight, score, synthetic_cloud  # noqa: E402
+from aerotraj.recon.metrics import boundary_points, boundary_scores  # noqa: E402
+from aerotraj.recon.pipeline import EMPTY_MESSAGE, ReconConfig, plot, recon_cloud, write_geojson  # noqa: E402
+
+AUTZEN = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "autzen_trim.las"
+if not AUTZEN.exists():
+    AUTZEN = Path("/work/shared/testdata/autzen_trim.las")
+
+
+@pytest.fixture(scope="module")
+def campus():
+    truth = example_buildings()
+    cloud = synthetic_cloud(truth, example_trees(), seed=3)
+    return truth, cloud, recon_cloud(cloud)
+
+
+def test_metrics_match_hand_computed_values():
+    sq = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    assert boundary_scores([sq], [sq]) == {"accuracy": 0.0, "completeness": 0.0}
+    # A square grown by 1 m on every side: every predicted point is 1 m or more from the truth.
+    big = np.array([[-1, -1], [11, -1], [11, 11], [-1, 11]], float)
+    s = boundary_scores([big], [sq])
+    assert 1.0 <= s["accuracy"] < 1.1 and 1.0 <= s["completeness"] < 1.1
+    pts = boundary_points([sq])
+    assert np.allclose(pts, np.round(pts, 1)) and len(pts) == 400  # 40 m of outline every 0.1 m
+    assert boundary_scores([], [sq])["completeness"] == math.inf
+
+
+def test_campus_every_building_found_with_tight_boundaries(campus):
+    truth, _, res = campus
+    s = score(res, truth)
+    assert s["found"] == f"{len(truth)}/{len(truth)}" and s["phantom"] == 0
+    assert s["accuracy"] <= 0.5 and s["completeness"] <= 0.5
+    for m in s["per_building"]:
+        assert m["accuracy"] <= 0.5 and m["completeness"] <= 0.5, m
+        assert abs(m["eave_error_m"]) <= 0.5, m
+        assert m["roof_shape"] == m["true_shape"], m
+        assert abs(m["roof_height_error_m"]) <= 0.5, m
+
+
+def test_non_convex_and_courtyard_boundaries(campus):
+    truth, _, res = campus
+    by_name = {m["name"]: m for m in match(res.buildings, truth)}
+    assert by_name["l-shape"]["found"] and by_name["courtyard"]["found"]
+    l_true = next(b for b in truth if b.name == "l-shape")
+    court_true = next(b for b in truth if b.name == "courtyard")
+    l_found = max(res.buildings, key=lambda b: b.polygon.intersection(l_true.polygon).area)
+    court = max(res.buildings, key=lambda b: b.polygon.intersection(court_true.polygon).area)
+    # The L's notch is carved out (a convex hull would add 18 x 18 m) and the courtyard is a hole.
+    assert l_found.polygon.area < 0.8 * l_found.polygon.convex_hull.area
+    assert len(court.holes) == 1 and abs(court.polygon.area - court_true.polygon.area) < 0.08 * court_true.polygon.area
+
+
+def test_trees_never_become_buildings(campus):
+    truth, _, res = campus
+    import shapely
+
+    crowns = shapely.union_all([shapely.Point(x, y).buffer(r) for x, y, r, _ in example_trees()])
+    for b in res.buildings:
+        assert b.polygon.intersection(crowns).area < 2.0, b.name
+    assert res.tree_patches > 0  # tree crowns did reach the tree test, and were rejected there
+
+
+def test_ridge_directions(campus):
+    truth, _, res = campus
+    for t in truth:
+        if t.roof_shape in ("gabled", "hipped"):
+            f = max(res.buildings, key=lambda b: b.polygon.intersection(t.polygon).area)
+            d = abs((f.ridge_direction - t.ridge_direction + math.pi / 2) % math.pi - math.pi / 2)
+            assert d < math.radians(5), (t.name, f.ridge_direction)
+
+
+def test_geojson_round_trip_and_picture(campus, tmp_path):
+    from aerotraj.world.building import load_buildings
+
+    truth, cloud, res = campus
+    path = write_geojson(res, tmp_path / "buildings.geojson")
+    back = load_buildings(path)
+    assert [b.roof_shape for b in back] == [b.roof_shape for b in res.buildings]
+    for a, b in zip(back, res.buildings):
+        assert a.polygon.symmetric_difference(b.polygon).area < 0.01
+        assert abs(a.height - b.height) < 1e-3
+    png = plot(res, tmp_path / "recon.png", cloud, truth)
+    assert png.stat().st_size > 10_000
+
+
+def test_trees_and_ground_only_give_an_empty_result_that_says_so(tmp_path):
+    cloud = synthetic_cloud([], example_trees(), area=(-30, -10, 140, 90), seed=1)
+    res = recon_cloud(cloud)
+    assert res.empty and EMPTY_MESSAGE in res.message
+    fc = json.loads(write_geojson(res, tmp_path / "b.geojson").read_text())
+    assert fc["features"] == [] and EMPTY_MESSAGE in fc["properties"]["message"]
+    assert recon_cloud(np.zeros((0, 3))).empty
+
+
+def test_bad_input_names_the_field():
+    with pytest.raises(InputError, match="vote"):
+        ReconConfig(vote=0.0)
+    with pytest.raises(InputError, match="position"):
+        ReconConfig(position="slam")
+    with pytest.raises(InputError, match="tile"):
+        recon_cloud(np.zeros((10, 3)), tile=0)
+
+
+def test_autzen_tile_reports_no_tree_as_a_building(tmp_path):
+    """River, bridge, trees and ground, no buildings: nothing may come out (picture for the report)."""
+    pts = read_las(AUTZEN)
+    assert 300 < np.ptp(pts[:, 0]) < 400  # feet converted to metres (1178 ft wide)
+    res = recon_cloud(pts)
+    plot(res, tmp_path / "autzen.png", pts)
+    assert res.empty, [b.footprint.mean(axis=0) for b in res.buildings]
+    assert res.tree_patches > 0
+
+
+@pytest.mark.slow
+def test_simulated_campus_at_1hz_through_high_compression():
+    from aerotraj.world.presets import scene_preset
+
+    sc = scene_preset("campus")
+    res, plan = recon_flight(sc, every=10, profile="high", config=ReconConfig(position="true"))
+    s = score(res, sc.buildings)
+    assert s["found"] == f"{len(sc.buildings)}/{len(sc.buildings)}" and s["phantom"] == 0
+    assert s["accuracy"] <= 0.5 and s["completeness"] <= 0.5, s
+    for m in s["per_building"]:
+        assert m["roof_shape"] == m["true_shape"] and abs(m["eave_error_m"]) <= 0.5, m
+
+
+@pytest.mark.slow
+def test_simulated_gps_posed_gabled_at_1hz():
+    """GPS positions (1.5 m bias): the boundary moves with the bias, shape and heights do not."""
+    from aerotraj.world.presets import scene_preset
+
+    sc = scene_preset("gabled")
+    res, _ = recon_flight(sc, every=10)
+    (m,) = score(res, sc.buildings)["per_building"]
+    assert m["found"] and m["roof_shape"] == "gabled" and abs(m["eave_error_m"]) <= 0.5, m
+    assert m["accuracy"] <= 3.0, m
+
+
+@pytest.mark.slow
+def test_cli_recon_on_a_recorded_flight(tmp_path):
+    """plan_recon -> `aerotraj simulate --plan` -> `aerotraj recon`: GeoJSON that loads, picture, scores."""
+    from typer.testing import CliRunner
+
+    from aerotraj.cli import app
+    from aerotraj.lidar import preset
+    from aerotraj.plan.recon import plan_recon
+    from aerotraj.world.building import load_buildings
+    from aerotraj.world.presets import scene_preset
+
+    sc = scene_preset("pyramidal")
+    top = max(b.top for b in sc.buildings)
+    ground = float(sc.origin[2])
+    # Start at altitude over the line's start, so the recording is the recon line and little else.
+    plan = plan_recon(sc.buildings, preset("ouster-os1-64"), nominal_roof_height=top - ground, ground=ground)
+    start = plan.waypoints[2].copy()
+    plan = plan_recon(sc.buildings, preset("ouster-os1-64"), nominal_roof_height=top - ground, ground=ground, origin=start)
+    plan.save(tmp_path / "plan.json")
+    line = next(k for k, seg in enumerate(plan.segments) if seg.surface == "recon")
+    runner = CliRunner()
+    r = runner.invoke(app, ["simulate", "--plan", str(tmp_path / "plan.json"), "--scene", "pyramidal", "--out", str(tmp_path / "sim"),
+                            "--duration", str(plan.leg_lengths[: line + 1].sum() / 4.0 + 3)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["recon", str(tmp_path / "sim" / "flight.mcap"), "--out", str(tmp_path / "rec"), "--truth", "pyramidal", "--position", "true"])
+    assert r.exit_code == 0, r.output
+    (b,) = load_buildings(tmp_path / "rec" / "buildings.geojson", sc.frame)
+    assert b.roof_shape == "pyramidal" and abs(b.height - sc.buildings[0].height) <= 0.5
+    assert boundary_scores([b.polygon], [sc.buildings[0].polygon])["accuracy"] <= 0.5
+    assert (tmp_path / "rec" / "recon.png").stat().st_size > 10_000
+    r = runner.invoke(app, ["recon", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "recording" in r.output
