@@ -37,8 +37,10 @@ class ClientStats:
 
 
 class DroneClient:
-    def __init__(self, url: str, drone_id: str, token: str, session: str, ssl=None, link: LinkConfig | None = None, queue_limit: int = 3000):
+    def __init__(self, url: str, drone_id: str, token: str, session: str, ssl=None, link: LinkConfig | None = None,
+                 queue_limit: int = 3000, kind: str = "collection", mission: dict | None = None):
         self.url, self.drone_id, self._token, self.session, self.ssl = url, drone_id, token, session, ssl
+        self.kind, self.mission = kind, mission or {}
         self.link = Link(link)
         self.queue_limit = queue_limit
         self.stats = ClientStats()
@@ -50,6 +52,7 @@ class DroneClient:
         self._ended_seq: int | None = None
         self._closing = False
         self._fatal: str | None = None
+        self.processed_seq = -1  # newest frame the cloud's pipeline has finished
         self._connected = threading.Event()
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
@@ -127,7 +130,8 @@ class DroneClient:
         while not self._closing:
             try:
                 async with connect(self.url, ssl=self.ssl, max_size=None, compression=None, open_timeout=10) as ws:
-                    await ws.send(protocol.pack({"type": "hello", "drone_id": self.drone_id, "token": self._token, "session": self.session}))
+                    await ws.send(protocol.pack({"type": "hello", "drone_id": self.drone_id, "token": self._token, "session": self.session,
+                                              "kind": self.kind, "mission": self.mission}))
                     welcome = protocol.msgpack.unpackb(await ws.recv(), raw=False)
                     if welcome.get("type") == "error":
                         self._fail(f"refused: {welcome.get('code')}: {welcome.get('message')}")
@@ -207,6 +211,8 @@ class DroneClient:
                     if self._unacked.pop(msg["seq"], None) is not None:
                         self.stats.acked += 1
                 self._poke()
+            elif kind == "processed":
+                self.processed_seq = max(self.processed_seq, msg["seq"])
             elif kind == "command":
                 self._commands.append(msg)
             elif kind == "done":

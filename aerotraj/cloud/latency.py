@@ -22,3 +22,6 @@ class LatencyStats:
             v = np.asarray(self._ms.get(stage, []))
             out[stage] = {"mean": float(v.mean()) if len(v) else 0.0, "p99": float(np.percentile(v, 99)) if len(v) else 0.0, "n": int(len(v))}
         return out
+
+    def samples(self) -> dict[str, list[float]]:
+        return {stage: list(self._ms.get(stage, [])) for stage in STAGES}

@@ -31,7 +31,8 @@ from aerotraj.slam.odometry import OdometryConfig
 class PipelineConfig(BaseModel):
     origin: tuple[float, float, float] = (34.0205, -118.2856, 60.0)  # lat, lon, alt of the mission frame
     density: float = Field(7.5, gt=0)
-    voxel_size: float = Field(0.05, gt=0)
+    voxel_size: float = Field(0.1, gt=0, description="model thinning voxel (m); the cap keeps the target density")
+    model_max_range: float = Field(60.0, gt=0, description="returns farther than this stay out of the model (sparse, far from the building)")
     positioning: Literal["slam", "gps"] = "slam"
     recalibrate: bool = True
     drift: DriftConfig = Field(default_factory=DriftConfig)
@@ -133,7 +134,9 @@ class ReconstructionPipeline:
             self.origin_map.add(frame.points, pose)
         self.poses.append((frame.t, index, pose))
         if self.drifted_from is None:
-            self.assembler.add(frame.points, pose, session=index, t=frame.t, intensity=frame.intensity)
+            near = np.einsum("ij,ij->i", frame.points, frame.points) <= self.config.model_max_range**2
+            self.assembler.add(frame.points[near], pose, session=index, t=frame.t,
+                               intensity=None if frame.intensity is None else frame.intensity[near])
         out = {"seq": msg["seq"], "session_index": index, "decompression_ms": (t1 - t0) * 1e3}
         out.update(self._check_drift(frame, pose))
         out["reconstruction_ms"] = (time.perf_counter() - t1) * 1e3
@@ -179,3 +182,36 @@ class ReconstructionPipeline:
         summary["trajectory"] = str(self.dir / "slam_trajectory.npy")
         summary["drift"] = str(self.dir / "drift.json")
         return summary
+
+
+class ReconCloudPipeline:
+    """Recon session: frames placed by GPS (position) and the AHRS attitude, rooftops extracted
+    and voted per frame (aerotraj.recon); `finish` writes buildings.geojson."""
+
+    def __init__(self, session_dir: Path, config: dict):
+        from aerotraj.recon.pipeline import ReconPipeline
+
+        self.dir = Path(session_dir)
+        self.frame = LocalFrame(*config.get("origin", PipelineConfig().origin))
+        self.recon = ReconPipeline(origin=self.frame)
+
+    def process(self, msg: dict) -> dict:
+        from aerotraj.compress.codec import decode
+
+        t0 = time.perf_counter()
+        decoded = decode(msg["payload"])
+        t1 = time.perf_counter()
+        frame = _frame_from_message(msg, decoded)
+        # The attitude stands in for the drone's AHRS; the position comes from GPS only.
+        if msg.get("pose_true") is not None:
+            frame.pose_true = np.asarray(msg["pose_true"], float).reshape(4, 4)
+        self.recon.feed(frame)
+        return {"seq": msg["seq"], "decompression_ms": (t1 - t0) * 1e3, "reconstruction_ms": (time.perf_counter() - t1) * 1e3}
+
+    def finish(self) -> dict:
+        from aerotraj.recon.pipeline import write_geojson
+
+        result = self.recon.result()
+        path = write_geojson(result, self.dir / "buildings.geojson", self.frame)
+        return {"buildings_geojson": str(path), "buildings": len(result.buildings), "message": result.message,
+                "ms_per_frame": result.ms_per_frame, "frames": result.frames}

@@ -1,7 +1,9 @@
 """Wire protocol v1: msgpack maps, one per WebSocket binary message.
 
 Drone -> cloud:
-  hello   {v, type, drone_id, token, session}                first message, within HELLO_TIMEOUT_S
+  hello   {v, type, drone_id, token, session, kind, mission} first message, within HELLO_TIMEOUT_S;
+          kind: "collection" (SLAM + model) or "recon" (rooftops); mission: settings for a new
+          session's pipeline (origin, density, drift threshold, ...; aerotraj.cloud.pipeline)
   frame   {v, type, seq, t, captured_at, sent_at, enc_ms, payload, gps, imu, mount, leg, slam_session, sensor, pose_true}
           seq: 0, 1, 2, ... per session; payload: aerotraj.compress bytes; gps: [t, lat, lon, alt,
           std_h, std_v, status] or None; imu: float64 bytes of (K, 7) rows (aerotraj.frame.IMU_COLUMNS);
@@ -14,6 +16,7 @@ Drone -> cloud:
 Cloud -> drone:
   welcome {v, type, session, last_seq}                       last frame durably logged (-1: none)
   ack     {v, type, seq}                                     frame seq is on disk
+  processed {v, type, seq}                                   the pipeline has finished frame seq
   command {v, type, cmd, seq, ...}                           cmd: "return_to_origin" (with reason, at_seq)
   status  {v, type, ...}                                     frames, latency per stage, drift
   done    {v, type, summary}                                 model finished

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import importlib
+import json
 import logging
 import multiprocessing as mp
 import threading
@@ -38,8 +39,12 @@ class ServiceConfig:
     rate_msgs_per_s: float = 100.0
     rate_burst: int = 300
     reorder_window: int = 256  # frames buffered while waiting for a missing sequence number
-    pipeline: str = "aerotraj.cloud.pipeline:ReconstructionPipeline"
-    pipeline_config: dict = field(default_factory=dict)
+    # Session kind (named in hello) -> pipeline class "module:Class".
+    pipelines: dict = field(default_factory=lambda: {
+        "collection": "aerotraj.cloud.pipeline:ReconstructionPipeline",
+        "recon": "aerotraj.cloud.pipeline:ReconCloudPipeline",
+    })
+    pipeline_config: dict = field(default_factory=dict)  # defaults under each session's mission settings
 
 
 def _worker(pipeline_path: str, session_dir: str, config: dict, inbox, outbox) -> None:
@@ -73,8 +78,8 @@ def _worker(pipeline_path: str, session_dir: str, config: dict, inbox, outbox) -
 
 
 class Session:
-    def __init__(self, service: "CloudService", session_id: str, owner: str):
-        self.id, self.owner, self.service = session_id, owner, service
+    def __init__(self, service: "CloudService", session_id: str, owner: str, kind: str, mission: dict):
+        self.id, self.owner, self.service, self.kind = session_id, owner, service, kind
         self.dir = service.data_dir / "sessions" / session_id
         self.log = SessionLog(self.dir)
         self.stats = LatencyStats()
@@ -92,7 +97,7 @@ class Session:
         self.inbox, self.outbox = ctx.Queue(), ctx.Queue()
         self.worker = ctx.Process(
             target=_worker,
-            args=(service.config.pipeline, str(self.dir), service.config.pipeline_config, self.inbox, self.outbox),
+            args=(service.config.pipelines[kind], str(self.dir), {**service.config.pipeline_config, **mission}, self.inbox, self.outbox),
             daemon=True,
         )
         self.worker.start()
@@ -151,6 +156,9 @@ class Session:
         for stage in ("decompression", "reconstruction"):
             if f"{stage}_ms" in result:
                 self.stats.add(stage, result[f"{stage}_ms"])
+        if self.connection is not None:
+            # Lets the drone see how far behind the cloud is (its flight loop paces on this).
+            asyncio.ensure_future(self._send(protocol.pack({"type": "processed", "seq": seq})))
         if result.get("command"):
             cmd = {"type": "command", **result["command"], "seq": seq}
             self.commands.append(cmd)
@@ -176,8 +184,10 @@ class Session:
         self.received_at[seq] = (msg.get("captured_at", msg["sent_at"]), msg["sent_at"], time.time(), msg.get("enc_ms", 0.0))
         acked = []
         while True:
-            self.log.append(seq, raw, int(msg["t"] * 1e9))
+            # The pipeline may start before the fsync: its state dies with the service anyway, and
+            # the ack (what the drone relies on) still waits for the log.
             self.inbox.put(("frame", raw, False))
+            self.log.append(seq, raw, int(msg["t"] * 1e9))
             self.last_seq = seq
             acked.append(seq)
             raw = self.pending.pop(seq + 1, None)
@@ -203,7 +213,8 @@ class Session:
         self.done = self.loop.create_future()
         self.inbox.put(("finish",))
         summary = await self.done
-        return {**summary, "latency_ms": self.stats.summary(), "commands": self.commands, "skipped": len(self.errors)}
+        return {**summary, "latency_ms": self.stats.summary(), "latency_samples_ms": self.stats.samples(),
+                "commands": self.commands, "skipped": len(self.errors)}
 
     def close(self) -> None:
         self.inbox.put(("stop",))
@@ -251,9 +262,10 @@ class CloudService:
             s.close()
         self.sessions.clear()
 
-    def _owner_of(self, session_id: str) -> str | None:
-        owner_file = self.data_dir / "sessions" / session_id / "owner"
-        return owner_file.read_text().strip() if owner_file.exists() else None
+    def _record_of(self, session_id: str) -> dict | None:
+        """Owner, kind and mission settings of a session that exists on disk."""
+        path = self.data_dir / "sessions" / session_id / "session.json"
+        return json.loads(path.read_text()) if path.exists() else None
 
     async def _refuse(self, ws, code: str, message: str, close_code: int) -> None:
         try:
@@ -283,17 +295,24 @@ class CloudService:
         if not valid_id(session_id):
             await self._refuse(ws, "bad_field", "session: 1-64 letters, digits, '_', '.', '-'", CLOSE_POLICY)
             return None
-        owner = self._owner_of(session_id)
+        record = self._record_of(session_id)
+        owner = record["owner"] if record else None
         if owner is not None and owner != drone:
             log.warning("refused drone %r: session %r belongs to another drone", drone, session_id)
             await self._refuse(ws, "forbidden", "this session belongs to another drone", CLOSE_FORBIDDEN)
             return None
         session = self.sessions.get(session_id)
         if session is None:
-            if owner is None:
-                (self.data_dir / "sessions" / session_id).mkdir(parents=True, exist_ok=True)
-                (self.data_dir / "sessions" / session_id / "owner").write_text(drone)
-            session = self.sessions[session_id] = Session(self, session_id, drone)
+            if record is None:
+                kind, mission = msg.get("kind", "collection"), msg.get("mission", {})
+                if kind not in self.config.pipelines or not isinstance(mission, dict):
+                    await self._refuse(ws, "bad_field", f"hello.kind must be one of {sorted(self.config.pipelines)}, hello.mission a map", CLOSE_POLICY)
+                    return None
+                record = {"owner": drone, "kind": kind, "mission": mission}
+                folder = self.data_dir / "sessions" / session_id
+                folder.mkdir(parents=True, exist_ok=True)
+                (folder / "session.json").write_text(json.dumps(record))
+            session = self.sessions[session_id] = Session(self, session_id, drone, record["kind"], record["mission"])
         if session.connection is not None:
             await self._refuse(session.connection, "replaced", "a newer connection took over this session", CLOSE_POLICY)
         session.connection = ws

@@ -16,6 +16,7 @@ BENCHMARKS: dict[str, str] = {
     "plan": "aerotraj.plan.bench:run",
     "recon": "aerotraj.recon.bench:run",
     "sim": "aerotraj.sim.bench:run",
+    "service": "aerotraj.cloud.bench:run",
     "slam": "aerotraj.slam.bench_odometry:run",
     "tsp": "aerotraj.plan.tsp:bench_tsp",
 }

@@ -428,3 +428,45 @@ def analytic_coverage(plan: FlightPlan, building, lidar: LidarSpec, step: float 
     return best
 
 
+
+
+def plan_remaining(run: CollectionRun, remaining: dict[str, list[int]], cfg: PlannerConfig) -> FlightPlan | None:
+    """Re-plan after a recalibration: per sub-graph, a TSP from the origin over the cell nodes still
+    to scan (`remaining[surface]`, node indices of that graph), on the same metric closure; the
+    sub-tours keep their order and mounts. None when nothing is left."""
+    from aerotraj.plan.tsp import solve_tsp
+
+    waypoints, segments, subtours = [], [], []
+    for g in run.graphs:
+        nodes = [n for n in remaining.get(g.surface, []) if n != 0]
+        if not nodes:
+            continue
+        sub = [0] + nodes
+        cost = g.cost[np.ix_(sub, sub)]
+        order = [sub[i] for i in solve_tsp(cost, method=cfg.solver, time_limit=cfg.time_limit).order] if len(sub) >= 3 else sub
+        pts, segs = path_stage(g, order)
+        first = len(waypoints) - 1 if waypoints else 0
+        waypoints = list(pts) if not waypoints else waypoints + list(pts[1:])
+        segments += segs
+        zero = (0.0, 0.0, -1.0) if g.surface == "roof" else (1.0, 0.0, 0.0)
+        subtours.append(SubTour(g.surface, g.surface, first, len(waypoints) - 1, tuple(map(float, g.spin_axis)), zero, cfg.speed))
+    if not waypoints:
+        return None
+    plan = FlightPlan(np.array(waypoints), segments, subtours, yaw=0.0, speed=cfg.speed, origin=run.plan.origin)
+    plan.meta = {**run.plan.meta, "kind": "recalibration", "remaining_cells": {k: len(v) for k, v in remaining.items()},
+                 "length_m": plan.length, "duration_s": plan.duration}
+    return plan
+
+
+def cell_nodes_visited(run: CollectionRun, positions: np.ndarray, tolerance: float = 1.0) -> dict[str, set[int]]:
+    """Per sub-graph, the cell nodes whose waypoint lies within `tolerance` of a flown position."""
+    from scipy.spatial import cKDTree
+
+    out = {}
+    if len(positions) == 0:
+        return {g.surface: set() for g in run.graphs}
+    tree = cKDTree(np.asarray(positions, float))
+    for g in run.graphs:
+        d, _ = tree.query(g.points[1:], k=1)
+        out[g.surface] = {int(i) + 1 for i in np.flatnonzero(d <= tolerance)}
+    return out

@@ -78,8 +78,19 @@ def _campus() -> Scene:
     return make_scene(bs, "campus")
 
 
+def _demo_campus() -> Scene:
+    """The demo's default: three smaller buildings of different shapes and roofs (a flat L-shaped
+    office, a gabled hall, a hipped house), 65 m apart so trees stand between them, small enough
+    that the whole mission runs in minutes on two cores."""
+    office = Building("office", np.array([[-20, -20], [20, -20], [20, 0], [0, 0], [0, 20], [-20, 20]], float), 12.0)
+    hall = Building("hall", rect(40, 24), 10.0, "gabled", 6.0)
+    house = Building("house", rect(30, 20), 8.0, "hipped", 5.0)
+    return make_scene([_moved(office, -105.0, 0.0), hall, _moved(house, 100.0, 0.0)], "demo-campus")
+
+
 _SCENES = {name: (lambda n=name: make_scene([building_preset(n)], n)) for name in BUILDING_PRESETS}
 _SCENES["campus"] = _campus
+_SCENES["demo-campus"] = _demo_campus
 _SCENES["flat-wall"] = lambda: make_scene([Building("flat-wall", rect(200, 2), 40.0)], "flat-wall",
                                           terrain=False, trees=False, detail=False)
 SCENE_PRESETS = tuple(_SCENES)

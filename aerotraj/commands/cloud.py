@@ -1,0 +1,204 @@
+"""`aerotraj serve` (the cloud service, or `--add-drone` to register one) and `aerotraj fly`
+(a simulated or replayed flight streamed to it, obeying its commands)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from aerotraj.commands import friendly_errors
+
+
+def _ssl_server(cert: Path | None, key: Path | None):
+    from aerotraj.errors import InputError
+
+    if (cert is None) != (key is None):
+        raise InputError("tls-cert" if cert is None else "tls-key", None, "give both --tls-cert and --tls-key")
+    if cert is None:
+        return None
+    import ssl
+
+    for name, path in (("tls-cert", cert), ("tls-key", key)):
+        if not path.is_file():
+            raise InputError(name, str(path), "file does not exist")
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    try:
+        ctx.load_cert_chain(cert, key)
+    except ssl.SSLError as exc:
+        raise InputError("tls-cert", str(cert), f"not a usable certificate/key pair ({exc.reason})") from None
+    return ctx
+
+
+def _ssl_client(url: str, ca: Path | None):
+    from aerotraj.errors import InputError
+
+    if not url.startswith("wss://"):
+        if ca is not None:
+            raise InputError("tls-ca", str(ca), "only with a wss:// server URL")
+        return None
+    import ssl
+
+    if ca is not None and not ca.is_file():
+        raise InputError("tls-ca", str(ca), "file does not exist")
+    return ssl.create_default_context(cafile=str(ca) if ca else None)
+
+
+def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: str, duration: float | None):
+    """(frame iterator, frame count or None) of the flight to stream."""
+    from aerotraj.errors import InputError
+
+    if (scene is None) == (replay is None):
+        raise InputError("scene", scene, "give exactly one of --scene or --replay")
+    if replay is not None and plan is not None:
+        raise InputError("plan", str(plan), "only with --scene (a replay flies what was recorded)")
+    if replay is not None:
+        from aerotraj.sim.recording import read_frames
+
+        if not replay.is_file():
+            raise InputError("replay", str(replay), "file does not exist")
+        return read_frames(replay), None
+    from aerotraj.lidar import preset
+    from aerotraj.plan.flightplan import FlightPlan
+    from aerotraj.sim.flight import SimConfig, fly, standin_plan
+    from aerotraj.world.presets import scene_preset
+
+    world = scene_preset(scene)
+    flight_plan = FlightPlan.load(plan) if plan else standin_plan(world)
+    if duration is not None and not duration > 0:
+        raise InputError("duration", duration, "must be > 0 s")
+    flight = fly(world, flight_plan, preset(lidar), config=SimConfig(duration=duration))
+    return flight.frames(), len(flight)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    @friendly_errors
+    def serve(
+        host: str = typer.Option("127.0.0.1", "--host"),
+        port: int = typer.Option(8765, "--port", min=0, max=65535),
+        data: Path = typer.Option(Path("aerotraj-data"), "--data", help="folder: drones.json (hashed tokens), sessions/"),
+        tls_cert: Path = typer.Option(None, "--tls-cert", help="PEM certificate: serve wss://"),
+        tls_key: Path = typer.Option(None, "--tls-key", help="PEM private key of --tls-cert"),
+        add_drone: str = typer.Option(None, "--add-drone", help="register (or re-key) this drone, print its token once, and exit"),
+        max_message_kib: int = typer.Option(4096, "--max-message-kib", min=1, help="largest message accepted"),
+    ):
+        """Run the cloud reconstruction service until Ctrl-C (or register a drone with --add-drone)."""
+        import asyncio
+        import logging
+
+        from aerotraj.cloud.auth import DroneRegistry
+
+        if add_drone is not None:
+            token = DroneRegistry(data / "drones.json").add(add_drone)
+            typer.echo(f"drone {add_drone} registered; its token (shown only now, stored hashed):")
+            typer.echo(token)
+            return
+        ssl_ctx = _ssl_server(tls_cert, tls_key)
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        from aerotraj.cloud.server import CloudService, ServiceConfig
+
+        async def main() -> None:
+            import signal
+
+            stop = asyncio.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):  # stop cleanly: close sessions, finish the logs
+                asyncio.get_running_loop().add_signal_handler(sig, stop.set)
+            service = CloudService(data, ServiceConfig(max_message_bytes=max_message_kib << 10))
+            bound = await service.start(host, port, ssl=ssl_ctx)
+            logging.getLogger("aerotraj.cloud").info("serving %s://%s:%d, data in %s", "wss" if ssl_ctx else "ws", host, bound, data)
+            try:
+                await stop.wait()
+            finally:
+                await service.stop()
+
+        asyncio.run(main())
+        typer.echo("stopped")
+
+    @app.command()
+    @friendly_errors
+    def fly(
+        server: str = typer.Option(..., "--server", help="ws://HOST:PORT or wss://HOST:PORT"),
+        drone: str = typer.Option(..., "--drone"),
+        token_file: Path = typer.Option(..., "--token-file", help="file holding the drone's token"),
+        session: str = typer.Option(..., "--session"),
+        scene: str = typer.Option(None, "--scene", help="scene preset to fly (simulated)"),
+        plan: Path = typer.Option(None, "--plan", help="FlightPlan JSON (default: a stand-in loop)"),
+        replay: Path = typer.Option(None, "--replay", help="stream this recording (flight.mcap) instead"),
+        profile: str = typer.Option("high", "--profile", help="compression profile: lossless, low, medium, high"),
+        lte: bool = typer.Option(False, "--lte", help="emulate an LTE uplink (3.8 Mbps, 50 ms)"),
+        lidar: str = typer.Option("ouster-os1-64", "--lidar"),
+        duration: float = typer.Option(None, "--duration", help="s, stop the simulated flight early"),
+        realtime: bool = typer.Option(True, "--realtime/--as-fast-as-possible", help="pace frames at the LiDAR's rate"),
+        tls_ca: Path = typer.Option(None, "--tls-ca", help="CA/self-signed certificate to trust for wss://"),
+    ):
+        """Fly (or replay), compress and stream each frame to the service; print its commands and summary.
+
+        A return_to_origin command ends the simulated flight there: the frames flown so far are
+        streamed and the session is finished (re-planning is the mission's job)."""
+        import time
+
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+        from aerotraj.cloud.client import ClientError, DroneClient
+        from aerotraj.cloud.netem import LTE
+        from aerotraj.cloud.protocol import frame_message
+        from aerotraj.compress.codec import encode, profile as check_profile
+        from aerotraj.errors import InputError
+
+        check_profile(profile)
+        if not token_file.is_file():
+            raise InputError("token-file", str(token_file), "file does not exist")
+        if not server.startswith(("ws://", "wss://")):
+            raise InputError("server", server, "must start with ws:// or wss://")
+        token = token_file.read_text().strip()
+        ssl_ctx = _ssl_client(server, tls_ca)
+        frames, total = _frames(scene, plan, replay, lidar, duration)
+        console = Console(stderr=True)  # progress and commands; stdout holds only the summary JSON
+        client = DroneClient(server, drone, token, session, ssl=ssl_ctx, link=LTE if lte else None).start()
+        try:
+            if not client.wait_connected(60):
+                raise InputError("server", server, client.failure or "no answer within 60 s")
+            last_seq, t_start = -1, None
+            with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"), console=console) as bar:
+                task = bar.add_task("streaming", total=total, info="")
+                for frame in frames:
+                    captured = time.time()
+                    t0 = time.perf_counter()
+                    payload = encode(frame, profile)
+                    enc_ms = (time.perf_counter() - t0) * 1e3
+                    client.send_frame(frame_message(frame, payload, enc_ms, captured, time.time()))
+                    last_seq = frame.seq
+                    stop = False
+                    for cmd in client.poll_commands():
+                        bar.console.print(f"[yellow]command[/] {cmd.get('cmd')} at frame {cmd.get('seq')}: {cmd.get('reason', '')}")
+                        stop |= cmd.get("cmd") == "return_to_origin"
+                    s = client.stats
+                    bar.update(task, advance=1, info=f"acked {s.acked}, queued {client.backlog}, dropped {s.dropped}")
+                    if stop:
+                        bar.console.print("[yellow]returning to origin: flight ends here[/]")
+                        break
+                    if realtime:
+                        # Pace at the recorded frame times (the simulator can be slower than real time).
+                        if t_start is None:
+                            t_start = time.monotonic() - frame.t
+                        wait = t_start + frame.t - time.monotonic()
+                        if wait > 0:
+                            time.sleep(wait)
+            if last_seq < 0:
+                raise InputError("replay" if replay else "scene", str(replay or scene), "the flight has no frames")
+            console.print(f"flight over after frame {last_seq}; waiting for the model...")
+            try:
+                summary = client.finish(last_seq)
+            except ClientError as exc:
+                raise InputError("server", server, str(exc)) from None
+            for cmd in client.poll_commands():
+                console.print(f"[yellow]command[/] {cmd.get('cmd')} at frame {cmd.get('seq')}: {cmd.get('reason', '')}")
+        finally:
+            client.close()
+        summary.pop("latency_samples_ms", None)  # per-frame lists: the means and p99s above say it
+        s = client.stats
+        summary["client"] = {"sent": s.sent, "acked": s.acked, "dropped": s.dropped, "reconnects": s.reconnects, "bytes_sent": s.bytes_sent}
+        typer.echo(json.dumps(summary, indent=2, default=str))

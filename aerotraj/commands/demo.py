@@ -1,0 +1,77 @@
+"""`aerotraj demo`: the whole mission on a built-in campus (or the user's buildings), with its report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from aerotraj.commands import friendly_errors
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    @friendly_errors
+    def demo(
+        out: Path = typer.Option(Path("runs/demo"), "--out", help="run folder (report.html, model.laz, plans, report.json)"),
+        scene: str = typer.Option("demo-campus", "--scene", help="scene preset name or a GeoJSON file of buildings (OSM tags)"),
+        lidar: str = typer.Option("ouster-os1-64", "--lidar"),
+        density: float = typer.Option(7.5, "--density", help="target points/m² per frame"),
+        distance: float = typer.Option(20.0, "--distance", help="m from every face"),
+        speed: float = typer.Option(1.0, "--speed", help="m/s during model collection"),
+        profile: str = typer.Option("high", "--profile", help="compression profile: lossless, low, medium, high"),
+        stride: int = typer.Option(4, "--stride", help="stream every k-th LiDAR frame (compute budget; 1 = all)"),
+        recon: bool = typer.Option(True, "--recon/--no-recon", help="discover the buildings with a recon flight (else use the scene's)"),
+        recalibrate: bool = typer.Option(True, "--recalibrate/--no-recalibrate"),
+        lte: bool = typer.Option(False, "--lte", help="emulate an LTE uplink (3.8 Mbps, 50 ms)"),
+        seed: int = typer.Option(0, "--seed"),
+    ):
+        """Run a whole AeroTraj mission in simulation: recon, rooftops, plans, streamed collection with
+        drift detection and recalibration, the model and report.html."""
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from aerotraj.compress.codec import profile as check_profile
+        from aerotraj.lidar import preset
+        from aerotraj.mission import MissionConfig, run_demo
+
+        preset(lidar)
+        check_profile(profile)
+        the_scene = _load_scene(scene, seed)
+        config = MissionConfig(lidar=lidar, density=density, distance=distance, speed=speed, profile=profile,
+                               frame_stride=stride, recon=recon, recalibrate=recalibrate, lte=lte, seed=seed)
+        console = Console()
+        console.print(f"[bold]aerotraj demo[/]: {the_scene.name}, {len(the_scene.buildings)} buildings, {lidar}, "
+                      f"{density:g} points/m², {distance:g} m, {speed:g} m/s, profile {profile}, every {stride}. frame -> {out}")
+        with Progress(TextColumn("{task.description:<28}"), BarColumn(), TextColumn("{task.completed}/{task.total} frames"),
+                      TimeElapsedColumn(), console=console, transient=False) as bar:
+            tasks: dict[str, int] = {}
+
+            def progress(phase: str, done: float, total: float) -> None:
+                if phase not in tasks:
+                    tasks[phase] = bar.add_task(phase, total=total)
+                bar.update(tasks[phase], completed=done, total=total)
+
+            report = run_demo(the_scene, config, out, progress)
+        t = report["total"]
+        console.print(f"accuracy {t['accuracy_m']} m, completeness {t['completeness_m']} m, flight {t['flight_time_s']} s, "
+                      f"{t['recalibrations']} recalibrations, uplink {t['uplink_mbps']} Mbps; open {out / 'report.html'}")
+
+
+def _load_scene(scene: str, seed: int):
+    from aerotraj.errors import InputError
+    from aerotraj.world.building import load_buildings
+    from aerotraj.world.presets import SCENE_PRESETS, scene_preset
+    from aerotraj.world.scene import make_scene
+
+    path = Path(scene)
+    if path.suffix.lower() in (".geojson", ".json"):
+        if not path.exists():
+            raise InputError("scene", scene, "file does not exist")
+        buildings = load_buildings(path)
+        if not buildings:
+            raise InputError("scene", scene, "holds no building features")
+        return make_scene(buildings, name=path.stem, seed=seed)
+    if scene not in SCENE_PRESETS:
+        raise InputError("scene", scene, f"neither a .geojson file nor a scene preset ({', '.join(SCENE_PRESETS)})")
+    return scene_preset(scene)

@@ -1,0 +1,272 @@
+"""The mission's products: the merged model (LAZ with CRS, PLY), the plans in every export format,
+report.json with the figures per building and in total, and report.html, one self-contained page
+(pictures embedded as PNG data URIs) a person opens in a browser.
+
+Quality is measured as the paper defines it (aerotraj.model.metrics): accuracy = RMSE model ->
+truth, completeness = RMSE truth -> model, both inside each building's region (the truth holds
+building surfaces only, not terrain or trees).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+TRUTH_SPACING = 0.25  # m between ground-truth samples
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _evaluate(mission, result, truth_all: np.ndarray) -> dict:
+    from aerotraj.model.metrics import building_region, evaluate
+
+    truth_b = next((b for b in mission.scene.buildings if b.name == result.truth_name), None)
+    if truth_b is None or not result.summary.get("points"):
+        return {"accuracy_m": None, "completeness_m": None}
+    model = np.load(result.summary["model_xyz"])
+    model = model[building_region(model, [truth_b])]
+    truth = truth_all[building_region(truth_all, [truth_b], margin=0.5, ground_clearance=0.0)]
+    if len(model) == 0 or len(truth) == 0:
+        return {"accuracy_m": None, "completeness_m": None}
+    q = evaluate(model, truth)
+    return {"accuracy_m": round(q.accuracy.rmse, 4), "completeness_m": round(q.completeness.rmse, 4),
+            "model_points": int(len(model)), "truth_points": int(len(truth)),
+            "accuracy": q.accuracy.to_dict(), "completeness": q.completeness.to_dict()}
+
+
+def _boundaries(mission) -> dict:
+    from aerotraj.recon.metrics import boundary_scores
+
+    if not mission.config.recon:
+        return {}
+    out = {}
+    for b in mission.buildings:
+        truth = next((t for t in mission.scene.buildings if t.name == mission._truth_match(b)), None)
+        if truth is None:
+            continue
+        s = boundary_scores([b.polygon], [truth.polygon])
+        out[b.name] = {"truth": truth.name, **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in s.items()},
+                       "eave_error_m": round(abs(b.height - truth.height), 3), "roof_shape": b.roof_shape, "true_roof_shape": truth.roof_shape}
+    return out
+
+
+def _merged_model(mission):
+    from aerotraj.model.assemble import PointModel
+    from aerotraj.model.io import read_laz
+
+    parts = [read_laz(r.summary["model_laz"], mission.scene.frame)[0] for r in mission.results if r.summary.get("model_laz")]
+    if not parts:
+        return None
+    return PointModel(np.concatenate([p.xyz for p in parts]), np.concatenate([p.gps_time for p in parts]),
+                      np.concatenate([p.session + 100 * k for k, p in enumerate(parts)]).astype(np.uint16),
+                      np.concatenate([p.intensity if p.intensity is not None else np.zeros(len(p.xyz), np.float32) for p in parts]))
+
+
+def _latency(results) -> dict:
+    from aerotraj.cloud.latency import STAGES
+
+    out = {}
+    for stage in STAGES:
+        v = np.concatenate([np.asarray(r.summary.get("latency_samples_ms", {}).get(stage, []), float) for r in results] or [np.zeros(0)])
+        out[stage] = {"mean": round(float(v.mean()), 2) if len(v) else None, "p99": round(float(np.percentile(v, 99)), 2) if len(v) else None}
+    return out
+
+
+def write_products(mission, out: Path, wall_s: float) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from aerotraj.model.io import write_laz, write_ply
+    from aerotraj.plan.export import export_all
+
+    out = Path(out)
+    frame = mission.scene.frame
+    truth_all = mission.scene.truth_points(TRUTH_SPACING)
+    plans_dir = out / "plans"
+    if getattr(mission, "recon_plan", None) is not None:
+        export_all(mission.recon_plan, plans_dir, frame, stem="recon")
+    recon_seg = [s for s in mission.segments if s.kind == "recon"]
+    recon_time = sum(s.t1 - s.t0 for s in recon_seg)
+    recon_share = recon_time / max(1, len(mission.results))
+    rate = mission.spec.rate_hz / mission.config.frame_stride
+    buildings, tot_frames, tot_bytes = [], 0, 0
+    for k, r in enumerate(mission.results):
+        for j, p in enumerate(r.plans):
+            export_all(p, plans_dir, frame, stem=f"building-{k}-{j}-{p.meta.get('kind', 'flight')}")
+        q = _evaluate(mission, r, truth_all)
+        flight = r.flight_time_s + recon_share
+        mbps = r.bytes * 8 / max(r.frames, 1) * rate / 1e6
+        buildings.append({"name": r.name, "truth": r.truth_name, **q, "flight_time_s": round(flight, 1),
+                          "collection_time_s": round(r.flight_time_s, 1), "recalibrations": len(r.recalibrations),
+                          "recalibration_events": r.recalibrations, "uplink_mbps": round(mbps, 3),
+                          "bits_per_frame": round(r.bytes * 8 / max(r.frames, 1)),
+                          "latency_ms": _latency([r]), "planned_length_m": round(r.plans[0].length, 1),
+                          "slam_events": r.summary.get("events", [])})
+        tot_frames += r.frames
+        tot_bytes += r.bytes
+    model = _merged_model(mission)
+    products = {}
+    if model is not None:
+        products["model_laz"] = write_laz(out / "model.laz", model, frame).name
+        products["model_ply"] = write_ply(out / "model.ply", model, color_by_height=True).name
+    accs = [b["accuracy_m"] for b in buildings if b["accuracy_m"] is not None]
+    comps = [b["completeness_m"] for b in buildings if b["completeness_m"] is not None]
+    report = {
+        "scene": mission.scene.name,
+        "config": json.loads(mission.config.model_dump_json()),
+        "lidar": mission.spec.to_dict(),
+        "buildings": buildings,
+        "recon": {"flight_time_s": round(recon_time, 1), **{k: v for k, v in mission.recon_summary.items() if k != "latency_samples_ms"},
+                  "boundaries": _boundaries(mission), "true_buildings": len(mission.scene.buildings)},
+        "total": {
+            "accuracy_m": round(float(np.mean(accs)), 4) if accs else None,
+            "completeness_m": round(float(np.mean(comps)), 4) if comps else None,
+            "worst_accuracy_m": max(accs) if accs else None,
+            "worst_completeness_m": max(comps) if comps else None,
+            "flight_time_s": round(sum(s.t1 - s.t0 for s in mission.segments), 1),
+            "recalibrations": sum(b["recalibrations"] for b in buildings),
+            "uplink_mbps": round(tot_bytes * 8 / max(tot_frames, 1) * rate / 1e6, 3),
+            "uplink_mbps_at_lidar_rate": round(tot_bytes * 8 / max(tot_frames, 1) * mission.spec.rate_hz / 1e6, 3),
+            "streamed_rate_hz": rate,
+            "latency_ms": _latency(mission.results),
+            "wall_time_s": round(wall_s, 1),
+        },
+        "paper": {"accuracy_m": "0.08-0.16", "completeness_m": "0.05-0.09", "uplink_mbps_high": 1.27,
+                  "latency_ms": {"end_to_end": {"mean": 234.0, "p99": 552.1}}},
+        "products": products,
+    }
+    report["html"] = "report.html"
+    (out / "report.html").write_text(_html(mission, report, truth_all, model))
+    tmp = out / "report.json.tmp"
+    tmp.write_text(json.dumps(report, indent=1, default=float))
+    tmp.replace(out / "report.json")
+    return report
+
+
+def _html(mission, report, truth_all, model) -> str:
+    import matplotlib.pyplot as plt
+
+    figs = {}
+    # 1. The area from above: buildings, recon and collection paths, recalibration points.
+    fig, ax = plt.subplots(figsize=(8, 8))
+    for b in mission.scene.buildings:
+        xy = np.vstack([b.footprint, b.footprint[:1]])
+        ax.fill(xy[:, 0], xy[:, 1], color="0.8", zorder=1)
+    for b in mission.buildings:
+        xy = np.vstack([b.footprint, b.footprint[:1]])
+        ax.plot(xy[:, 0], xy[:, 1], color="green", lw=1.5, zorder=3)
+    colours = {"recon": "tab:blue", "collection": "tab:red", "return": "k", "recalibration": "tab:orange"}
+    for s in mission.segments:
+        if len(s.positions):
+            ax.plot(s.positions[:, 0], s.positions[:, 1], color=colours.get(s.kind, "gray"), lw=0.8,
+                    ls="--" if s.kind == "return" else "-", zorder=2)
+    for kind, c in colours.items():
+        ax.plot([], [], color=c, label=kind)
+    for r in mission.results:
+        for e in r.recalibrations:
+            ax.plot(*e["position"][:2], "o", mfc="none", mec="red", ms=12, mew=2, zorder=4)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("Area from above: recon (blue), collection (red), returns (dashed), recalibrations (circles)")
+    figs["area"] = _png(fig)
+    # 2. Drift RMSE per segment over time, with the threshold.
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    rho = mission.config.drift_rho_m
+    for r in mission.results:
+        path = r.summary.get("drift")
+        if path and Path(path).exists():
+            hist = json.loads(Path(path).read_text())
+            if hist:
+                ax.plot([h["t"] for h in hist], [h["max_segment_rmse"] for h in hist], lw=1, label=r.name)
+    if rho is None:
+        from aerotraj.slam.drift import DriftConfig
+
+        rho = DriftConfig().rho_m
+    ax.axhline(rho, color="red", ls="--", label=f"threshold rho = {rho:g} m")
+    ax.set_xlabel("mission time (s)")
+    ax.set_ylabel("worst segment RMSE (m)")
+    ax.legend(fontsize=8)
+    figs["drift"] = _png(fig)
+    # 3. Latency distribution per stage.
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for stage in ("compression", "network", "decompression", "reconstruction", "end_to_end"):
+        v = np.concatenate([np.asarray(r.summary.get("latency_samples_ms", {}).get(stage, []), float) for r in mission.results] or [np.zeros(0)])
+        if len(v):
+            ax.hist(v, bins=60, histtype="step", label=stage, range=(0, max(1.0, np.percentile(v, 99.5))))
+    ax.set_xlabel("ms per frame")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=8)
+    figs["latency"] = _png(fig)
+    # 4. Uplink over time (1 s bins).
+    fig, ax = plt.subplots(figsize=(8, 3))
+    if mission.bandwidth:
+        t, b = np.array(mission.bandwidth).T
+        bins = np.arange(0, t.max() + 2)
+        mbps = np.histogram(t, bins=bins, weights=b * 8)[0] / 1e6
+        ax.plot(bins[:-1], mbps, lw=0.8)
+    ax.axhline(1.27, color="red", ls="--", label="paper's high profile, 1.27 Mbps")
+    ax.set_xlabel("mission time (s)")
+    ax.set_ylabel("uplink (Mbps)")
+    ax.legend(fontsize=8)
+    figs["bandwidth"] = _png(fig)
+    # 5. The model coloured by height next to the ground truth, per building.
+    from aerotraj.model.metrics import building_region
+
+    rows = []
+    rng = np.random.default_rng(0)
+    for r in mission.results:
+        tb = next((b for b in mission.scene.buildings if b.name == r.truth_name), None)
+        if tb is None or not r.summary.get("points"):
+            continue
+        m = np.load(r.summary["model_xyz"])
+        m = m[building_region(m, [tb])]
+        g = truth_all[building_region(truth_all, [tb], margin=0.5, ground_clearance=0.0)]
+        fig = plt.figure(figsize=(10, 4.5))
+        for i, (pts, title) in enumerate(((m, f"model ({r.name})"), (g, f"ground truth ({tb.name})"))):
+            ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+            if len(pts):
+                pts = pts[rng.choice(len(pts), min(len(pts), 40000), replace=False)]
+                ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], c=pts[:, 2], s=0.2, cmap="viridis")
+            ax.set_title(title)
+            ax.set_box_aspect((1, 1, 0.5))
+        rows.append(_png(fig))
+    t = report["total"]
+    table = "".join(
+        f"<tr><td>{html.escape(b['name'])}</td><td>{html.escape(str(b['truth']))}</td><td>{b['accuracy_m']}</td><td>{b['completeness_m']}</td>"
+        f"<td>{b['flight_time_s']}</td><td>{b['recalibrations']}</td><td>{b['uplink_mbps']}</td>"
+        f"<td>{b['latency_ms']['end_to_end']['mean']} / {b['latency_ms']['end_to_end']['p99']}</td></tr>"
+        for b in report["buildings"])
+    views = "".join(f'<img alt="model vs truth" src="{src}">' for src in rows)
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>aerotraj mission report: {html.escape(report['scene'])}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}} table{{border-collapse:collapse}}
+td,th{{border:1px solid #bbb;padding:4px 8px;text-align:right}} img{{max-width:100%;display:block;margin:1em 0}}</style></head>
+<body><h1>aerotraj mission report</h1>
+<p>Scene <b>{html.escape(report['scene'])}</b>, LiDAR {html.escape(report['lidar']['name'])}, target density {report['config']['density']} points/m² per frame,
+{report['config']['distance']} m from the surfaces at {report['config']['speed']} m/s, compression profile {html.escape(report['config']['profile'])}.
+Found {report['recon'].get('buildings', len(report['buildings']))} of {report['recon']['true_buildings']} buildings.</p>
+<h2>Results</h2>
+<table><tr><th>building</th><th>truth</th><th>accuracy (m)</th><th>completeness (m)</th><th>flight (s)</th><th>recalibrations</th><th>uplink (Mbps)</th><th>end-to-end latency mean / p99 (ms)</th></tr>
+{table}
+<tr><th>total</th><th></th><th>{t['accuracy_m']}</th><th>{t['completeness_m']}</th><th>{t['flight_time_s']}</th><th>{t['recalibrations']}</th><th>{t['uplink_mbps']}</th><th>{t['latency_ms']['end_to_end']['mean']} / {t['latency_ms']['end_to_end']['p99']}</th></tr></table>
+<p>Paper (AirSim, six buildings): accuracy 0.08-0.16 m, completeness 0.05-0.09 m; end-to-end latency 234 ms mean, 552 ms p99 over LTE.</p>
+<h2>Area and flights</h2><img alt="area" src="{figs['area']}">
+<h2>Drift detection</h2><img alt="drift" src="{figs['drift']}">
+<h2>Latency per stage</h2><img alt="latency" src="{figs['latency']}">
+<h2>Uplink</h2><img alt="bandwidth" src="{figs['bandwidth']}">
+<h2>Models (coloured by height) and ground truth</h2>{views}
+</body></html>"""
