@@ -39,6 +39,7 @@ class MissionConfig(BaseModel):
     recon_profile: str = "high"
     frame_stride: int = Field(1, ge=1)
     recon_stride: int = Field(5, ge=1)  # recon tolerates 1 Hz (paper); 2 Hz by default
+    recon_density: float = Field(3.0, gt=0, description="points/m² per frame on the roofs; sets the recon line spacing")
     recon: bool = True  # False: plan on the scene's true buildings
     recalibrate: bool = True
     positioning: Literal["slam", "gps"] = "slam"
@@ -194,7 +195,7 @@ class Mission:
 
         nominal = max(b.top - b.base for b in self.scene.buildings)
         ground = float(np.median([b.base for b in self.scene.buildings]))
-        plan = plan_recon(self.scene.buildings, self.spec, nominal_roof_height=nominal, ground=ground,
+        plan = plan_recon(self.scene.buildings, self.spec, nominal_roof_height=nominal, ground=ground, density=self.config.recon_density,
                           origin=self.scene.origin + np.array([0, 0, 0.5]), max_duration=self.config.battery_s)
         self.recon_plan = plan
         client = self._client(service, "recon", "recon", self._mission_settings())
