@@ -19,8 +19,6 @@ from aerotraj.recon.metrics import boundary_points, boundary_scores  # noqa: E40
 from aerotraj.recon.pipeline import EMPTY_MESSAGE, ReconConfig, plot, recon_cloud, write_geojson  # noqa: E402
 
 AUTZEN = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "autzen_trim.las"
-if not AUTZEN.exists():
-    AUTZEN = Path("/work/shared/testdata/autzen_trim.las")
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from aerotraj.errors import InputError
 from aerotraj.plan.tsp import benchmark_tsp, solve_tsp
 from aerotraj.plan.tsplib import read_tsplib
 
-TSPLIB = Path("/work/shared/testdata/tsplib")
+TSPLIB = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "tsplib"
 
 
 def _points(n: int, seed: int) -> np.ndarray:
