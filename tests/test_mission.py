@@ -12,11 +12,16 @@ from aerotraj.mission import MissionConfig, run_demo
 from aerotraj.world.presets import scene_preset
 
 
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mission") / "run"
+    report = run_demo(scene_preset("pyramidal"), MissionConfig(frame_stride=8, recon=False), out)
+    return out, report
+
+
 @pytest.mark.slow
-def test_demo_on_one_building_writes_every_product(tmp_path):
-    scene = scene_preset("pyramidal")
-    out = tmp_path / "run"
-    report = run_demo(scene, MissionConfig(frame_stride=8, recon=False), out)
+def test_demo_on_one_building_writes_every_product(demo_run):
+    out, report = demo_run
     for name in ("report.json", "report.html", "model.laz", "model.ply"):
         assert (out / name).exists(), name
     assert not (out / ".work").exists()
@@ -60,3 +65,31 @@ def test_demo_cli_reports_bad_input_in_one_line(tmp_path):
     assert result.exit_code == 2
     assert "scene" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "run" / "report.json").exists()
+
+
+def render_headless(html_path, png_path):
+    """Screenshot a page with headless Chromium; returns Chromium's console output."""
+    import shutil
+    import subprocess
+
+    exe = shutil.which("chromium")
+    assert exe, "chromium is installed by bin/test"
+    proc = subprocess.run(
+        [exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", f"--user-data-dir={png_path.parent / 'chromium-profile'}",
+         "--enable-logging=stderr", "--v=0", "--window-size=1200,3000", f"--screenshot={png_path}", html_path.resolve().as_uri()],
+        capture_output=True, text=True, timeout=120)
+    return proc.stdout + proc.stderr
+
+
+@pytest.mark.slow
+def test_report_renders_in_headless_chromium(demo_run, tmp_path):
+    out, _ = demo_run
+    shot = tmp_path / "report.png"
+    log = render_headless(out / "report.html", shot)
+    assert shot.exists() and shot.stat().st_size > 20_000, log[-2000:]
+    assert "Uncaught" not in log and "ERR_FILE_NOT_FOUND" not in log, log[-2000:]
+    from PIL import Image
+
+    img = np.asarray(Image.open(shot).convert("L"), float)
+    assert img.std() > 10  # not a blank page

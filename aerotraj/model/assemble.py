@@ -8,10 +8,12 @@ voxel that a surface crosses keeps at least `density` points per m² of that sur
 points it had. Only voxels over the cap lose points; sparse regions are never thinned.
 
 Non-finite points (NaN / inf in the sensor frame or after the pose) are skipped and counted; a frame
-with a non-finite or non-rigid pose is skipped whole. Per-voxel counts are dense uint8 blocks of
-16³ voxels behind a dict of blocks, written here because no library offers an incremental capped
-voxel filter (Open3D's voxel_down_sample keeps one averaged point per voxel and is not incremental;
-a dict per voxel, and Open3D's core HashMap, measured 3-5x slower per frame).
+with a non-finite or non-rigid pose is skipped whole. Per-voxel counts live in an open-addressing
+hash table held in two NumPy arrays (int64 keys, uint8 counts; linear probing of all of a frame's
+keys at once), written here because no library offers an incremental capped voxel filter (Open3D's
+voxel_down_sample keeps one averaged point per voxel and is not incremental; a Python dict per voxel
+and Open3D's core HashMap measured 3-5x slower per frame, dense 16³ count blocks behind a dict of
+blocks, thousands of dict look-ups per 40,000-point frame, 2.5-3x slower).
 """
 
 from __future__ import annotations
@@ -23,10 +25,9 @@ import numpy as np
 
 from aerotraj.errors import require
 
-_BLOCK = 4  # log2 of a count block's edge in voxels: 16³ voxels, 4 KiB of uint8 counts
+_BLOCK = 4  # keys are block-major over blocks of 16³ voxels (log2 of the block edge)
 _BITS = 17  # per axis for the block index: ±2^16 blocks (±52 km at 0.05 m voxels)
 _OFF = 1 << (_BITS - 1)
-_LOCAL = (1 << (3 * _BLOCK)) - 1
 
 
 @dataclass
@@ -84,30 +85,80 @@ def _cap_ranks(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
 
 
 class _VoxelCounts:
-    """Points kept per voxel, as dense uint8 blocks of 16³ voxels found through a dict of blocks:
-    Python work per frame is per block touched (~100), not per voxel (~30,000)."""
+    """Points kept per voxel in an open-addressing hash table (voxel key -> uint8 count), probed
+    for all of a frame's points at once: Python work per frame is per probe round (a few tens),
+    not per voxel or block."""
+
+    _EMPTY = -1  # keys are non-negative (see _pack)
+    _MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * 2^64/phi
 
     def __init__(self, cap: int):
         self.cap = cap
-        self.slot: dict[int, int] = {}
-        self.counts = np.zeros((64, _LOCAL + 1), dtype=np.uint8)
+        self.used = 0
+        self._alloc(1 << 16)
+
+    def _alloc(self, size: int) -> None:
+        self.bits = size.bit_length() - 1
+        self.keys = np.full(size, self._EMPTY, dtype=np.int64)
+        self.counts = np.zeros(size, dtype=np.uint8)
+
+    def _slots(self, keys: np.ndarray) -> np.ndarray:
+        """Each key's slot, claiming empty slots for new keys (linear probing, all keys per round).
+
+        Keys that race for one empty slot all write it; one wins and the rest, like any key that
+        meets another key, move to the next slot. Slots are never freed, so this is exact."""
+        mask = len(self.keys) - 1
+        slot = ((keys.view(np.uint64) * self._MUL) >> np.uint64(64 - self.bits)).astype(np.int64)
+        h, k, todo = slot, keys, None  # round one works on all keys in place
+        while len(h):
+            cur = self.keys[h]
+            empty = np.flatnonzero(cur == self._EMPTY)
+            if len(empty):
+                self.keys[h[empty]] = k[empty]
+                cur[empty] = self.keys[h[empty]]
+            miss = np.flatnonzero(cur != k)
+            if todo is not None:
+                hit = np.ones(len(h), dtype=bool)
+                hit[miss] = False
+                slot[todo[hit]] = h[hit]
+            todo = miss if todo is None else todo[miss]
+            h, k = (h[miss] + 1) & mask, k[miss]
+        return slot
+
+    def _reserve(self, extra: int) -> None:
+        """Keep the load under 1/2 even if all `extra` keys are new, so probe runs stay short."""
+        if 2 * (self.used + extra) <= len(self.keys):
+            return
+        full = self.keys != self._EMPTY
+        old_keys, old_counts = self.keys[full], self.counts[full]
+        size = len(self.keys)
+        while 2 * (self.used + extra) > size:
+            size *= 2
+        self._alloc(size)
+        self.counts[self._slots(old_keys)] = old_counts
 
     def admit(self, keys: np.ndarray) -> np.ndarray:
         """Mask of the points (by key, in arrival order) that still fit under the cap; counts them."""
-        rank, inverse, uniq, n = _cap_ranks(keys)
-        blocks = uniq >> (3 * _BLOCK)
-        first = np.flatnonzero(np.concatenate([[True], blocks[1:] != blocks[:-1]]))
-        slots = np.array([self.slot.setdefault(b, len(self.slot)) for b in blocks[first].tolist()], dtype=np.int64)
-        if len(self.slot) > len(self.counts):
-            grown = np.zeros((2 * len(self.slot), _LOCAL + 1), dtype=np.uint8)
-            grown[: len(self.counts)] = self.counts
-            self.counts = grown
-        row = np.repeat(slots, np.diff(np.append(first, len(uniq))))
-        col = uniq & _LOCAL
-        have = self.counts[row, col].astype(np.int64)
+        self._reserve(len(keys))
+        slot = self._slots(keys)
+        # Group by slot in arrival order: slot * n + index is unique, so a plain value sort (4x
+        # faster than a stable argsort) does it, while the product fits in int64.
+        n = len(keys)
+        if n * len(self.keys) < 1 << 62:
+            order = np.sort(slot * n + np.arange(n)) % n
+        else:
+            order = np.argsort(slot, kind="stable")
+        ss = slot[order]
+        start = np.flatnonzero(np.concatenate([[True], ss[1:] != ss[:-1]]))
+        per = np.diff(np.append(start, n))
+        voxel = ss[start]
+        have = self.counts[voxel].astype(np.int64)
+        self.used += int(np.count_nonzero(have == 0))  # every voxel in the table keeps >= 1 point
         room = np.maximum(self.cap - have, 0)
-        self.counts[row, col] = have + np.minimum(n, room)
-        return rank < room[inverse]
+        self.counts[voxel] += np.minimum(per, room).astype(np.uint8)
+        keep = np.empty(n, dtype=bool)
+        keep[order] = np.arange(n) - np.repeat(start, per) < np.repeat(room, per)
+        return keep
 
 
 class ModelAssembler:
@@ -141,21 +192,29 @@ class ModelAssembler:
             self.stats.points_in += len(pts)
             return 0
         self.stats.points_in += len(pts)
-        ok = np.isfinite(pts).all(axis=1)
-        world = np.where(ok[:, None], pts, 0.0) @ T[:3, :3].T + T[:3, 3]
-        ok &= (np.abs(world) < ((_OFF - 1) << _BLOCK) * self.voxel_size).all(axis=1)  # inside the key range
-        self.stats.points_nonfinite += int((~ok).sum())
+        reach = ((_OFF - 1) << _BLOCK) * self.voxel_size  # the key range
+        # Fast path, whole-array reductions only: a NaN / inf anywhere makes the sum non-finite.
+        world = pts @ T[:3, :3].T + T[:3, 3] if np.isfinite(pts.sum()) else None
+        if world is not None and np.abs(world).max() < reach:
+            ok = None
+        else:
+            ok = np.isfinite(pts).all(axis=1)
+            world = np.where(ok[:, None], pts, 0.0) @ T[:3, :3].T + T[:3, 3]
+            ok &= (np.abs(world) < reach).all(axis=1)
+            self.stats.points_nonfinite += len(ok) - int(np.count_nonzero(ok))
         inten = None if intensity is None else np.asarray(intensity, dtype=np.float32).reshape(-1)
         if inten is not None:
             require(len(inten) == len(pts), "intensity", inten.shape, f"need one value per point ({len(pts)})")
-            ok &= np.isfinite(inten)
+            if not np.isfinite(inten.sum()):
+                ok = np.isfinite(inten) if ok is None else ok & np.isfinite(inten)
             self._any_intensity = True
-        world = world[ok]
-        inten = None if inten is None else inten[ok]
+        if ok is not None:
+            world = world[ok]
+            inten = None if inten is None else inten[ok]
         s = self._sessions.setdefault(int(session), _Session())
         if self.cap is not None and len(world):
             keep = self._thin(world, s)
-            self.stats.points_thinned += int((~keep).sum())
+            self.stats.points_thinned += len(keep) - int(np.count_nonzero(keep))
             world = world[keep]
             inten = None if inten is None else inten[keep]
         if len(world):
