@@ -125,9 +125,15 @@ class Mission:
         t_local = 0.0
         positions, nbytes, sent = [], 0, 0
         command = None
+        prev_t = None
         for k in range(0, n, stride):
             frame, _ = flight.simulate(k)
-            t_local = float(frame.t)
+            if prev_t is not None:
+                # A simulated frame holds the IMU samples since the previous *simulated* frame; with
+                # a stride the odometry needs all of those since the previous streamed one.
+                times = flight.imu[:, 0]
+                frame.imu = flight.imu[np.searchsorted(times, prev_t, side="right"):np.searchsorted(times, frame.t, side="right")]
+            t_local = prev_t = float(frame.t)
             self._shift_times(frame, self.clock)
             frame.seq = self.seq
             session = slam_session + int(flight.motion.tour[int(flight.motion.index(t_local))])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-TRUTH_SPACING = 0.25  # m between ground-truth samples
+TRUTH_SPACING = 0.05  # m between ground-truth samples: nearest-sample distances on a grid of spacing s add s/sqrt(6) RMS, so it must be fine
 
 
 def _png(fig) -> str:

@@ -137,3 +137,45 @@ def test_config_round_trips_through_json(tmp_path):
         OdometryConfig.load(tmp_path / "bad.json")
     with pytest.raises(InputError):
         OdometryConfig.load(tmp_path / "missing.json")
+
+
+@pytest.fixture(scope="module")
+def roof_flight():
+    """16 s over small-rect's roof with the roof tour's mount: spin axis horizontal (along x, across
+    the flight), azimuth zero pointing down, 20 m above the roof; a leg across the axis, a stop,
+    and a leg along it."""
+    from aerotraj.lidar import preset
+    from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
+    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.world.presets import scene_preset
+
+    world = scene_preset("small-rect")
+    top = world.buildings[0].top
+    wp = np.array([[-10.0, -12.0, top + 20], [-10.0, 0.0, top + 20], [-2.0, 0.0, top + 20]])
+    tour = SubTour("roof", "roof", 0, 2, spin_axis=(-1.0, 0.0, 0.0), azimuth_zero=(0.0, 0.0, -1.0))
+    plan = FlightPlan(wp, [Segment("roof", "perpendicular"), Segment("roof", "parallel")], [tour], speed=1.0)
+    # 17 s simulated, 16 s used: the motion's finite differences are not physical at a cut-off end.
+    return fly(world, plan, preset("ouster-os1-64"), seed=5, config=SimConfig(duration=17.0, nthreads=1))
+
+
+@pytest.mark.parametrize("stride", [1, 4])
+def test_tracks_a_roof_mount_flight(roof_flight, stride):
+    # Streamed every `stride`-th frame (0.4 s gaps at 4) with all IMU samples since the last one.
+    ks = range(0, 161, stride)
+    frames = [roof_flight.simulate(k)[0] for k in ks]
+    imu_t = roof_flight.imu[:, 0]
+    for prev, f in zip(frames, frames[1:]):
+        f.imu = roof_flight.imu[(imu_t > prev.t) & (imu_t <= f.t)]
+    assert not np.allclose(frames[0].mount[:3, 2], [0, 0, 1])  # really the roof mount
+    odo = Odometry(start_pose=frames[0].pose_true)
+    _run(odo, frames)
+    est = odo.trajectory
+    truth = np.array([f.pose_true for f in frames])
+    assert np.linalg.norm(truth[-1, :3, 3] - truth[0, :3, 3]) > 10  # it flew
+    err = np.linalg.norm(est.positions - truth[:, :3, 3], axis=1)
+    # The flat roof leaves the spin axis (x) to the roof's edges and the IMU: a few cm of jitter.
+    assert np.sqrt(np.mean(err**2)) < 0.05 and err.max() < 0.12, err
+    R_err = np.einsum("nji,njk->nik", truth[:, :3, :3], est.poses[:, :3, :3])
+    angle = np.degrees(np.arccos(np.clip((np.trace(R_err, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert angle.max() < 0.3, angle.max()
+    assert odo.stats["registered"] == len(frames) - 1

@@ -12,6 +12,12 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
 * **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
   (through the body <- sensor mount), velocity from the previous estimate propagated with the
   gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
+  A frame must carry every IMU sample since the previous frame it follows (a streamer that skips
+  frames concatenates them). The gyro's bias is estimated online from the rotation each
+  registration adds to the gyro's (a 0.002 rad/s turn-on bias alone tilts the prediction by
+  degrees in a minute); the prior's sigmas grow in proportion to gaps longer than `prior_dt`
+  (bias and velocity errors grow with the gap), so sparse streams (every 4th or 8th frame) are
+  not held to a stale prediction.
 * **Fusion** of registration and prior: small_gicp returns the Gauss-Newton Hessian H of the GICP
   cost at its solution (6x6, [rotation, translation], right perturbation T exp(delta)). The prior
   enters as a Gaussian on the same perturbation, and one information-weighted step
@@ -60,12 +66,15 @@ class OdometryConfig(BaseModel):
     min_range: float = Field(1.0, ge=0, description="returns closer than this are the drone itself")
     max_range: float = Field(100.0, gt=0)
     min_points: int = Field(200, ge=10, description="fewer registrable points than this: use the motion prior")
-    keyframe_distance: float = Field(2.0, gt=0)
+    keyframe_distance: float = Field(5.0, gt=0)
     keyframe_angle: float = Field(0.17, gt=0)
     local_map_keyframes: int = Field(10, ge=1)
     registration_information_scale: float = Field(0.02, gt=0, description="scale from small_gicp's H to information (1/m², 1/rad²)")
-    prior_sigma_translation: float = Field(0.02, gt=0, description="1-sigma of the predicted translation per frame")
-    prior_sigma_rotation: float = Field(0.002, gt=0, description="1-sigma of the gyro-predicted rotation per frame")
+    prior_sigma_translation: float = Field(0.05, gt=0, description="1-sigma of the predicted translation over `prior_dt`")
+    prior_sigma_rotation: float = Field(0.002, gt=0, description="1-sigma of the gyro-predicted rotation over `prior_dt`")
+    prior_dt: float = Field(0.1, gt=0, description="frame gap the prior sigmas hold for; they grow in proportion to longer gaps")
+    gyro_bias_gain: float = Field(0.1, ge=0, le=1, description="weight of each registered frame's rotation innovation in the gyro bias estimate")
+    max_gyro_bias: float = Field(0.05, ge=0, description="rad/s per axis; the bias estimate is held within it (a bad registration cannot run it away)")
     velocity_gain: float = Field(0.3, gt=0, le=1, description="weight of the measured velocity against the IMU-propagated one")
     commanded_velocity_weight: float = Field(0.0, ge=0, le=1, description="weight of the plan's commanded velocity in the prediction")
     max_correction: float = Field(1.0, gt=0, description="a registration moving the pose further than this from the prior is rejected")
@@ -121,6 +130,7 @@ class Odometry:
         self._sessions: list[int] = []
         self._session = -1
         self._last_t = -np.inf
+        self._gyro_bias = np.zeros(3)  # body frame, rad/s; the IMU is the same across sessions
         self.start_session(np.eye(4) if start_pose is None else start_pose)
 
     # ---- sessions ----------------------------------------------------------------------------
@@ -180,7 +190,7 @@ class Odometry:
             predicted, velocity = self._pose, self._velocity
         else:
             predicted, velocity = self._predict(frame, dt_motion, mount_R)
-        pose = self._correct(points, predicted) if len(points) >= self.config.min_points else None
+        pose = self._correct(points, predicted, dt_motion) if len(points) >= self.config.min_points else None
         if pose is None:
             if len(points) < self.config.min_points:
                 self.stats["prior_only"] += 1
@@ -188,6 +198,8 @@ class Odometry:
             pose = predicted
         else:
             self.stats["registered"] += 1
+            if dt_motion > 0 and not self._fresh_session:
+                self._update_gyro_bias(predicted, pose, mount_R, dt_motion)
         if not np.isfinite(pose).all():  # cannot happen with finite inputs; keep the promise anyway
             pose = self._pose
         if dt_motion > 0 and not self._fresh_session:  # a session's first pose is given, not measured
@@ -230,7 +242,7 @@ class Odometry:
                 acc = R @ np.array([ax, ay, az]) + GRAVITY
                 position += velocity * h + 0.5 * acc * h * h
                 velocity = velocity + acc * h
-                R = R @ Rotation.from_rotvec(np.array([gx, gy, gz]) * h).as_matrix()
+                R = R @ Rotation.from_rotvec((np.array([gx, gy, gz]) - self._gyro_bias) * h).as_matrix()
             R_ws_new = R @ mount_R
         else:
             position += velocity * dt
@@ -245,6 +257,14 @@ class Odometry:
         T[:3, :3], T[:3, 3] = R_ws_new, position
         return T, velocity
 
+    def _update_gyro_bias(self, predicted: np.ndarray, pose: np.ndarray, mount_R: np.ndarray, dt: float) -> None:
+        """The rotation the registration found beyond the gyro's, per second, is (minus) the gyro's
+        remaining bias: R_pred = R exp(b dt) in the body frame, whose rotation vector is mount @ the
+        sensor frame's. Without it a 0.002 rad/s turn-on bias tilts the prediction by degrees."""
+        innovation = mount_R @ Rotation.from_matrix(predicted[:3, :3].T @ pose[:3, :3]).as_rotvec()
+        bound = self.config.max_gyro_bias
+        self._gyro_bias = np.clip(self._gyro_bias - self.config.gyro_bias_gain * innovation / dt, -bound, bound)
+
     def _commanded_velocity(self, frame: Frame) -> np.ndarray | None:
         if self.plan is None or not 0 <= frame.leg < len(self.plan.waypoints) - 1:
             return None
@@ -252,7 +272,7 @@ class Odometry:
         n = np.linalg.norm(b - a)
         return (b - a) / n * self.plan.tour_of_leg(frame.leg).speed if n > 0 else np.zeros(3)
 
-    def _correct(self, points: np.ndarray, predicted: np.ndarray) -> np.ndarray | None:
+    def _correct(self, points: np.ndarray, predicted: np.ndarray, dt: float) -> np.ndarray | None:
         """Register the scan to the local map from the prediction; fuse with the prior. None: no usable result."""
         if self._target is None:
             return None
@@ -280,7 +300,8 @@ class Odometry:
             self.stats["registration_rejected"] += 1
             log.warning("registration moved %.2f m from the prior; rejected", np.linalg.norm(delta_prior[3:]))
             return None
-        P = np.diag([c.prior_sigma_rotation**-2] * 3 + [c.prior_sigma_translation**-2] * 3)
+        grow = max(dt / c.prior_dt, 1.0)  # bias and velocity errors grow with the gap
+        P = np.diag([(grow * c.prior_sigma_rotation) ** -2] * 3 + [(grow * c.prior_sigma_translation) ** -2] * 3)
         delta = np.linalg.solve(c.registration_information_scale * H + P, P @ delta_prior)
         return _compose(T_reg, delta)
 
