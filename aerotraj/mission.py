@@ -106,7 +106,7 @@ class Mission:
         self.progress = progress or (lambda phase, done, total: None)
         self.segments: list[FlownSegment] = []
         self.clock = 0.0  # mission time (s) at the start of the next flight
-        self.seq = 0
+        self.seq = 0  # next frame's sequence number in the current cloud session
         self.flight_index = 0
         self.bandwidth: list[tuple[float, int]] = []  # (mission t, payload bytes)
         self.recon_summary: dict = {}
@@ -182,6 +182,8 @@ class Mission:
     def _client(self, service, session: str, kind: str, mission: dict):
         from aerotraj.cloud.client import DroneClient
         from aerotraj.cloud.netem import LTE
+
+        self.seq = 0  # sequence numbers count per cloud session
 
         return DroneClient(service.url, "aerotraj-drone", service.token, session, link=LTE if self.config.lte else None,
                            kind=kind, mission=mission).start()
