@@ -58,7 +58,7 @@ class OdometryConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    downsampling_resolution: float = Field(1.0, gt=0, description="voxel size of the scan used for registration")
+    downsampling_resolution: float = Field(0.5, gt=0, description="voxel size of the scan used for registration (0.5: small buildings keep enough structure; 1.0 drifted 0.9 m around an 8 m house)")
     map_resolution: float = Field(0.5, gt=0, description="voxel size of the local map")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
     max_correspondence_distance: float = Field(1.0, gt=0)
