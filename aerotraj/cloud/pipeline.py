@@ -23,13 +23,13 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from aerotraj.frame import Frame, GpsFix
-from aerotraj.geo import LocalFrame
+from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.slam.drift import DriftConfig
 from aerotraj.slam.odometry import OdometryConfig
 
 
 class PipelineConfig(BaseModel):
-    origin: tuple[float, float, float] = (34.0205, -118.2856, 60.0)  # lat, lon, alt of the mission frame
+    origin: tuple[float, float, float] = (DEFAULT_ORIGIN.lat0, DEFAULT_ORIGIN.lon0, DEFAULT_ORIGIN.alt0)  # mission frame: lat, lon, alt
     density: float = Field(7.5, gt=0)
     voxel_size: float = Field(0.1, gt=0, description="model thinning voxel (m); the cap keeps the target density")
     model_max_range: float = Field(60.0, gt=0, description="returns farther than this stay out of the model (sparse, far from the building)")
