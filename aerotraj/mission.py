@@ -281,14 +281,14 @@ class Mission:
                 best, name = a, b.name
         return name
 
-    def run(self) -> dict:
+    def run(self) -> None:
+        """Recon (or the scene's buildings), then collection per building; results on `self`."""
         self.dir.mkdir(parents=True, exist_ok=True)
         with LocalService(self.dir / "cloud") as service:
             t0 = time.time()
             self.buildings = self.recon(service) if self.config.recon else list(self.scene.buildings)
             self.recon_wall_s = time.time() - t0
             self.results = [self.collect(service, b, i) for i, b in enumerate(self.buildings)]
-        return {"buildings": len(self.results)}
 
 
 def run_demo(scene, config: MissionConfig, out: Path, progress=None) -> dict:

@@ -29,17 +29,25 @@ def _png(fig) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
 
 
-def _evaluate(mission, result, truth_all: np.ndarray) -> dict:
-    from aerotraj.model.metrics import building_region, evaluate
+def _crop(mission, result, truth_all: np.ndarray):
+    """(true building, model points, truth points) inside that building's region, or None."""
+    from aerotraj.model.metrics import building_region
 
     truth_b = next((b for b in mission.scene.buildings if b.name == result.truth_name), None)
     if truth_b is None or not result.summary.get("points"):
-        return {"accuracy_m": None, "completeness_m": None}
+        return None
     model = np.load(result.summary["model_xyz"])
     model = model[building_region(model, [truth_b])]
     truth = truth_all[building_region(truth_all, [truth_b], margin=0.5, ground_clearance=0.0)]
-    if len(model) == 0 or len(truth) == 0:
+    return truth_b, model, truth
+
+
+def _evaluate(crop) -> dict:
+    from aerotraj.model.metrics import evaluate
+
+    if crop is None or len(crop[1]) == 0 or len(crop[2]) == 0:
         return {"accuracy_m": None, "completeness_m": None}
+    _, model, truth = crop
     q = evaluate(model, truth)
     return {"accuracy_m": round(q.accuracy.rmse, 4), "completeness_m": round(q.completeness.rmse, 4),
             "model_points": int(len(model)), "truth_points": int(len(truth)),
@@ -101,11 +109,12 @@ def write_products(mission, out: Path, wall_s: float) -> dict:
     recon_time = sum(s.t1 - s.t0 for s in recon_seg)
     recon_share = recon_time / max(1, len(mission.results))
     rate = mission.spec.rate_hz / mission.config.frame_stride
-    buildings, tot_frames, tot_bytes = [], 0, 0
+    buildings, tot_frames, tot_bytes, crops = [], 0, 0, {}
     for k, r in enumerate(mission.results):
         for j, p in enumerate(r.plans):
             export_all(p, plans_dir, frame, stem=f"building-{k}-{j}-{p.meta.get('kind', 'flight')}")
-        q = _evaluate(mission, r, truth_all)
+        crops[r.name] = _crop(mission, r, truth_all)
+        q = _evaluate(crops[r.name])
         flight = r.flight_time_s + recon_share
         mbps = r.bytes * 8 / max(r.frames, 1) * rate / 1e6
         buildings.append({"name": r.name, "truth": r.truth_name, **q, "flight_time_s": round(flight, 1),
@@ -148,14 +157,14 @@ def write_products(mission, out: Path, wall_s: float) -> dict:
         "products": products,
     }
     report["html"] = "report.html"
-    (out / "report.html").write_text(_html(mission, report, truth_all, model))
+    (out / "report.html").write_text(_html(mission, report, crops))
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=1, default=float))
     tmp.replace(out / "report.json")
     return report
 
 
-def _html(mission, report, truth_all, model) -> str:
+def _html(mission, report, crops: dict) -> str:
     import matplotlib.pyplot as plt
 
     figs = {}
@@ -224,17 +233,12 @@ def _html(mission, report, truth_all, model) -> str:
     ax.legend(fontsize=8)
     figs["bandwidth"] = _png(fig)
     # 5. The model coloured by height next to the ground truth, per building.
-    from aerotraj.model.metrics import building_region
-
     rows = []
     rng = np.random.default_rng(0)
     for r in mission.results:
-        tb = next((b for b in mission.scene.buildings if b.name == r.truth_name), None)
-        if tb is None or not r.summary.get("points"):
+        if crops.get(r.name) is None:
             continue
-        m = np.load(r.summary["model_xyz"])
-        m = m[building_region(m, [tb])]
-        g = truth_all[building_region(truth_all, [tb], margin=0.5, ground_clearance=0.0)]
+        tb, m, g = crops[r.name]
         fig = plt.figure(figsize=(10, 4.5))
         for i, (pts, title) in enumerate(((m, f"model ({r.name})"), (g, f"ground truth ({tb.name})"))):
             ax = fig.add_subplot(1, 2, i + 1, projection="3d")
