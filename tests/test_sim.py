@@ -253,3 +253,16 @@ def test_standin_loop_keeps_its_distance_from_the_walls(name):
     assert min(d) == pytest.approx(20.0, abs=0.01) and max(d) <= 20.0 * math.sqrt(2) + 0.01
     np.testing.assert_allclose(loop[:, 2], b.base + b.height / 2)
     assert np.allclose(plan.waypoints[0], plan.waypoints[-1]) and plan.parallel_fraction() == 1.0
+
+
+def test_a_flight_stopped_early_is_the_prefix_of_the_whole_one():
+    plan = loop_plan()
+    whole = simulate_motion(plan, KinematicsConfig(), np.random.default_rng(5))
+    cut = simulate_motion(plan, KinematicsConfig(), np.random.default_rng(5), duration=20.0)
+    assert cut.duration == pytest.approx(20.0)
+    n = len(cut.t)
+    np.testing.assert_array_equal(cut.position, whole.position[:n])
+    np.testing.assert_array_equal(cut.rotation, whole.rotation[:n])
+    # No phantom stop at the cut: the true gyro stays as calm at the end as in mid-flight.
+    gyro = np.linalg.norm(true_imu(cut)[:, 4:7], axis=1)
+    assert gyro[-50:].max() < 0.5

@@ -119,7 +119,7 @@ def _stops(plan: FlightPlan, corner_deg: float) -> list[int]:
     return stops
 
 
-def _arc_length_profile(plan: FlightPlan, cfg: KinematicsConfig, rate: float, duration: float | None):
+def _arc_length_profile(plan: FlightPlan, cfg: KinematicsConfig, rate: float):
     """Arc length s(t) on the grid (trapezoids between stops, dwell at each stop) and the leg flown."""
     cum = np.concatenate([[0.0], np.cumsum(plan.leg_lengths)])
     stops = _stops(plan, cfg.corner_deg)
@@ -141,8 +141,6 @@ def _arc_length_profile(plan: FlightPlan, cfg: KinematicsConfig, rate: float, du
         t0 += T
     pieces.append((t0, cfg.dwell, cum[-1], 0.0, 0.0, len(cum) - 2, len(cum) - 2))
     t_end = t0 + cfg.dwell
-    if duration is not None:
-        t_end = min(t_end, duration)
     t = np.arange(int(math.floor(t_end * rate + 1e-9)) + 1) / rate
     P = np.array(pieces)
     k = np.clip(np.searchsorted(P[:, 0], t, side="right") - 1, 0, len(P) - 1)
@@ -159,7 +157,7 @@ def _arc_length_profile(plan: FlightPlan, cfg: KinematicsConfig, rate: float, du
 
 
 def simulate_motion(plan: FlightPlan, cfg: KinematicsConfig, rng: np.random.Generator, rate: float = 200.0, duration: float | None = None) -> Motion:
-    t, s, cum, leg, stops = _arc_length_profile(plan, cfg, rate, duration)
+    t, s, cum, leg, stops = _arc_length_profile(plan, cfg, rate)
     dt = 1.0 / rate
     raw = np.stack([np.interp(s, cum, plan.waypoints[:, c]) for c in range(3)], axis=1)
     # Gentle corners are flown through: widen the smoothing so their velocity jump fits accel_max.
@@ -191,4 +189,7 @@ def simulate_motion(plan: FlightPlan, cfg: KinematicsConfig, rng: np.random.Gene
     tour_index = {id(tr): n for n, tr in enumerate(plan.tours)}
     tour = np.array([tour_index[id(plan.tour_of_leg(i))] for i in range(len(wp) - 1)])[leg]
     mounts = np.stack([Rz.T @ tr.rotation() for tr in plan.tours])
-    return Motion(rate, t, pos, vel, acc, R, leg, mounts, tour)
+    # A flight stopped early is the prefix of the whole one: smoothing a cut path would brake it
+    # at the cut, and the IMU would read that phantom stop as a violent tilt.
+    n = len(t) if duration is None else min(len(t), int(math.floor(duration * rate + 1e-9)) + 1)
+    return Motion(rate, t[:n], pos[:n], vel[:n], acc[:n], R[:n], leg[:n], mounts, tour[:n])
