@@ -332,3 +332,75 @@ def test_fly_replay_cli(running, tmp_path):
     (tmp_path / "token").write_text("not-the-token")
     bad = subprocess.run(cmd[:-1], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unauthenticated" in bad.stderr and r.logged("replay").keys() == set(range(6))
+
+
+@pytest.mark.parametrize("name", ["f.bag", pytest.param("f_db3", marks=pytest.mark.slow), pytest.param("f_mcap", marks=pytest.mark.slow)])
+def test_fly_replay_ros_bag(running, frames, tmp_path, name):
+    """`aerotraj fly --replay BAG` streams a ROS 1 .bag, a ROS 2 sqlite3 or a ROS 2 mcap bag to the
+    service; the session's model is the one `aerotraj process` builds offline from the same bag."""
+    from aerotraj.ingest import write_bag
+    from aerotraj.ingest.process import process_bag
+
+    flight = [f for f, _ in frames[:6]]
+    bag = write_bag(tmp_path / name, flight, storage="sqlite3" if name.endswith("db3") else "mcap")
+    want = np.load(process_bag(bag, tmp_path / "offline", lidar="ouster-os1-64")["files"]["model_xyz"])
+    r = running()
+    (tmp_path / "token").write_text(r.add("d1"))
+    fly = [AEROTRAJ, "fly", "--server", r.url, "--drone", "d1", "--token-file", str(tmp_path / "token"), "--as-fast-as-possible"]
+    done = subprocess.run(fly + ["--session", "s", "--replay", str(bag), "--lidar", "ouster-os1-64"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout)
+    assert summary["odometry"]["frames"] == 6 and summary["client"]["acked"] == 6 and sorted(r.logged("s")) == list(range(6))
+    np.testing.assert_array_equal(np.load(summary["model_xyz"]), want)
+    g = flight[0].gps  # the mission frame sits at the first fix
+    assert json.loads((r.data / "sessions" / "s" / "session.json").read_text())["mission"]["origin"] == [g.lat, g.lon, g.alt]
+    if name != "f.bag":
+        return
+    # A bag without GPS streams too, and says so; a missing bag is one line and exit code 2.
+    nogps = write_bag(tmp_path / "nogps.bag", flight[:3], gps_topic=None)
+    done = subprocess.run(fly + ["--session", "nogps", "--replay", str(nogps)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and json.loads(done.stdout)["odometry"]["frames"] == 3, done.stderr
+    assert "no valid GPS fix" in " ".join(done.stderr.split()) and "Traceback" not in done.stderr
+    done = subprocess.run(fly + ["--session", "x", "--replay", str(tmp_path / "missing.bag")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.startswith("error: replay =") and "Traceback" not in done.stderr
+
+
+def test_service_session_logs_to_rerun(running, frames, tmp_path):
+    """A service whose sessions have a `rerun` setting writes one .rrd per session (read back)."""
+    from rerun.chunk import RrdReader
+
+    from aerotraj.viz import per_session
+
+    target = per_session(str(tmp_path / "view.rrd"))
+    r = running(ServiceConfig(pipeline_config={"rerun": target}))
+    client = DroneClient(r.url, "d1", r.add("d1"), "s1").start()
+    try:
+        assert client.wait_connected(60)
+        for f, p in frames[:4]:
+            client.send_frame(protocol.frame_message(f, p, 1.0, time.time(), time.time()))
+        summary = client.finish(3, timeout=120)
+    finally:
+        client.close()
+    path = tmp_path / "view.s1.rrd"
+    chunks = list(RrdReader(path).stream())
+    assert {"/world/drone", "/world/drone/lidar", "/world/gps", "/world/model", "/drift/segment_rmse"} <= {c.entity_path for c in chunks}
+    moves = [row for c in chunks if c.entity_path == "/world/drone" for row in c.to_record_batch().column("Transform3D:translation").to_pylist()]
+    traj = np.load(summary["trajectory"])
+    np.testing.assert_allclose(np.array(moves).reshape(-1, 3), traj[:, 2:].reshape(-1, 3, 4)[:, :, 3])
+
+
+def test_a_drone_cannot_choose_where_the_server_writes_its_view(running, frames, tmp_path):
+    """`rerun` is the operator's setting: a drone's hello naming a file is ignored (it would
+    otherwise let a client write anywhere on the server)."""
+    r = running()
+    target = tmp_path / "planted.rrd"
+    client = DroneClient(r.url, "d1", r.add("d1"), "s1", mission={"rerun": str(target)}).start()
+    try:
+        assert client.wait_connected(60)
+        for f, p in frames[:2]:
+            client.send_frame(protocol.frame_message(f, p, 1.0, time.time(), time.time()))
+        summary = client.finish(1, timeout=120)
+    finally:
+        client.close()
+    assert "error" not in summary and not target.exists()
+    assert "rerun" not in json.loads((r.data / "sessions" / "s1" / "session.json").read_text())["mission"]

@@ -89,3 +89,121 @@ def test_recon_plan_exports_too(tmp_path):
     d = json.loads(files["qgc"].read_text())
     speeds = [i["params"][1] for i in d["mission"]["items"] if i["command"] == 178]
     assert speeds == [4.0]
+
+
+# QGroundControl's plan file format, written from its documentation (docs.qgroundcontrol.com,
+# qgc-dev-guide/file_formats/plan.md) and the checks its loader makes (MissionController::
+# _loadJsonMissionFileV2, MissionItem::load, SimpleMissionItem::load): required keys and types,
+# fileType "Plan", file version 1, mission version 2, 7 params per SimpleItem (params 1-4 a number
+# or null: QGC writes NaN as null), a boolean autoContinue, doJumpId numbered from 1, the altitude
+# trio (AltitudeMode, Altitude, AMSLAltAboveTerrain) all or none, required geoFence and rallyPoints.
+_NUM_OR_NULL = {"type": ["number", "null"]}
+QGC_PLAN_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "type": "object",
+    "required": ["fileType", "version", "groundStation", "mission", "geoFence", "rallyPoints"],
+    "properties": {
+        "fileType": {"const": "Plan"},
+        "version": {"const": 1},
+        "groundStation": {"type": "string", "minLength": 1},
+        "mission": {
+            "type": "object",
+            "required": ["version", "firmwareType", "vehicleType", "globalPlanAltitudeMode", "cruiseSpeed", "hoverSpeed",
+                         "items", "plannedHomePosition"],
+            "properties": {
+                "version": {"const": 2},
+                "firmwareType": {"type": "integer", "minimum": 0, "maximum": 20},  # MAV_AUTOPILOT
+                "vehicleType": {"type": "integer", "minimum": 0, "maximum": 43},  # MAV_TYPE
+                "globalPlanAltitudeMode": {"type": "integer", "minimum": 0, "maximum": 5},
+                "cruiseSpeed": {"type": "number", "exclusiveMinimum": 0},
+                "hoverSpeed": {"type": "number", "exclusiveMinimum": 0},
+                "plannedHomePosition": {"type": "array", "prefixItems": [{"type": "number", "minimum": -90, "maximum": 90},
+                                                                         {"type": "number", "minimum": -180, "maximum": 180},
+                                                                         {"type": "number"}], "minItems": 3, "maxItems": 3},
+                "items": {"type": "array", "minItems": 1, "items": {"$ref": "#/$defs/simpleItem"}},
+            },
+        },
+        "geoFence": {
+            "type": "object", "required": ["version", "circles", "polygons"],
+            "properties": {"version": {"const": 2}, "circles": {"type": "array"}, "polygons": {"type": "array"}},
+        },
+        "rallyPoints": {
+            "type": "object", "required": ["version", "points"],
+            "properties": {"version": {"enum": [2, 3]}, "points": {"type": "array"}},
+        },
+    },
+    "$defs": {
+        "simpleItem": {
+            "type": "object",
+            "required": ["type", "command", "frame", "params", "autoContinue", "doJumpId"],
+            "properties": {
+                "type": {"const": "SimpleItem"},
+                "command": {"type": "integer", "minimum": 0, "maximum": 65535},  # MAV_CMD
+                "frame": {"type": "integer", "minimum": 0, "maximum": 21},  # MAV_FRAME
+                "params": {"type": "array", "minItems": 7, "maxItems": 7,
+                           "prefixItems": [_NUM_OR_NULL] * 4 + [{"type": "number"}] * 3},
+                "autoContinue": {"type": "boolean"},
+                "doJumpId": {"type": "integer", "minimum": 1},
+                "AltitudeMode": {"type": "integer", "minimum": 0, "maximum": 5},
+                "Altitude": {"type": "number"},
+                "AMSLAltAboveTerrain": _NUM_OR_NULL,
+            },
+            "dependentRequired": {k: ["AltitudeMode", "Altitude", "AMSLAltAboveTerrain"] for k in ("AltitudeMode", "Altitude", "AMSLAltAboveTerrain")},
+        },
+    },
+}
+# QGC's AltMode for each MAV_FRAME a NAV item may use: relative (3) -> 1, absolute (0) -> 2, terrain (10) -> 4.
+_ALTITUDE_MODE_OF_FRAME = {3: 1, 0: 2, 10: 4}
+
+
+def qgc_plan_problems(d: dict) -> list[str]:
+    """Everything in a .plan dict that breaks QGC's published format (empty: it conforms)."""
+    jsonschema = pytest.importorskip("jsonschema")
+    validator = jsonschema.Draft202012Validator(QGC_PLAN_SCHEMA)
+    problems = [f"{'/'.join(map(str, e.absolute_path))}: {e.message}" for e in validator.iter_errors(d)]
+    if problems:
+        return problems
+    items = d["mission"]["items"]
+    if [i["doJumpId"] for i in items] != list(range(1, len(items) + 1)):
+        problems.append("doJumpId must number the items 1, 2, ... (QGC auto-numbers them so)")
+    for k, i in enumerate(items):
+        if i["command"] == MAV_CMD_NAV_WAYPOINT:
+            lat, lon, alt = i["params"][4:7]
+            if not (-90 <= lat <= 90 and -180 <= lon <= 180) or (lat, lon) == (0, 0):
+                problems.append(f"item {k}: waypoint at {lat}, {lon}")
+            if "Altitude" not in i or i["Altitude"] != alt or _ALTITUDE_MODE_OF_FRAME.get(i["frame"]) != i["AltitudeMode"]:
+                problems.append(f"item {k}: Altitude/AltitudeMode do not match params[6] / frame {i['frame']}")
+    home = d["mission"]["plannedHomePosition"]
+    if d["mission"]["globalPlanAltitudeMode"] == 1 and not all(i.get("AltitudeMode", 1) == 1 for i in items):
+        problems.append("global altitude mode relative, but an item says otherwise")
+    if home[:2] == [0, 0]:
+        problems.append("plannedHomePosition at 0, 0")
+    return problems
+
+
+def test_qgc_plan_passes_qgroundcontrols_format(plan, files, tmp_path):
+    d = json.loads(files["qgc"].read_text())
+    assert qgc_plan_problems(d) == []
+    # The rules bite: each of these breaks QGC's loader or the documented format.
+    import copy
+
+    def broken(change):
+        bad = copy.deepcopy(d)
+        change(bad)
+        return qgc_plan_problems(bad)
+
+    assert broken(lambda b: b.update(fileType="plan"))
+    assert broken(lambda b: b["mission"].update(version=1))
+    assert broken(lambda b: b["mission"].pop("globalPlanAltitudeMode"))
+    assert broken(lambda b: b.pop("rallyPoints"))
+    assert broken(lambda b: b["mission"]["items"][0]["params"].pop())
+    assert broken(lambda b: b["mission"]["items"][1].update(autoContinue=1))
+    assert broken(lambda b: b["mission"]["items"][1].pop("AMSLAltAboveTerrain"))
+    assert broken(lambda b: b["mission"]["items"][2].update(doJumpId=7))
+    assert broken(lambda b: b["mission"]["items"][1].update(Altitude=b["mission"]["items"][1]["Altitude"] + 1))
+    assert broken(lambda b: b["mission"].update(items=[]))
+    # The recon plan's file conforms too.
+    from aerotraj.plan.export import to_qgc_plan
+
+    b = building_preset("small-rect")
+    assert qgc_plan_problems(to_qgc_plan(plan_recon([b], preset("ouster-os1-64"), nominal_roof_height=b.top), FRAME)) == []

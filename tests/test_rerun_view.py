@@ -1,6 +1,7 @@
 """RerunView: a mission logged to an .rrd file is written and reads back with Rerun's own reader."""
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -68,3 +69,50 @@ def test_view_needs_a_sink(tmp_path):
         RerunView(save_path=tmp_path / "missing" / "x.rrd")
     with RerunView(save_path=tmp_path / "a.rrd") as view, pytest.raises(InputError, match="4x4"):
         view.log_frame(Frame(seq=0, t=0.0, points=np.zeros((1, 3))), np.eye(3))
+
+
+def test_drift_segments_and_targets(tmp_path):
+    from aerotraj.viz import check_target, per_session, view_target
+
+    path = tmp_path / "drift.{session}.rrd"
+    with view_target(str(path), "s7") as view:
+        assert view.save_path == tmp_path / "drift.s7.rrd"
+        good, bad = np.array([[0, 0, 10], [5, 0, 10], [10, 0, 10.0]]), np.array([[10, 0, 10], [10, 8, 12.0]])
+        view.log_drift_segments(3.0, [(good, 1.5), (bad, 7.2), (bad[:1], 9.0)], 6.0)  # one point: no line
+    chunks = _read(tmp_path / "drift.s7.rrd")
+    strips = _column(chunks, "/world/drift_segments", "LineStrips3D:strips")
+    assert len(strips) == 2 and np.allclose(strips[0], good) and np.allclose(strips[1], bad)
+    colours = _column(chunks, "/world/drift_segments", "LineStrips3D:colors")
+    assert len(colours) == 2 and colours[0] != colours[1]  # within / beyond the threshold
+    assert per_session("/data/views.rrd") == "/data/views.{session}.rrd" and per_session("spawn") == "spawn"
+    assert check_target("rerun+http://127.0.0.1:9876/proxy") == "rerun+http://127.0.0.1:9876/proxy"
+    assert check_target("v.rrd") == str(Path("v.rrd").resolve())
+    for bad_target in ("viewer", str(tmp_path / "missing" / "v.rrd")):
+        with pytest.raises(InputError, match="rerun"):
+            check_target(bad_target)
+
+
+def test_frames_thinned_for_the_view(tmp_path):
+    rng = np.random.default_rng(1)
+    with RerunView(save_path=tmp_path / "thin.rrd", max_frame_points=100) as view:
+        view.log_frame(Frame(seq=0, t=0.0, points=rng.normal(size=(1000, 3))), np.eye(4))
+    assert len(_column(_read(tmp_path / "thin.rrd"), "/world/drone/lidar", "Points3D:positions")) == 100
+
+
+def test_demo_passes_rerun_to_its_sessions(tmp_path):
+    """`aerotraj demo --rerun FILE.rrd`: each collection session gets its own file; a bad value (demo,
+    serve) is one line."""
+    from typer.testing import CliRunner
+
+    from aerotraj.cli import app
+    from aerotraj.mission import Mission, MissionConfig
+    from aerotraj.viz import per_session
+    from aerotraj.world.presets import scene_preset
+
+    target = per_session(str(tmp_path / "demo.rrd"))
+    mission = Mission(scene_preset("small-rect"), MissionConfig(rerun=target), tmp_path)
+    assert mission._service_settings()["rerun"] == target and "rerun" not in mission._mission_settings()
+    res = CliRunner().invoke(app, ["demo", "--scene", "small-rect", "--out", str(tmp_path / "run"), "--rerun", str(tmp_path / "no" / "x.rrd")])
+    assert res.exit_code == 2 and res.output.startswith("error: rerun =") and "Traceback" not in res.output
+    res = CliRunner().invoke(app, ["serve", "--data", str(tmp_path / "data"), "--rerun", "viewer"])
+    assert res.exit_code == 2 and res.output.startswith("error: rerun = 'viewer'")

@@ -47,6 +47,9 @@ class ServiceConfig:
     pipeline_config: dict = field(default_factory=dict)  # defaults under each session's mission settings
 
 
+SERVER_ONLY_SETTINGS = frozenset({"rerun"})  # pipeline settings a drone's hello may not set
+
+
 def _worker(pipeline_path: str, session_dir: str, config: dict, inbox, outbox) -> None:
     """Worker process: one pipeline, frames in sequence order."""
     import queue
@@ -308,6 +311,9 @@ class CloudService:
                 if kind not in self.config.pipelines or not isinstance(mission, dict):
                     await self._refuse(ws, "bad_field", f"hello.kind must be one of {sorted(self.config.pipelines)}, hello.mission a map", CLOSE_POLICY)
                     return None
+                # Where a session writes its live view is the operator's choice, not the drone's:
+                # a drone naming a file path would write anywhere on the server.
+                mission = {k: v for k, v in mission.items() if k not in SERVER_ONLY_SETTINGS}
                 record = {"owner": drone, "kind": kind, "mission": mission}
                 folder = self.data_dir / "sessions" / session_id
                 folder.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,6 @@
 """`aerotraj serve` (the cloud service, or `--add-drone` to register one) and `aerotraj fly`
-(a simulated or replayed flight streamed to it, obeying its commands)."""
+(a simulated flight, or a replayed recording: aerotraj's flight.mcap or any ROS 1 / ROS 2 bag,
+streamed to it, obeying its commands)."""
 
 from __future__ import annotations
 
@@ -45,8 +46,23 @@ def _ssl_client(url: str, ca: Path | None):
     return ssl.create_default_context(cafile=str(ca) if ca else None)
 
 
-def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: str, duration: float | None):
-    """(frame iterator, frame count or None) of the flight to stream."""
+def _own_recording(path: Path) -> bool:
+    """Whether `path` is aerotraj's own flight.mcap (its reader restores the exact mount and the
+    simulator's take-off pose); anything else is read as a ROS bag."""
+    if path.suffix != ".mcap" or not path.is_file():
+        return False
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception:  # noqa: BLE001 - an unreadable summary: the bag reader salvages what it can
+        return False
+    return summary is not None and any(c.topic == "/aerotraj/frame" for c in summary.channels.values())
+
+
+def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: str | None, duration: float | None):
+    """(frame iterator, frame count or None, mission settings for the session or None, problems)."""
     from aerotraj.errors import InputError
 
     if (scene is None) == (replay is None):
@@ -54,11 +70,19 @@ def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: st
     if replay is not None and plan is not None:
         raise InputError("plan", str(plan), "only with --scene (a replay flies what was recorded)")
     if replay is not None:
-        from aerotraj.sim.recording import read_frames
+        if not replay.exists():
+            raise InputError("replay", str(replay), "does not exist")
+        if _own_recording(replay):
+            from aerotraj.sim.recording import read_frames
 
-        if not replay.is_file():
-            raise InputError("replay", str(replay), "file does not exist")
-        return read_frames(replay), None
+            return read_frames(replay), None, None, []
+        from aerotraj.ingest.process import bag_frames, mission_settings, resolve_origin, survey
+        from aerotraj.ingest.rosbag import Problems
+
+        problems = Problems()
+        total, fix = survey(replay, problems=problems)
+        settings = mission_settings(resolve_origin(None, fix, problems))
+        return bag_frames(replay, lidar=lidar, problems=problems), total, settings, problems
     from aerotraj.lidar import preset
     from aerotraj.plan.flightplan import FlightPlan
     from aerotraj.sim.flight import SimConfig, fly, standin_plan
@@ -68,8 +92,8 @@ def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: st
     flight_plan = FlightPlan.load(plan) if plan else standin_plan(world)
     if duration is not None and not duration > 0:
         raise InputError("duration", duration, "must be > 0 s")
-    flight = fly(world, flight_plan, preset(lidar), config=SimConfig(duration=duration))
-    return flight.frames(), len(flight)
+    flight = fly(world, flight_plan, preset(lidar or "ouster-os1-64"), config=SimConfig(duration=duration))
+    return flight.frames(), len(flight), None, []
 
 
 def register(app: typer.Typer) -> None:
@@ -83,6 +107,8 @@ def register(app: typer.Typer) -> None:
         tls_key: Path = typer.Option(None, "--tls-key", help="PEM private key of --tls-cert"),
         add_drone: str = typer.Option(None, "--add-drone", help="register (or re-key) this drone, print its token once, and exit"),
         max_message_kib: int = typer.Option(4096, "--max-message-kib", min=1, help="largest message accepted"),
+        rerun: str = typer.Option(None, "--rerun", help='live view of every session: "spawn", a viewer URL, or FILE.rrd '
+                                                        '(one FILE.<session>.rrd per session)'),
     ):
         """Run the cloud reconstruction service until Ctrl-C (or register a drone with --add-drone)."""
         import asyncio
@@ -99,13 +125,19 @@ def register(app: typer.Typer) -> None:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         from aerotraj.cloud.server import CloudService, ServiceConfig
 
+        pipeline_config = {}
+        if rerun is not None:  # checked here: a bad value fails now, not in each session's worker
+            from aerotraj.viz import check_target, per_session
+
+            pipeline_config["rerun"] = per_session(check_target(rerun))
+
         async def main() -> None:
             import signal
 
             stop = asyncio.Event()
             for sig in (signal.SIGINT, signal.SIGTERM):  # stop cleanly: close sessions, finish the logs
                 asyncio.get_running_loop().add_signal_handler(sig, stop.set)
-            service = CloudService(data, ServiceConfig(max_message_bytes=max_message_kib << 10))
+            service = CloudService(data, ServiceConfig(max_message_bytes=max_message_kib << 10, pipeline_config=pipeline_config))
             bound = await service.start(host, port, ssl=ssl_ctx)
             logging.getLogger("aerotraj.cloud").info("serving %s://%s:%d, data in %s", "wss" if ssl_ctx else "ws", host, bound, data)
             try:
@@ -125,10 +157,10 @@ def register(app: typer.Typer) -> None:
         session: str = typer.Option(..., "--session"),
         scene: str = typer.Option(None, "--scene", help="scene preset to fly (simulated)"),
         plan: Path = typer.Option(None, "--plan", help="FlightPlan JSON (default: a stand-in loop)"),
-        replay: Path = typer.Option(None, "--replay", help="stream this recording (flight.mcap) instead"),
+        replay: Path = typer.Option(None, "--replay", help="stream this recording instead: flight.mcap, a ROS 1 .bag, a ROS 2 .db3/.mcap bag"),
         profile: str = typer.Option("high", "--profile", help="compression profile: lossless, low, medium, high"),
         lte: bool = typer.Option(False, "--lte", help="emulate an LTE uplink (3.8 Mbps, 50 ms)"),
-        lidar: str = typer.Option("ouster-os1-64", "--lidar"),
+        lidar: str = typer.Option(None, "--lidar", help="LiDAR preset (simulated: default ouster-os1-64; replay: the bag's, for the range-image codec)"),
         duration: float = typer.Option(None, "--duration", help="s, stop the simulated flight early"),
         realtime: bool = typer.Option(True, "--realtime/--as-fast-as-possible", help="pace frames at the LiDAR's rate"),
         tls_ca: Path = typer.Option(None, "--tls-ca", help="CA/self-signed certificate to trust for wss://"),
@@ -137,6 +169,7 @@ def register(app: typer.Typer) -> None:
 
         A return_to_origin command ends the simulated flight there: the frames flown so far are
         streamed and the session is finished (re-planning is the mission's job)."""
+        import logging
         import time
 
         from rich.console import Console
@@ -144,9 +177,9 @@ def register(app: typer.Typer) -> None:
 
         from aerotraj.cloud.client import ClientError, DroneClient
         from aerotraj.cloud.netem import LTE
-        from aerotraj.cloud.protocol import frame_message
-        from aerotraj.compress.codec import encode, profile as check_profile
+        from aerotraj.compress.codec import profile as check_profile
         from aerotraj.errors import InputError
+        from aerotraj.ingest.process import frame_message_of
 
         check_profile(profile)
         if not token_file.is_file():
@@ -155,9 +188,10 @@ def register(app: typer.Typer) -> None:
             raise InputError("server", server, "must start with ws:// or wss://")
         token = token_file.read_text().strip()
         ssl_ctx = _ssl_client(server, tls_ca)
-        frames, total = _frames(scene, plan, replay, lidar, duration)
+        logging.getLogger("aerotraj.ingest").setLevel(logging.ERROR)  # a bag's problems are listed once, below
+        frames, total, mission, problems = _frames(scene, plan, replay, lidar, duration)
         console = Console(stderr=True)  # progress and commands; stdout holds only the summary JSON
-        client = DroneClient(server, drone, token, session, ssl=ssl_ctx, link=LTE if lte else None).start()
+        client = DroneClient(server, drone, token, session, ssl=ssl_ctx, link=LTE if lte else None, mission=mission).start()
         try:
             if not client.wait_connected(60):
                 raise InputError("server", server, client.failure or "no answer within 60 s")
@@ -165,11 +199,7 @@ def register(app: typer.Typer) -> None:
             with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"), console=console) as bar:
                 task = bar.add_task("streaming", total=total, info="")
                 for frame in frames:
-                    captured = time.time()
-                    t0 = time.perf_counter()
-                    payload = encode(frame, profile)
-                    enc_ms = (time.perf_counter() - t0) * 1e3
-                    client.send_frame(frame_message(frame, payload, enc_ms, captured, time.time()))
+                    client.send_frame(frame_message_of(frame, profile))
                     last_seq = frame.seq
                     stop = False
                     for cmd in client.poll_commands():
@@ -198,6 +228,8 @@ def register(app: typer.Typer) -> None:
                 console.print(f"[yellow]command[/] {cmd.get('cmd')} at frame {cmd.get('seq')}: {cmd.get('reason', '')}")
         finally:
             client.close()
+        for text in problems:
+            console.print(f"[yellow]warning[/yellow] {text}")
         summary.pop("latency_samples_ms", None)  # per-frame lists: the means and p99s above say it
         s = client.stats
         summary["client"] = {"sent": s.sent, "acked": s.acked, "dropped": s.dropped, "reconnects": s.reconnects, "bytes_sent": s.bytes_sent}

@@ -1,4 +1,5 @@
-"""`aerotraj info BAG`: what a recorded flight holds (topics, rates, duration, GPS quality, gaps)."""
+"""`aerotraj info BAG`: what a recorded flight holds (topics, rates, duration, GPS quality, gaps);
+`aerotraj process BAG --out DIR`: drift detection and model assembly offline, the cloud's pipeline."""
 
 from __future__ import annotations
 
@@ -69,3 +70,61 @@ def register(app: typer.Typer) -> None:
             typer.echo(json.dumps(result.to_dict(), indent=2))
         else:
             _print(result)
+
+    @app.command()
+    @friendly_errors
+    def process(
+        bag: Path = typer.Argument(..., help="ROS 1 .bag, ROS 2 .db3 / .mcap file or rosbag2 folder"),
+        out: Path = typer.Option(..., "--out", help="run folder: model.laz/.ply, trajectory, drift.json, process.json, model_top.png"),
+        profile: str = typer.Option("high", "--profile", help="compression profile the drone would stream with: lossless, low, medium, high"),
+        lidar: str = typer.Option(None, "--lidar", help="LiDAR preset of the recording (e.g. ouster-os1-64; enables the range-image codec)"),
+        lidar_topic: str = typer.Option(None, "--lidar-topic", help="PointCloud2 topic (default: the busiest)"),
+        gps_topic: str = typer.Option(None, "--gps-topic", help="NavSatFix topic (default: the busiest)"),
+        imu_topic: str = typer.Option(None, "--imu-topic", help="Imu topic (default: the busiest)"),
+        base_frame: str = typer.Option("base_link", "--base-frame", help="tf frame of the drone body"),
+        origin: str = typer.Option(None, "--origin", help="LAT,LON,ALT of the mission frame (default: the first GPS fix)"),
+        density: float = typer.Option(7.5, "--density", help="target points/m² (model thinning)"),
+        epsg: int = typer.Option(None, "--epsg", help="CRS of model.laz (default: the origin's UTM zone)"),
+        rerun: str = typer.Option(None, "--rerun", help='live view: "spawn", a viewer URL, or FILE.rrd'),
+    ):
+        """Detect drift against GPS and assemble the model from a recorded flight, as the cloud would."""
+        import logging
+
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from aerotraj.errors import InputError
+        from aerotraj.ingest.process import process_bag
+
+        where = None
+        if origin is not None:
+            try:
+                where = [float(v) for v in origin.split(",")]
+            except ValueError:
+                raise InputError("origin", origin, "LAT,LON,ALT in degrees and metres") from None
+        logging.getLogger("aerotraj.ingest").setLevel(logging.ERROR)  # listed at the end instead
+        console = Console(stderr=True)
+        bar = Progress(TextColumn("processing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=console)
+        tasks = []
+
+        def progress(done: int, total: int) -> None:
+            if not tasks:  # started with the first frame: a bag that cannot be opened prints only its error
+                bar.start()
+                tasks.append(bar.add_task("frames", total=total or None))
+            bar.update(tasks[0], completed=done)
+
+        try:
+            summary = process_bag(bag, out, profile=profile, lidar=lidar, lidar_topic=lidar_topic, gps_topic=gps_topic,
+                                  imu_topic=imu_topic, base_frame=base_frame, origin=where, density=density, epsg=epsg,
+                                  rerun=rerun, progress=progress)
+        finally:
+            if tasks:
+                bar.stop()
+        rmse = summary["max_segment_rmse_m"]
+        console.print(f"{summary['frames']} frames ({summary['skipped']} skipped), {summary['points']} model points, "
+                      f"{summary['ms_per_frame']} ms/frame; drift: {summary['drift_checks']} checks, "
+                      f"worst segment RMSE {'-' if rmse is None else f'{rmse:.2f} m'}, "
+                      f"{sum(e['event'] == 'excessive_drift' for e in summary['events'])} excessive")
+        for text in summary["problems"]:
+            console.print(f"[yellow]warning[/yellow] {text}")
+        console.print(f"written to {out}: " + ", ".join(Path(p).name for p in summary["files"].values()))

@@ -1,8 +1,10 @@
 """Autopilot and GIS exports of a `FlightPlan`, in WGS84 around a `LocalFrame` (and local ENU in CSV).
 
-Formats: QGroundControl `.plan` JSON (mission items MAV_CMD_NAV_WAYPOINT with a fixed yaw in the
+Formats: QGroundControl `.plan` JSON (QGC's plan file format: file version 1, mission version 2
+with globalPlanAltitudeMode, SimpleItems MAV_CMD_NAV_WAYPOINT with a fixed yaw in the
 relative-altitude frame, MAV_CMD_DO_CHANGE_SPEED at each sub-tour's start, plannedHomePosition,
-empty geoFence / rallyPoints), QGC WPL 110 `.waypoints` text (what ArduPilot Mission Planner and
+the required geoFence (version 2) and rallyPoints (version 2, which QGC still loads; both empty);
+tests/test_export.py checks it against a JSON schema written from QGC's documentation and loader), QGC WPL 110 `.waypoints` text (what ArduPilot Mission Planner and
 pymavlink's `mavwp` read), KML, GeoJSON LineStrings and CSV. Home is the plan's origin; altitudes
 of mission items are metres above home. Geodesy goes through `aerotraj.geo.LocalFrame` (pyproj).
 
@@ -28,6 +30,9 @@ MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_FRAME_GLOBAL = 0
 MAV_FRAME_MISSION = 2
 MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+MAV_AUTOPILOT_GENERIC = 0
+MAV_TYPE_QUADROTOR = 2
+QGC_ALTITUDE_MODE_RELATIVE = 1  # QGroundControlQmlGlobal::AltMode: 0 mixed, 1 relative (frame 3), 2 absolute (frame 0), ...
 ACCEPTANCE_RADIUS = 1.0  # m
 
 
@@ -63,13 +68,14 @@ def to_qgc_plan(plan: FlightPlan, frame: LocalFrame = DEFAULT_ORIGIN) -> dict:
     for i, it in enumerate(mission_items(plan, frame), start=1):
         item = {"type": "SimpleItem", "autoContinue": True, "command": it["command"], "doJumpId": i, "frame": it["frame"], "params": it["params"]}
         if it["command"] == MAV_CMD_NAV_WAYPOINT:
-            item.update({"AMSLAltAboveTerrain": None, "Altitude": it["params"][6], "AltitudeMode": 1})
+            item.update({"AMSLAltAboveTerrain": None, "Altitude": it["params"][6], "AltitudeMode": QGC_ALTITUDE_MODE_RELATIVE})
         items.append(item)
     return {
         "fileType": "Plan",
         "version": 1,
         "groundStation": "aerotraj",
-        "mission": {"version": 2, "firmwareType": 0, "vehicleType": 2, "cruiseSpeed": plan.speed, "hoverSpeed": plan.speed,
+        "mission": {"version": 2, "firmwareType": MAV_AUTOPILOT_GENERIC, "vehicleType": MAV_TYPE_QUADROTOR,
+                    "globalPlanAltitudeMode": QGC_ALTITUDE_MODE_RELATIVE, "cruiseSpeed": plan.speed, "hoverSpeed": plan.speed,
                     "plannedHomePosition": list(home), "items": items},
         "geoFence": {"version": 2, "circles": [], "polygons": []},
         "rallyPoints": {"version": 2, "points": []},
