@@ -195,8 +195,9 @@ def test_cli_plan_writes_the_run_folder(tmp_path):
     for f in ("plan.json", "plan.plan", "plan.waypoints", "plan.kml", "plan.geojson", "plan.csv", "config.json", "plan.png"):
         assert (out / f).stat().st_size > 0, f
     plan = FlightPlan.load(out / "plan.json")
-    assert plan.meta["building"] == "gabled" and plan.meta["min_clearance_m"] >= 18.0
-    assert json.loads((out / "config.json").read_text())["planner"]["density"] == 7.5
+    cfg = json.loads((out / "config.json").read_text())["planner"]
+    assert plan.meta["building"] == "gabled" and plan.meta["min_clearance_m"] >= cfg["distance"] - cfg["margin"] - 1e-6
+    assert cfg["density"] == 7.5
 
 
 def test_cli_plan_recon_from_geojson(tmp_path):
@@ -240,3 +241,22 @@ def test_cli_bad_footprint_file(tmp_path):
                                "geometry": {"type": "Polygon", "coordinates": [[[-118.28, 34.02], [-118.279, 34.02]]]}}))
     r = CliRunner().invoke(app, ["plan", "--building", str(bad), "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "at least 3" in r.output
+
+
+def test_cli_plan_uses_the_lidar_presets_recommended_parameters_by_default(tmp_path, monkeypatch):
+    import aerotraj.lidar as lidar_module
+    from aerotraj.lidar import FlightParameters, write_recommended
+
+    table = tmp_path / "recommended.json"
+    write_recommended("ouster-os1-64", FlightParameters(2.0, 25.0, 0.0, "test"), table)
+    monkeypatch.setattr(lidar_module, "RECOMMENDED_FILE", table)
+    r = CliRunner().invoke(app, ["plan", "--building", "pyramidal", "--out", str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert (cfg["planner"]["speed"], cfg["planner"]["distance"]) == (2.0, 25.0) and cfg["recommended"]["source"] == "test"
+    assert FlightPlan.load(tmp_path / "a" / "plan.json").tours[0].speed == 2.0
+    # Given on the command line, the user's values win.
+    r = CliRunner().invoke(app, ["plan", "--building", "pyramidal", "--speed", "1", "--distance", "20", "--out", str(tmp_path / "b")])
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert (cfg["planner"]["speed"], cfg["planner"]["distance"]) == (1.0, 20.0)

@@ -58,28 +58,32 @@ def register(app: typer.Typer) -> None:
         building: str = typer.Option(..., "--building", help="preset name (small-rect, gabled, ...) or a GeoJSON file"),
         lidar: str = typer.Option("ouster-os1-64", help="LiDAR preset"),
         density: float = typer.Option(7.5, help="target points/m² per frame"),
-        distance: float = typer.Option(20.0, help="metres from each face"),
-        speed: float = typer.Option(1.0, help="m/s"),
+        distance: float = typer.Option(None, help="metres from each face (default: the LiDAR preset's recommended distance)"),
+        speed: float = typer.Option(None, help="m/s (default: the LiDAR preset's recommended speed)"),
         parallel_penalty: float = typer.Option(5.0, help="lambda: metres per non-parallel edge"),
         margin: float = typer.Option(2.0, help="clearance margin: never closer than distance - margin"),
         solver: str = typer.Option("auto", help="TSP method: auto, dfj, mtz, heuristic"),
         out: Path = typer.Option(..., "--out", help="run folder"),
     ):
         """Plan the model-collection flight around one building."""
-        from aerotraj.lidar import preset
+        from aerotraj.lidar import preset, recommended
         from aerotraj.plan.collection import PlannerConfig, min_clearance, run_collection
         from aerotraj.plan.export import export_all
         from aerotraj.plan.figures import plot_collection
 
         b = _building(building)
         spec = preset(lidar)
+        rec = recommended(lidar)  # the preset's pre-computed parameters (aerotraj sweep --write-preset)
+        distance = rec.distance if distance is None else distance
+        speed = rec.speed if speed is None else speed
         cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty, margin=margin, solver=solver)
         run = run_collection(b, spec, cfg)
         out.mkdir(parents=True, exist_ok=True)
         run.plan.meta["min_clearance_m"] = min_clearance(run.plan, b)
         run.plan.save(out / "plan.json")
         export_all(run.plan, out)
-        (out / "config.json").write_text(json.dumps({"building": building, "lidar": spec.to_dict(), "planner": cfg.to_dict()}, indent=1))
+        (out / "config.json").write_text(json.dumps({"building": building, "lidar": spec.to_dict(), "planner": cfg.to_dict(),
+                                                     "recommended": rec.to_dict()}, indent=1))
         plot_collection(run, b, out / "plan.png")
         m = run.plan.meta
         typer.echo(f"{b.name}: {m['length_m']:.0f} m, {m['duration_s']:.0f} s at {speed:g} m/s, "

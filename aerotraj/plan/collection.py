@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aerotraj.errors import require, require_finite
+from aerotraj.errors import InputError, require, require_finite
 from aerotraj.lidar import LidarSpec, Orientation, scan_footprint
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
 from aerotraj.plan.graph import CellGraph, Objective, close_graph, neighbour_pairs, non_parallel
@@ -58,6 +58,7 @@ class PlannerConfig:
     time_limit: float = 30.0  # s per TSP
     cell_fraction: float = 0.5  # cell = fraction x (scan length, scan width); the paper's 1/2
     neighbourhood: int = 8
+    battery_s: float = 25 * 60.0  # flight time per battery; a longer plan returns for a swap
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -222,6 +223,8 @@ def validate_inputs(building, lidar: LidarSpec, cfg: PlannerConfig):
     require(cfg.parallel_penalty >= 0, "parallel_penalty", cfg.parallel_penalty, "must be >= 0 m")
     require(0 < cfg.cell_fraction <= 1, "cell_fraction", cfg.cell_fraction, "must be in (0, 1]")
     require(cfg.neighbourhood in (4, 8), "neighbourhood", cfg.neighbourhood, "must be 4 or 8")
+    require_finite("battery_s", cfg.battery_s)
+    require(cfg.battery_s > 0, "battery_s", cfg.battery_s, "must be > 0 s")
     return scan_footprint(lidar, cfg.distance, cfg.density, Orientation.PARALLEL, cfg.speed)
 
 
@@ -312,6 +315,84 @@ def path_stage(graph: CellGraph, order: list[int]) -> tuple[np.ndarray, list[Seg
     return np.array(pts), segs
 
 
+# ------------------------------------------------------------------------------ battery swaps
+
+def _polyline_length(p: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+def split_for_battery(plan: FlightPlan, connector: SafeConnector, battery_s: float) -> FlightPlan:
+    """Cut each sub-tour into battery-sized parts (paper, "Discussion": return to the origin, swap
+    the battery, resume). Greedy along the tour: before a leg that would leave too little time to
+    get back, the drone returns from its current waypoint to the origin (SafeConnector, so the
+    clearance holds), lands, and the next part flies back to that waypoint and goes on. Every part
+    is its own sub-tour from and to the origin with the tour's mount (a SLAM session with loop
+    closure at the origin, like a recalibration). The battery carries over from one sub-tour to the
+    next (both meet at the origin); when the next one does not fit in what is left, the swap happens
+    there, at no extra flight. Time is FlightPlan.duration's: length / speed. A plan that fits is
+    returned unchanged."""
+    require(battery_s > 0, "battery_s", battery_s, "must be > 0 s")
+    if plan.duration <= battery_s:
+        return plan
+    origin = np.asarray(plan.origin, float)
+    transit = Segment("transit", "transit")
+    wps, segs, tours, swaps = [origin], [], [], []
+    t = 0.0  # flight time on the current battery
+    used = []  # flight time of each battery
+
+    def append(points, labels):
+        for q, lab in zip(points, labels):
+            if np.linalg.norm(q - wps[-1]) > 1e-6:
+                wps.append(q)
+                segs.append(lab)
+
+    for tour in plan.tours:
+        pts = plan.waypoints[tour.first : tour.last + 1]
+        labels = plan.segments[tour.first : tour.last]
+        v = tour.speed
+        home = lambda p: np.vstack([p, connector.via(p, origin), origin])  # noqa: E731
+        part, first, legs = 0, len(wps) - 1, 0
+        if t > 0 and t + float(plan.leg_lengths[tour.first : tour.last].sum()) / v > battery_s:
+            swaps.append(wps[-1].round(3).tolist())  # at the origin, between two sub-tours
+            used.append(t)
+            t = 0.0
+        if np.linalg.norm(pts[0] - origin) > 1e-6:  # a tour that does not start at the origin: fly there first
+            lead = np.vstack([origin, connector.via(origin, pts[0]), pts[0]])
+            append(lead[1:], [transit] * (len(lead) - 1))
+            t = _polyline_length(lead) / v
+        for i in range(len(pts) - 1):
+            a, b = pts[i], pts[i + 1]
+            leg = float(np.linalg.norm(b - a)) / v
+            back = _polyline_length(home(b)) / v
+            if t + leg + back > battery_s and legs > 0:
+                ret = home(a)
+                append(ret[1:], [transit] * (len(ret) - 1))
+                tours.append(SubTour(f"{tour.name}-{part + 1}", tour.surface, first, len(wps) - 1, tour.spin_axis, tour.azimuth_zero, v))
+                swaps.append(a.round(3).tolist())
+                used.append(t + _polyline_length(ret) / v)
+                part, first, legs = part + 1, len(wps) - 1, 0
+                out = np.vstack([origin, connector.via(origin, a), a])
+                append(out[1:], [transit] * (len(out) - 1))
+                t = _polyline_length(out) / v
+            if t + leg + back > battery_s:
+                need = t + leg + back
+                raise InputError("battery_s", battery_s, f"a leg of the {tour.name} tour needs {need:.0f} s from the origin and back "
+                                                         f"(battery_s >= {need:.0f} s)")
+            append([b], [labels[i]])
+            t += leg
+            legs += 1
+        if np.linalg.norm(wps[-1] - origin) > 1e-6:
+            ret = home(wps[-1])
+            append(ret[1:], [transit] * (len(ret) - 1))
+            t += _polyline_length(ret) / v
+        name = tour.name if part == 0 else f"{tour.name}-{part + 1}"
+        tours.append(SubTour(name, tour.surface, first, len(wps) - 1, tour.spin_axis, tour.azimuth_zero, v))
+    out = FlightPlan(np.array(wps), segs, tours, yaw=plan.yaw, speed=plan.speed, origin=origin, meta=dict(plan.meta))
+    out.meta.update(length_m=out.length, duration_s=out.duration, battery={
+        "battery_s": battery_s, "swaps": len(swaps), "swap_at": swaps, "battery_flight_s": [round(u, 1) for u in used + [t]]})
+    return out
+
+
 @dataclass
 class CollectionRun:
     """What the stages made: the plan, and per sub-graph the graph (charts, cells) and the TSP result."""
@@ -319,6 +400,7 @@ class CollectionRun:
     plan: FlightPlan
     graphs: list[CellGraph]
     tours: list  # TourResult per sub-graph
+    connector: SafeConnector | None = None  # for re-plans (battery splits of plan_remaining)
 
 
 def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None) -> CollectionRun:
@@ -356,8 +438,10 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None) 
         }
         graphs.append(g)
         results.append(tour)
-    plan = FlightPlan(np.array(waypoints), segments, subtours, yaw=0.0, speed=cfg.speed, origin=origin)
+    plan = split_for_battery(FlightPlan(np.array(waypoints), segments, subtours, yaw=0.0, speed=cfg.speed, origin=origin),
+                             connector, cfg.battery_s)
     plan.meta = {
+        **plan.meta,
         "kind": "collection",
         "building": building.name,
         "lidar": lidar.name,
@@ -370,7 +454,7 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None) 
         "parallel_fraction": plan.parallel_fraction(),
         "planning_s": time.perf_counter() - t0,
     }
-    return CollectionRun(plan, graphs, results)
+    return CollectionRun(plan, graphs, results, connector)
 
 
 def plan_collection(
@@ -453,7 +537,10 @@ def plan_remaining(run: CollectionRun, remaining: dict[str, list[int]], cfg: Pla
     if not waypoints:
         return None
     plan = FlightPlan(np.array(waypoints), segments, subtours, yaw=0.0, speed=cfg.speed, origin=run.plan.origin)
-    plan.meta = {**run.plan.meta, "kind": "recalibration", "remaining_cells": {k: len(v) for k, v in remaining.items()},
+    if run.connector is not None:
+        plan = split_for_battery(plan, run.connector, cfg.battery_s)
+    first = {k: v for k, v in run.plan.meta.items() if k != "battery"}  # the first plan's swaps are not this one's
+    plan.meta = {**first, **plan.meta, "kind": "recalibration", "remaining_cells": {k: len(v) for k, v in remaining.items()},
                  "length_m": plan.length, "duration_s": plan.duration}
     return plan
 
