@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from aerotraj.errors import InputError
 from aerotraj.model.assemble import ModelAssembler, _VoxelCounts
 
 
@@ -117,3 +118,31 @@ def test_nonfinite_and_out_of_range_points_are_dropped_and_counted():
     assert np.isfinite(m.xyz).all() and np.isfinite(m.intensity).all() and np.abs(m.xyz).max() <= 5
     far = ModelAssembler(target_density=7.5, voxel_size=0.1)
     assert far.add(np.array([[1e9, 0, 0], [1, 1, 1]]), np.eye(4)) == 1 and far.stats.points_nonfinite == 1
+
+
+def test_frame_store_round_trips_frames_through_its_spill_file(tmp_path):
+    from aerotraj.model.assemble import FrameStore
+
+    rng = np.random.default_rng(9)
+    store = FrameStore(tmp_path / "frames.spill")
+    frames = [(k, k // 3, 0.1 * k, rng.uniform(-60, 60, (rng.integers(0, 500), 3)).astype(np.float32)) for k in range(8)]
+    for key, session, t, pts in frames:
+        store.add(key, pts, session, t, intensity=np.arange(len(pts), dtype=np.float32) if key % 2 else None)
+    back = list(store.frames())
+    assert len(store) == 8 and (tmp_path / "frames.spill").stat().st_size == 16 * sum(len(f[3]) for f in frames)
+    for (key, session, t, pts), (k2, s2, t2, p2, i2) in zip(frames, back):
+        assert (key, session, t) == (k2, s2, t2)
+        np.testing.assert_array_equal(p2, pts)
+        np.testing.assert_array_equal(i2, np.arange(len(pts)) if key % 2 else np.zeros(len(pts)))
+    # Re-posed at the end, a frame lands exactly where adding it under that pose at once puts it.
+    T = random_pose(rng)
+    direct, later = ModelAssembler(7.5, 0.1), ModelAssembler(7.5, 0.1)
+    for key, session, t, pts in frames:
+        direct.add(pts, T, session, t)
+    for key, session, t, pts, inten in store.frames():
+        later.add(pts, T, session, t, intensity=inten)
+    np.testing.assert_array_equal(direct.model().xyz, later.model().xyz)
+    with pytest.raises(InputError):
+        store.add(9, np.zeros((2, 3)), intensity=np.zeros(3))
+    store.close()
+    assert not (tmp_path / "frames.spill").exists()

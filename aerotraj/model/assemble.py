@@ -269,3 +269,51 @@ class ModelAssembler:
             keep = rank < self.cap
             xyz, t, inten, sid = xyz[keep], t[keep], inten[keep], sid[keep]
         return PointModel(xyz, t, sid, inten if self._any_intensity else None)
+
+
+class FrameStore:
+    """Frames kept in their sensor frame until their final poses are known.
+
+    Fused positioning (aerotraj.slam.posegraph) smooths the whole trajectory: a loop closure at
+    the origin moves every pose of its session, so the model is assembled at the end from the
+    smoothed poses. Adding points under the pose at arrival and moving them later would need the
+    points per frame anyway (a voxel-thinned model has no per-frame structure left), so the frames
+    themselves are kept, in a spill file of float32 (16 bytes a point with intensity), not in
+    memory: a 20-minute flight at 10 Hz is gigabytes of points.
+    """
+
+    def __init__(self, path):
+        from pathlib import Path
+
+        self.path = Path(path)
+        self._file = open(self.path, "wb")
+        self._index: list[tuple[int, int, float, int, int]] = []  # key, session, t, offset (bytes), points
+        self._offset = 0
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def add(self, key: int, points, session: int = 0, t: float = 0.0, intensity=None) -> None:
+        pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+        inten = np.zeros(len(pts), np.float32) if intensity is None else np.ascontiguousarray(intensity, dtype=np.float32).reshape(-1)
+        require(len(inten) == len(pts), "intensity", inten.shape, f"need one value per point ({len(pts)})")
+        self._file.write(pts.tobytes())
+        self._file.write(inten.tobytes())
+        self._index.append((int(key), int(session), float(t), self._offset, len(pts)))
+        self._offset += 16 * len(pts)
+
+    def frames(self):
+        """(key, session, t, points (n, 3) float32, intensity (n,) float32) in the order added."""
+        self._file.flush()
+        if not self._offset:
+            return
+        data = np.memmap(self.path, dtype=np.float32, mode="r", shape=(self._offset // 4,))
+        for key, session, t, offset, n in self._index:
+            a = offset // 4
+            yield key, session, t, np.array(data[a : a + 3 * n]).reshape(n, 3), np.array(data[a + 3 * n : a + 4 * n])
+        del data
+
+    def close(self, remove: bool = True) -> None:
+        self._file.close()
+        if remove:
+            self.path.unlink(missing_ok=True)

@@ -1,0 +1,137 @@
+"""`aerotraj bench posegraph`: slam vs fused vs gps positioning on one drifting flight.
+
+The flight: the simulator's stand-in loop around the "pyramidal" preset (take-off at the origin,
+one loop at 20 m from the walls, back to the origin and land; OS1-64, spin axis vertical, 1 m/s,
+GPS with the simulator's bias), every `stride`-th frame streamed as the mission streams them
+(encoded, IMU samples stitched across the stride). The odometry drifts: on top of its own error an
+injected yaw-rate bias (`PipelineConfig.inject_drift`, 0.03 deg/s from t = 20 s: the yaw case of
+`aerotraj bench drift`) turns it by ~8 degrees over the loop. Each positioning runs the same
+messages through `ReconstructionPipeline` with recalibration off (one flight, no return legs):
+
+* `slam`: the odometry alone (the paper's "SLAM without recalibration"), and the drift detector's
+  verdict: when it would have called the drone back and how many frames it would drop;
+* `fused`: odometry + gravity + GPS with its bias + the origin loop closure at landing, iSAM2;
+* `gps`: GPS-only positioning.
+
+Figures: model accuracy and completeness against the scene's true surfaces in the building's
+region (aerotraj.model.metrics, the report's definition), position error of the trajectory the
+model was assembled from against the truth, and ms per pose-graph update.
+
+Measured (stride 4, 704 frames, machine load ~10 on 2 cores), accuracy / completeness / position
+RMSE in m: slam 1.49 / 0.93 / 3.04 (the detector's worst segment RMSE 2.5 m stays under rho = 6 m:
+it never fires), fused 0.61 / 0.34 / 0.76 (one loop closure at landing, 1.0 m correction),
+gps 1.47 / 0.13 / 3.20; 17.7 ms per graph update (p95 54 ms). Fused removes most of the drift
+without a recalibration flight but is far from the 0.08 m goal. At stride 8 the same flight gave
+fused 0.62 / 0.34 / 0.76, with GPS switched off (closure only) 0.63 / 0.36 / 0.80, and with 2x/4x
+looser odometry sigmas 0.60 / 0.41 / 0.73: the closure at the origin does the work; GPS, whose
+bias is metres, adds little.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def flight_messages(flight, stride: int = 1, profile: str = "high", session: int = 0, t_offset: float = 0.0,
+                    seq0: int = 0, start: int = 0, stop: int | None = None) -> list[dict]:
+    """Protocol frame messages of frames start, start + stride, ... of a simulated flight, as the
+    mission streams them: every IMU sample since the previous streamed frame, times moved by
+    `t_offset` (a later flight of the same mission), seq from `seq0`."""
+    from dataclasses import replace
+
+    from aerotraj.cloud.protocol import frame_message
+    from aerotraj.compress.codec import encode
+
+    out, prev_t = [], None
+    times = flight.imu[:, 0]
+    for n, k in enumerate(range(start, len(flight) if stop is None else min(stop, len(flight)), stride)):
+        frame, _ = flight.simulate(k)
+        if prev_t is not None:
+            frame.imu = flight.imu[np.searchsorted(times, prev_t, side="right"):np.searchsorted(times, frame.t, side="right")]
+        prev_t = frame.t
+        frame.t += t_offset
+        frame.imu = frame.imu.copy()
+        frame.imu[:, 0] += t_offset
+        if frame.gps is not None:
+            frame.gps = replace(frame.gps, t=frame.gps.t + t_offset)
+        frame.seq = seq0 + n
+        out.append(frame_message(frame, encode(frame, profile), 0.0, 0.0, 0.0, slam_session=session))
+    return out
+
+
+def run_pipeline(messages: list[dict], config: dict, work: Path) -> tuple[object, dict, float]:
+    """Messages through a fresh ReconstructionPipeline; (pipeline, summary, CPU seconds)."""
+    from aerotraj.cloud.pipeline import ReconstructionPipeline
+
+    work.mkdir(parents=True, exist_ok=True)
+    pipe = ReconstructionPipeline(work, config)
+    c0 = time.process_time()
+    for msg in messages:
+        pipe.process(msg)
+    summary = pipe.finish()
+    return pipe, summary, time.process_time() - c0
+
+
+def _position_error(pipe, truth) -> dict:
+    t = np.array([p[0] for p in pipe.poses])
+    est = np.array([p[2][:3, 3] for p in pipe.poses])
+    ref = truth.positions[np.clip(np.searchsorted(truth.t, t - 1e-6), 0, len(truth) - 1)]
+    err = np.linalg.norm(est - ref, axis=1)
+    return {"rmse_m": round(float(np.sqrt(np.mean(err**2))), 3), "max_m": round(float(err.max()), 3)}
+
+
+def run(stride: int = 4, yaw_bias_deg_s: float = 0.03, scene_name: str = "pyramidal") -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from aerotraj.lidar import preset
+    from aerotraj.model.metrics import building_region, evaluate
+    from aerotraj.sim.flight import SimConfig, fly, standin_plan
+    from aerotraj.world.presets import scene_preset
+
+    scene = scene_preset(scene_name)
+    flight = fly(scene, standin_plan(scene), preset("ouster-os1-64"), seed=1, config=SimConfig(nthreads=1))
+    c0 = time.perf_counter()
+    messages = flight_messages(flight, stride)
+    simulate_s = time.perf_counter() - c0
+    truth_traj = flight.trajectory()
+    truth_all = scene.truth_points(0.05)
+    building = scene.buildings[0]
+    truth = truth_all[building_region(truth_all, [building], margin=0.5, ground_clearance=0.0)]
+    f = scene.frame
+    base = {"origin": [f.lat0, f.lon0, f.alt0], "recalibrate": False, "write_model": False,
+            "inject_drift": {"start_t": 20.0, "yaw_rate": float(np.radians(yaw_bias_deg_s))}}
+    results = {}
+    work = Path(tempfile.mkdtemp(prefix="bench-posegraph-"))
+    try:
+        for mode in ("slam", "fused", "gps"):
+            pipe, summary, cpu = run_pipeline(messages, {**base, "positioning": mode}, work / mode)
+            model = pipe.assembler.model().xyz
+            q = evaluate(model[building_region(model, [building])], truth)
+            r = {"accuracy_m": round(q.accuracy.rmse, 3), "completeness_m": round(q.completeness.rmse, 3),
+                 "position_error": _position_error(pipe, truth_traj), "model_points": int(len(model)),
+                 "cpu_ms_per_frame": round(1e3 * cpu / len(messages), 1)}
+            if mode == "slam":
+                fired = [e for e in pipe.events if e["event"] == "excessive_drift"]
+                r["drift_detector"] = {"fires_at_t": fired[0]["t"] if fired else None, "onset_t": fired[0]["onset_t"] if fired else None,
+                                       "share_of_flight_after_onset": round(1 - fired[0]["onset_t"] / flight.motion.duration, 3) if fired else 0.0,
+                                       "max_segment_rmse_m": round(max((d["max_segment_rmse"] for d in pipe.drift_history), default=0.0), 2)}
+            if mode == "fused":
+                r["posegraph"] = summary["posegraph"]
+                r["loop_closures"] = [e for e in pipe.events if e["event"].startswith("loop_closure")]
+            results[mode] = r
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return {
+        "flight": {"scene": scene_name, "plan": "stand-in loop at 20 m, take-off and landing at the origin", "duration_s": round(flight.motion.duration, 1),
+                   "stride": stride, "frames": len(messages), "injected_yaw_bias_deg_s": yaw_bias_deg_s, "drift_from_t": 20.0,
+                   "simulate_and_encode_s": round(simulate_s, 1)},
+        "goals": {"accuracy_m": 0.08, "completeness_m": 0.05, "ms_per_frame": 33.0},
+        "results": results,
+        "clock": "process CPU time per frame of the whole pipeline (decode, odometry, graph, drift check, model); one thread",
+        "load_average_1min": round(os.getloadavg()[0], 2),
+    }
