@@ -22,7 +22,7 @@ def _root() -> None:
 
 
 # One module per area; each defines register(app).
-_COMMAND_MODULES = ("demo", "simulate", "plan", "recon", "ingest", "cloud", "bench")
+_COMMAND_MODULES = ("demo", "simulate", "plan", "recon", "ingest", "cloud", "bench", "experiments", "sweep")
 
 for _name in _COMMAND_MODULES:
     importlib.import_module(f"aerotraj.commands.{_name}").register(app)

@@ -42,13 +42,16 @@ class MissionConfig(BaseModel):
     recon_density: float = Field(3.0, gt=0, description="points/m² per frame on the roofs; sets the recon line spacing")
     recon: bool = True  # False: plan on the scene's true buildings
     recalibrate: bool = True
-    positioning: Literal["slam", "gps"] = "slam"
+    positioning: Literal["slam", "gps", "fused"] = "slam"
     max_recalibrations: int = Field(3, ge=0)
     max_cloud_lag_frames: int = Field(2, ge=1)
     lte: bool = False
     seed: int = 0
     drift_rho_m: float | None = None
     battery_s: float = Field(25 * 60.0, gt=0)
+    rerun: str | None = None  # live view of each collection session (aerotraj.viz.view_target)
+    planner: Literal["aerotraj", "rectilinear"] = "aerotraj"  # rectilinear: the paper's AeroTraj-st baseline
+    workers: int = Field(1, ge=1, description="buildings planned and reconstructed at once (Ray tasks when > 1)")
 
 
 @dataclass
@@ -77,10 +80,10 @@ class BuildingResult:
 class LocalService:
     """The cloud service on loopback in a background thread (its sessions in worker processes)."""
 
-    def __init__(self, data_dir: Path):
-        from aerotraj.cloud.server import CloudService
+    def __init__(self, data_dir: Path, pipeline_config: dict | None = None):
+        from aerotraj.cloud.server import CloudService, ServiceConfig
 
-        self.service = CloudService(data_dir)
+        self.service = CloudService(data_dir, ServiceConfig(pipeline_config=pipeline_config or {}))
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
 
@@ -196,6 +199,10 @@ class Mission:
             m["drift"] = {"rho_m": self.config.drift_rho_m}
         return m
 
+    def _service_settings(self) -> dict:
+        """Settings of the loopback service itself (the drone's hello may not set these)."""
+        return {} if self.config.rerun is None else {"rerun": self.config.rerun}
+
     # ------------------------------------------------------------------ phases
     def recon(self, service) -> list:
         from aerotraj.plan.recon import plan_recon
@@ -219,17 +226,21 @@ class Mission:
     def collect(self, service, building, index: int) -> BuildingResult:
         from aerotraj.plan.collection import (
             Clearance, PlannerConfig, SafeConnector, cell_nodes_visited, plan_remaining, run_collection)
+        from aerotraj.plan.baseline import plan_rectilinear
         from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
 
-        cfg = PlannerConfig(density=self.config.density, distance=self.config.distance, speed=self.config.speed)
+        cfg = PlannerConfig(density=self.config.density, distance=self.config.distance, speed=self.config.speed,
+                            battery_s=self.config.battery_s)
         run = run_collection(building, self.spec, cfg)
         result = BuildingResult(building.name, self._truth_match(building))
-        result.plans.append(run.plan)
+        # AeroTraj-st flies the rectilinear plan first; recalibration re-plans its remaining cells like AeroTraj.
+        first = run.plan if self.config.planner == "aerotraj" else plan_rectilinear(building, self.spec, cfg.density, cfg.distance, cfg.speed)
+        result.plans.append(first)
         remaining = {g.surface: list(range(1, g.n_nodes)) for g in run.graphs}
         session = f"building-{index}"
         client = self._client(service, session, "collection", self._mission_settings())
         connector = SafeConnector(building, Clearance(building), cfg.distance, cfg.margin)
-        plan, slam_session, start_clock = run.plan, 0, self.clock
+        plan, slam_session, start_clock = first, 0, self.clock
         try:
             while plan is not None:
                 flight = self._fly(plan)
@@ -282,13 +293,63 @@ class Mission:
         return name
 
     def run(self) -> None:
-        """Recon (or the scene's buildings), then collection per building; results on `self`."""
+        """Recon (or the scene's buildings), then collection per building; results on `self`.
+
+        One drone flies the buildings one after the other, but each building's planning, flights
+        and cloud session depend only on the mission state after recon: building i flies from the
+        recon's end clock with flight seeds from `flight_index + 100 i` (building 0 exactly as a
+        lone building would). So with `config.workers` > 1 the buildings run as Ray tasks at once
+        (the same Ray runtime when one is up, else a local one with `workers` CPUs), each task a
+        drone client of this mission's cloud service, whose sessions run in their own processes;
+        the results are then laid end to end on the mission clock (segments, bandwidth and
+        recalibration times shifted by the flight time of the buildings before), identical to
+        workers = 1 for the same seed."""
+        import copy
+        from types import SimpleNamespace
+
         self.dir.mkdir(parents=True, exist_ok=True)
-        with LocalService(self.dir / "cloud") as service:
+        with LocalService(self.dir / "cloud", self._service_settings()) as service:
             t0 = time.time()
             self.buildings = self.recon(service) if self.config.recon else list(self.scene.buildings)
             self.recon_wall_s = time.time() - t0
-            self.results = [self.collect(service, b, i) for i, b in enumerate(self.buildings)]
+            endpoint = SimpleNamespace(url=service.url, token=service.token)  # what collect's client needs
+            clock0, index0 = self.clock, self.flight_index
+
+            def collect_alone(mission, building, index):
+                m = copy.copy(mission)
+                m.segments, m.bandwidth, m.clock, m.flight_index = [], [], clock0, index0 + 100 * index
+                result = m.collect(endpoint, building, index)
+                return result, m.segments, m.bandwidth, m.clock - clock0
+
+            if self.config.workers == 1 or len(self.buildings) < 2:
+                outs = [collect_alone(self, b, i) for i, b in enumerate(self.buildings)]
+            else:
+                import ray
+
+                started = not ray.is_initialized()
+                if started:
+                    ray.init(num_cpus=self.config.workers, include_dashboard=False, log_to_driver=False,
+                             runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})
+                try:
+                    quiet = copy.copy(self)
+                    quiet.progress = lambda phase, done, total: None  # the driver's progress bar stays here
+                    task = ray.remote(num_cpus=1, max_retries=0)(collect_alone)
+                    outs = ray.get([task.remote(quiet, b, i) for i, b in enumerate(self.buildings)])
+                finally:
+                    if started:
+                        ray.shutdown()
+            self.results = []
+            for result, segments, bandwidth, flown in outs:
+                shift = self.clock - clock0
+                for seg in segments:
+                    seg.t0, seg.t1 = seg.t0 + shift, seg.t1 + shift
+                for r in result.recalibrations:
+                    r["t"] += shift
+                self.segments += segments
+                self.bandwidth += [(t + shift, n) for t, n in bandwidth]
+                self.clock += flown
+                self.results.append(result)
+            self.flight_index = index0 + 100 * len(self.buildings)
 
 
 def run_demo(scene, config: MissionConfig, out: Path, progress=None) -> dict:

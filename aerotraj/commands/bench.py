@@ -14,10 +14,12 @@ BENCHMARKS: dict[str, str] = {
     "compress": "aerotraj.compress.bench:run",
     "drift": "aerotraj.slam.bench_drift:run",
     "plan": "aerotraj.plan.bench:run",
+    "posegraph": "aerotraj.slam.bench_posegraph:run",
     "recon": "aerotraj.recon.bench:run",
     "sim": "aerotraj.sim.bench:run",
     "service": "aerotraj.cloud.bench:run",
     "slam": "aerotraj.slam.bench_odometry:run",
+    "sweep": "aerotraj.sweep:bench",
     "tsp": "aerotraj.plan.tsp:bench_tsp",
 }
 

@@ -25,6 +25,9 @@ def register(app: typer.Typer) -> None:
         recalibrate: bool = typer.Option(True, "--recalibrate/--no-recalibrate"),
         lte: bool = typer.Option(False, "--lte", help="emulate an LTE uplink (3.8 Mbps, 50 ms)"),
         seed: int = typer.Option(0, "--seed"),
+        workers: int = typer.Option(1, "--workers", min=1, help="buildings reconstructed at once (Ray tasks); one drone still flies them in turn"),
+        rerun: str = typer.Option(None, "--rerun", help='live view of each building\'s session: "spawn", a viewer URL, '
+                                                        'or FILE.rrd (one FILE.<session>.rrd per session)'),
     ):
         """Run a whole AeroTraj mission in simulation: recon, rooftops, plans, streamed collection with
         drift detection and recalibration, the model and report.html."""
@@ -38,8 +41,11 @@ def register(app: typer.Typer) -> None:
         preset(lidar)
         check_profile(profile)
         the_scene = _load_scene(scene, seed)
+        from aerotraj.viz import check_target, per_session
+
         config = MissionConfig(lidar=lidar, density=density, distance=distance, speed=speed, profile=profile,
-                               frame_stride=stride, recon=recon, recalibrate=recalibrate, lte=lte, seed=seed)
+                               frame_stride=stride, recon=recon, recalibrate=recalibrate, lte=lte, seed=seed, workers=workers,
+                               rerun=None if rerun is None else per_session(check_target(rerun)))
         console = Console()
         console.print(f"[bold]aerotraj demo[/]: {the_scene.name}, {len(the_scene.buildings)} buildings, {lidar}, "
                       f"{density:g} points/m², {distance:g} m, {speed:g} m/s, profile {profile}, every {stride}. frame -> {out}")
