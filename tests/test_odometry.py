@@ -128,9 +128,9 @@ def test_deterministic(flight):
 
 
 def test_config_round_trips_through_json(tmp_path):
-    cfg = OdometryConfig(downsampling_resolution=0.7, local_map_keyframes=7)
+    cfg = OdometryConfig(downsampling_resolution=0.7, map_voxel_resolution=1.5)
     path = cfg.save(tmp_path / "odo.json")
-    assert json.loads(path.read_text())["local_map_keyframes"] == 7
+    assert json.loads(path.read_text())["map_voxel_resolution"] == 1.5
     assert OdometryConfig.load(path) == cfg
     (tmp_path / "bad.json").write_text('{"downsampling_resolution": -1}')
     with pytest.raises(InputError):
@@ -179,3 +179,28 @@ def test_tracks_a_roof_mount_flight(roof_flight, stride):
     angle = np.degrees(np.arccos(np.clip((np.trace(R_err, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert angle.max() < 0.3, angle.max()
     assert odo.stats["registered"] == len(frames) - 1
+
+
+def test_take_off_climb_keeps_the_map():
+    """The demo-campus house's collection flight from the pad: on the ground, then the climb to 4 m
+    while flying off, streamed every 4th frame. A map that only held the frame taken on the ground
+    lost registration during the climb (6 % inliers; 0.5 m off within 7 s, kept for the whole tour)."""
+    from aerotraj.lidar import preset
+    from aerotraj.plan.collection import plan_collection
+    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.world.presets import scene_preset
+
+    scene = scene_preset("demo-campus")
+    spec = preset("ouster-os1-64")
+    flight = fly(scene, plan_collection(scene.buildings[2], spec), spec, seed=1, config=SimConfig(duration=13.0, nthreads=1))
+    frames = [flight.simulate(k)[0] for k in range(0, 121, 4)]
+    imu_t = flight.imu[:, 0]
+    for prev, f in zip(frames, frames[1:]):
+        f.imu = flight.imu[(imu_t > prev.t) & (imu_t <= f.t)]
+    truth = np.array([f.pose_true for f in frames])
+    assert truth[-1, 2, 3] - truth[0, 2, 3] > 1.5  # it climbed
+    odo = Odometry(start_pose=truth[0])
+    est = _run(odo, frames)
+    err = np.linalg.norm(est[:, :3, 3] - truth[:, :3, 3], axis=1)
+    assert err.max() < 0.15, err
+    assert odo.stats["registered"] >= len(frames) - 2  # the first seeds the map; at most one rejected

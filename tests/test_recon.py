@@ -14,9 +14,10 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from aerotraj.errors import InputError  # noqa: E402
-from aerotraj.recon.bench import example_buildings, example_trees, match, read_las, recon_flight, score, synthetic_cloud  # noqa: E402
+from aerotraj.frame import Frame  # noqa: E402
+from aerotraj.recon.bench import example_buildings, example_trees, match, read_las, recon_flight, recon_flights, score, synthetic_cloud  # noqa: E402
 from aerotraj.recon.metrics import boundary_points, boundary_scores  # noqa: E402
-from aerotraj.recon.pipeline import EMPTY_MESSAGE, ReconConfig, plot, recon_cloud, write_geojson  # noqa: E402
+from aerotraj.recon.pipeline import EMPTY_MESSAGE, ReconConfig, plot, recon_cloud, subsample, write_geojson  # noqa: E402
 
 AUTZEN = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "autzen_trim.las"
 
@@ -50,6 +51,20 @@ def test_campus_every_building_found_with_tight_boundaries(campus):
         assert abs(m["eave_error_m"]) <= 0.5, m
         assert m["roof_shape"] == m["true_shape"], m
         assert abs(m["roof_height_error_m"]) <= 0.5, m
+
+
+def test_mansard_and_gambrel_steep_faces():
+    """Narrow steep faces (mansard sides at 68 degrees, gambrel lower slopes at 62) stay roof, the
+    shapes come out right and the eaves are read where the planes meet the walls."""
+    from aerotraj.world.building import Building
+
+    sq = lambda x, y, w, h: np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]], float)  # noqa: E731
+    truth = [Building("mansard", sq(-20, -15, 40, 30), 15.0, "mansard", 5.0), Building("gambrel", sq(45, -9, 30, 18), 6.0, "gambrel", 7.0)]
+    s = score(recon_cloud(synthetic_cloud(truth, seed=2)), truth)
+    assert s["found"] == "2/2" and s["phantom"] == 0
+    for m in s["per_building"]:
+        assert m["roof_shape"] == m["true_shape"] and m["accuracy"] <= 0.5 and m["completeness"] <= 0.5, m
+        assert abs(m["eave_error_m"]) <= 0.5 and abs(m["roof_height_error_m"]) <= 0.5, m
 
 
 def test_non_convex_and_courtyard_boundaries(campus):
@@ -112,6 +127,17 @@ def test_bad_input_names_the_field():
         ReconConfig(vote=0.0)
     with pytest.raises(InputError, match="position"):
         ReconConfig(position="slam")
+    with pytest.raises(InputError, match="gps_bias_tau"):
+        ReconConfig(gps_bias_tau=0.0)
+    with pytest.raises(InputError, match="every"):
+        list(subsample([], 0))
+
+
+def test_subsample_keeps_every_nth_frame_with_all_imu_samples_since_the_last():
+    frames = [Frame(seq=k, t=0.1 * k, points=np.zeros((1, 3), np.float32), imu=np.full((2, 7), float(k))) for k in range(7)]
+    kept = list(subsample(frames, 3))
+    assert [f.seq for f in kept] == [0, 3, 6]
+    assert kept[1].imu[:, 0].tolist() == [1, 1, 2, 2, 3, 3] and len(kept[0].imu) == 2
     with pytest.raises(InputError, match="tile"):
         recon_cloud(np.zeros((10, 3)), tile=0)
 
@@ -140,20 +166,36 @@ def test_simulated_campus_at_1hz_through_high_compression():
 
 
 @pytest.mark.slow
-def test_simulated_gps_posed_gabled_at_1hz():
-    """GPS positions (1.5 m bias): the boundary moves with the bias, shape and heights do not."""
+def test_simulated_gps_posed_gabled_at_1hz_pad_anchor_removes_part_of_the_bias():
+    """GPS positions (1.5 m Gauss-Markov bias): the boundary moves with the bias, shape and heights
+    do not; the bias seen on the take-off pad, decayed, takes out part of it (seed 0: 1.3 -> 0.6 m)."""
     from aerotraj.world.presets import scene_preset
 
     sc = scene_preset("gabled")
-    res, _ = recon_flight(sc, every=10)
-    (m,) = score(res, sc.buildings)["per_building"]
+    res, _ = recon_flights(sc, {"pad": ReconConfig(position="gps"), "raw": ReconConfig(position="gps", pad_anchor=False)}, every=10)
+    (m,) = score(res["pad"], sc.buildings)["per_building"]
+    (raw,) = score(res["raw"], sc.buildings)["per_building"]
     assert m["found"] and m["roof_shape"] == "gabled" and abs(m["eave_error_m"]) <= 0.5, m
-    assert m["accuracy"] <= 3.0, m
+    assert m["accuracy"] <= 0.8 and m["accuracy"] < raw["accuracy"] - 0.3, (m, raw)
+
+
+@pytest.mark.slow
+def test_simulated_mansard_shape_from_steep_sides():
+    """The mansard's 68-degree sides are 2 m wide: they fail the normal test (their neighbourhoods
+    take in wall and top) and are kept as roof faces touching the top; the shape is mansard."""
+    from aerotraj.world.presets import scene_preset
+
+    sc = scene_preset("mansard")
+    res, _ = recon_flight(sc, every=10, config=ReconConfig(position="true"))
+    (m,) = score(res, sc.buildings)["per_building"]
+    assert m["roof_shape"] == "mansard" and abs(m["eave_error_m"]) <= 1.0 and abs(m["roof_height_error_m"]) <= 1.0, m
+    assert m["accuracy"] <= 1.5, m  # the sides facing along the flight line are barely seen
 
 
 @pytest.mark.slow
 def test_cli_recon_on_a_recorded_flight(tmp_path):
-    """plan_recon -> `aerotraj simulate --plan` -> `aerotraj recon`: GeoJSON that loads, picture, scores."""
+    """plan_recon -> `aerotraj simulate --plan` -> `aerotraj recon`: GeoJSON that loads, picture,
+    scores; frames placed by LiDAR odometry from the recording's first pose (10 Hz)."""
     from typer.testing import CliRunner
 
     from aerotraj.cli import app
@@ -175,11 +217,11 @@ def test_cli_recon_on_a_recorded_flight(tmp_path):
     r = runner.invoke(app, ["simulate", "--plan", str(tmp_path / "plan.json"), "--scene", "pyramidal", "--out", str(tmp_path / "sim"),
                             "--duration", str(plan.leg_lengths[: line + 1].sum() / 4.0 + 3)])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(app, ["recon", str(tmp_path / "sim" / "flight.mcap"), "--out", str(tmp_path / "rec"), "--truth", "pyramidal", "--position", "true"])
+    r = runner.invoke(app, ["recon", str(tmp_path / "sim" / "flight.mcap"), "--out", str(tmp_path / "rec"), "--truth", "pyramidal"])
     assert r.exit_code == 0, r.output
     (b,) = load_buildings(tmp_path / "rec" / "buildings.geojson", sc.frame)
     assert b.roof_shape == "pyramidal" and abs(b.height - sc.buildings[0].height) <= 0.5
     assert boundary_scores([b.polygon], [sc.buildings[0].polygon])["accuracy"] <= 0.5
-    assert (tmp_path / "rec" / "recon.png").stat().st_size > 10_000
+    assert (tmp_path / "rec" / "recon.png").stat().st_size > 10_000 and "odometry" in r.output
     r = runner.invoke(app, ["recon", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "recording" in r.output

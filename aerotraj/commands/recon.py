@@ -17,7 +17,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", help="output folder: buildings.geojson, recon.png"),
         every: int = typer.Option(1, "--every", help="keep every N-th frame (10 -> 1 Hz at 10 Hz)"),
         truth: str = typer.Option("", "--truth", help="ground truth for the picture and scores: a GeoJSON file or a scene preset name"),
-        position: str = typer.Option("gps", "--position", help="'gps' (what the drone has) or 'true' (simulation truth)"),
+        position: str = typer.Option("odometry", "--position", help="'odometry' (LiDAR odometry from the take-off pose), 'gps' (less the bias seen on the take-off pad), or 'true' (simulation truth)"),
     ):
         """Discover buildings and their rooftop geometry from a recon flight."""
         import json
@@ -26,7 +26,7 @@ def register(app: typer.Typer) -> None:
 
         from aerotraj.errors import require
         from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
-        from aerotraj.recon.pipeline import ReconConfig, ReconPipeline, plot, sensor_pose, write_geojson
+        from aerotraj.recon.pipeline import ReconConfig, ReconPipeline, plot, subsample, write_geojson
         from aerotraj.sim.recording import read_frames, read_metadata
 
         require(every >= 1, "every", every, "must be >= 1")
@@ -37,26 +37,22 @@ def register(app: typer.Typer) -> None:
         if "plan" in meta:
             segs = meta["plan"].get("segments", [])
             recon_legs = {k for k, s in enumerate(segs) if s.get("surface") == "recon"} or None
-        cfg = ReconConfig(position=position)
-        pipe = ReconPipeline(cfg, origin)
-        shown, n = [], 0
-        for frame in read_frames(str(flight)):
-            if recon_legs is not None and frame.leg not in recon_legs:
-                continue
-            n += 1
-            if (n - 1) % every:
-                continue
-            pipe.feed(frame)
-            T = sensor_pose(frame, origin, position)
-            if T is not None and pipe.frames % 10 == 1:
-                shown.append((frame.points[::4].astype(float) @ T[:3, :3].T + T[:3, 3]))
+        pipe = ReconPipeline(ReconConfig(position=position), origin)
+        shown = []
+        # Every frame goes to the pipeline (odometry needs take-off and turns); rooftops come from
+        # the recon lines' frames.
+        for frame in subsample(read_frames(str(flight)), every):
+            s = pipe.feed(frame, recon_legs is None or frame.leg in recon_legs)
+            if s is not None and pipe.frames % 10 == 1:
+                shown.append(s.points)
         result = pipe.result()
         gt = _truth(truth, origin) if truth else None
         out.mkdir(parents=True, exist_ok=True)
         write_geojson(result, out / "buildings.geojson", origin)
         pts = np.vstack(shown) if shown else None
         plot(result, out / "recon.png", pts, gt)
-        typer.echo(result.message + f"; {result.ms_per_frame:.1f} ms per frame")
+        odo = f", odometry {result.odometry_ms_per_frame:.1f} ms per frame" if position == "odometry" else ""
+        typer.echo(result.message + f"; rooftops {result.ms_per_frame:.1f} ms per frame{odo}")
         if gt:
             from aerotraj.recon.bench import score
 

@@ -117,15 +117,15 @@ def run() -> dict:
     return out
 
 
-def recon_flight(scene, lidar: str = "ouster-os1-64", seed: int = 0, every: int = 1, profile: str | None = None, config=None):
+def recon_flights(scene, configs: dict, lidar: str = "ouster-os1-64", seed: int = 0, every: int = 1, profile: str | None = None):
     """Plan the paper's recon flight over `scene` (60 m above the roofs, 4 m/s, perpendicular),
-    simulate it frame by frame and feed the recon legs' frames to the pipeline (every `every`-th;
-    through `encode(frame, profile)` / `decode` when a compression profile is given)."""
-    from dataclasses import replace
-
+    simulate it frame by frame from take-off and stream every `every`-th frame (with the IMU
+    samples since the last one; through `encode(frame, profile)` / `decode` when a compression
+    profile is given) to one pipeline per config; rooftops come from the recon lines' frames.
+    Returns ({name: ReconResult}, plan)."""
     from aerotraj.lidar import preset
     from aerotraj.plan.recon import plan_recon
-    from aerotraj.recon.pipeline import ReconPipeline
+    from aerotraj.recon.pipeline import ReconPipeline, subsample
     from aerotraj.sim.flight import fly
 
     spec = preset(lidar)
@@ -133,20 +133,24 @@ def recon_flight(scene, lidar: str = "ouster-os1-64", seed: int = 0, every: int 
     top = max(b.top for b in scene.buildings)
     plan = plan_recon(scene.buildings, spec, nominal_roof_height=top - ground, origin=scene.origin, ground=ground)
     flight = fly(scene, plan, spec, seed)
-    pipe = ReconPipeline(config, scene.frame)
-    legs = [k for k, s in enumerate(plan.segments) if s.surface == "recon"]
-    on_leg = [k for k in range(len(flight)) if int(flight.motion.leg[flight.motion.index(flight.frame_times[k])]) in legs]
-    for n, k in enumerate(on_leg):
-        if n % every:
-            continue
-        frame = flight.simulate(k)[0]
+    pipes = {name: ReconPipeline(cfg, scene.frame) for name, cfg in configs.items()}
+    legs = {k for k, s in enumerate(plan.segments) if s.surface == "recon"}
+    last = max(k for k in range(len(flight)) if int(flight.motion.leg[flight.motion.index(flight.frame_times[k])]) in legs)
+    for frame in subsample((flight.simulate(k)[0] for k in range(last + 1)), every):
         if profile is not None:
             from aerotraj.compress import decode, encode
 
             d = decode(encode(frame, profile))
-            frame = replace(frame, points=d.points, ring=d.ring, column=d.column, intensity=d.intensity)
-        pipe.feed(frame)
-    return pipe.result(), plan
+            frame.points, frame.ring, frame.column, frame.intensity = d.points, d.ring, d.column, d.intensity
+        for pipe in pipes.values():
+            pipe.feed(frame, frame.leg in legs)
+    return {name: pipe.result() for name, pipe in pipes.items()}, plan
+
+
+def recon_flight(scene, lidar: str = "ouster-os1-64", seed: int = 0, every: int = 1, profile: str | None = None, config=None):
+    """`recon_flights` with one config: (ReconResult, plan)."""
+    results, plan = recon_flights(scene, {"run": config}, lidar, seed, every, profile)
+    return results["run"], plan
 
 
 def score(result, truth) -> dict:
@@ -161,35 +165,37 @@ def score(result, truth) -> dict:
         "phantom": phantom,
         **{k: round(v, 3) for k, v in s.items()},
         "ms_per_frame": round(result.ms_per_frame, 1),
+        "odometry_ms_per_frame": round(result.odometry_ms_per_frame, 1),
+        "gps_minus_odometry_m": result.gps_minus_odometry_m,
         "frames": result.frames,
         "per_building": per,
     }
 
 
 def _flights() -> dict:
-    """Simulated recon flights over presets (GPS-posed, then with the true position for the
-    share of the error that is GPS bias), at 1 Hz and through the `high` compression profile."""
-    from aerotraj.recon.pipeline import ReconConfig
+    """Simulated recon flights over the presets and the campus (trees beside the buildings), each
+    streamed once to three pipelines: frames placed by odometry from the take-off pad (default),
+    by GPS, and by the true pose (the share of the error that positioning causes); the campus also
+    at 1 Hz and at 1 Hz through the `high` compression profile."""
+    from aerotraj.recon.pipeline import POSITIONS, ReconConfig
     from aerotraj.world.presets import scene_preset
 
+    configs = {p: ReconConfig(position=p) for p in POSITIONS}
     out = {}
-    true = ReconConfig(position="true")
     # Presets at 5 Hz (every other frame) to keep the benchmark to minutes.
     for name in ("small-rect", "gabled", "l-shape", "courtyard", "hipped", "pyramidal", "skillion", "gambrel", "mansard"):
         sc = scene_preset(name)
-        out[name] = {"gps": score(recon_flight(sc, every=2)[0], sc.buildings), "true": score(recon_flight(sc, every=2, config=true)[0], sc.buildings)}
+        out[name] = {k: score(r, sc.buildings) for k, r in recon_flights(sc, configs, every=2)[0].items()}
     sc = scene_preset("campus")
-    out["campus"] = {
-        "gps": score(recon_flight(sc)[0], sc.buildings),
-        "gps_1hz": score(recon_flight(sc, every=10)[0], sc.buildings),
-        "gps_1hz_high": score(recon_flight(sc, every=10, profile="high")[0], sc.buildings),
-        "true_1hz_high": score(recon_flight(sc, every=10, profile="high", config=true)[0], sc.buildings),
-    }
+    for label, every, profile in (("5hz", 2, None), ("1hz", 10, None), ("1hz_high", 10, "high")):
+        for k, r in recon_flights(sc, configs, every=every, profile=profile)[0].items():
+            out.setdefault("campus", {})[f"{k}_{label}"] = score(r, sc.buildings)
     ms = [v["ms_per_frame"] for runs in out.values() for v in runs.values()]
-    return {"flights": out, "ms_per_frame_median": float(np.median(ms))}
-
-
-
+    odo = [v["odometry_ms_per_frame"] for runs in out.values() for k, v in runs.items() if k.startswith("odometry")]
+    summary = {p: {m: float(np.median([v[m] for runs in out.values() for k, v in runs.items() if k.split("_")[0] == p]))
+                   for m in ("accuracy", "completeness")} for p in POSITIONS}
+    return {"flights": out, "median_over_flights": summary, "ms_per_frame_median": float(np.median(ms)),
+            "odometry_ms_per_frame_median": float(np.median(odo))}
 
 
 def read_las(path) -> np.ndarray:

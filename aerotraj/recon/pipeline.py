@@ -1,18 +1,37 @@
 """The online recon pipeline: feed GPS-tagged frames as they stream in, ask for buildings at any time.
 
     pipe = ReconPipeline(origin=scene.frame)
-    for frame in frames: pipe.feed(frame)          # per-frame surface extraction + vote
+    for frame in subsample(frames, every):         # from take-off on, IMU of skipped frames carried
+        pipe.feed(frame, frame.leg in recon_legs)  # pose; on the recon lines: surfaces + vote
     result = pipe.result()                         # clusters, boundaries, roofs -> Building list
 
-Frames are placed with the GPS fix for position and the attitude (the true attitude in
-simulation, standing in for the IMU's) for rotation: what the drone itself knows. A stitched cloud
-that is not drone frames (an airborne LiDAR tile) is cut into overlapping tiles, each fed as one
-frame seen from above (`recon_cloud`).
+Where each frame is placed (`ReconConfig.position`); attitude is the AHRS's (the true attitude
+in simulation) in every mode:
+
+* "odometry" (default): LiDAR-inertial odometry (aerotraj.slam.odometry.Odometry) from the
+  take-off pad over every streamed frame, transit included: a rigid trajectory anchored where the
+  collection flights' odometry is anchored too. Measured (`aerotraj bench recon`, 5 Hz stream):
+  boundary 0.19-0.43 m on the presets but the mansard (0.6, an extraction limit), 0.70 m on the
+  campus (GPS: 0.69-0.90 and 1.10). `result()` reports the mean GPS-minus-odometry offset as a
+  check (a failed odometry shows as an offset far beyond the GPS error).
+* "gps": the GPS fix, less the GPS bias seen on the take-off pad decayed with the bias's
+  correlation time. The GPS error (aerotraj/sim/sensors.py) is a Gauss-Markov bias of metres with a
+  120 s correlation time plus white noise; the bias moves every rooftop point of a pass together,
+  and a preset's recon flight (one line, ~100 s in all) is shorter than that correlation time, so
+  neither the vote nor averaging over passes removes it. The pad's position is known (a surveyed
+  pad: the same assumption as the collection flights' odometry, which starts from it; the
+  simulator's first true pose), so the first fix gives the bias at take-off, and its expected
+  value t seconds later is that bias times exp(-t / tau).
+* "true": simulation truth, for comparison.
+
+A stitched cloud that is not drone frames (an airborne LiDAR tile) is cut into overlapping tiles,
+each fed as one frame seen from above (`recon_cloud`).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,6 +46,7 @@ from aerotraj.recon.roof import RoofConfig, RoofEstimate, estimate_roof
 from aerotraj.recon.surfaces import FrameSurfaces, SurfaceConfig, extract_surfaces
 
 EMPTY_MESSAGE = "no building found in the area"
+POSITIONS = ("odometry", "gps", "true")
 
 
 @dataclass(frozen=True)
@@ -41,13 +61,19 @@ class ReconConfig:
     min_building_area: float = 20.0  # m²
     min_building_height: float = 2.5  # m, eave above ground
     min_drop_share: float = 0.3  # of the ring around a footprint, below half the eave (walls)
-    position: str = "gps"  # "gps" (what the drone has) or "true" (simulation truth, for comparison)
+    position: str = "odometry"  # "odometry" (from the take-off pad), "gps" (pad-anchored) or "true" (simulation truth)
+    pad_anchor: bool = True  # "gps": subtract the bias seen on the take-off pad, decayed with gps_bias_tau
+    gps_bias_tau: float = 120.0  # s, correlation time of the GPS bias (the receiver's error model)
+    # aerotraj.slam.odometry.OdometryConfig overrides: at 1 Hz the drone moves 4 m between frames, so
+    # the velocity must survive 1 s gaps and registrations may move the pose further from the prior.
+    odometry: dict = field(default_factory=lambda: {"max_frame_gap": 2.5, "max_correction": 3.0})
 
     def __post_init__(self):
         require(0 < self.vote <= 1, "vote", self.vote, "must be in (0, 1]")
         require(self.min_seen >= 1, "min_seen", self.min_seen, "must be >= 1")
         require(self.alpha_edge > self.surfaces.voxel, "alpha_edge", self.alpha_edge, f"must exceed the cell size {self.surfaces.voxel} m")
-        require(self.position in ("gps", "true"), "position", self.position, "must be 'gps' or 'true'")
+        require(self.gps_bias_tau > 0, "gps_bias_tau", self.gps_bias_tau, "must be > 0 s")
+        require(self.position in POSITIONS, "position", self.position, f"must be one of {list(POSITIONS)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -62,6 +88,9 @@ class ReconResult:
     ms_per_frame: float
     tree_patches: int
     message: str
+    odometry_ms_per_frame: float = 0.0
+    gps_minus_odometry_m: list | None = None  # mean GPS - odometry position (E, N) over the flight
+
 
     @property
     def empty(self) -> bool:
@@ -93,6 +122,46 @@ class ReconPipeline:
         self.skipped = 0
         self.seconds = 0.0
         self.tree_patches = 0
+        self.odometry = None
+        self.odometry_seconds = 0.0
+        self.odometry_frames = 0
+        self._gps_offsets: list[np.ndarray] = []
+        self._pad_bias: tuple[np.ndarray, float] | None = None
+        self._fed = False
+
+    def pose(self, frame: Frame) -> np.ndarray | None:
+        """World ENU <- sensor pose of a frame as `config.position` says; odometry sees every frame
+        given here, in order (each carrying the IMU samples since the previous one)."""
+        first, self._fed = not self._fed, True
+        if self.config.position == "true":
+            return sensor_pose(frame, self.origin, "true")
+        if self.config.position == "gps":
+            T = sensor_pose(frame, self.origin, "gps")
+            if T is None or not self.config.pad_anchor:
+                return T
+            if first:
+                # The first frame fed stands on the pad: its fix minus the pad is the bias then
+                # (no fix there: no anchor).
+                self._pad_bias = (T[:3, 3] - frame.pose_true[:3, 3], frame.gps.t)
+            if self._pad_bias is not None:
+                bias, t0 = self._pad_bias
+                T[:3, 3] -= bias * math.exp(-max(frame.gps.t - t0, 0.0) / self.config.gps_bias_tau)
+            return T
+        if self.odometry is None:
+            from aerotraj.slam.odometry import Odometry, OdometryConfig
+
+            # The take-off pose: the surveyed pad and the AHRS attitude (the simulator's first true pose).
+            if frame.pose_true is None:
+                return None
+            self.odometry = Odometry(OdometryConfig(**self.config.odometry), start_pose=frame.pose_true)
+        t0 = time.process_time()
+        T = self.odometry.register_frame(frame)
+        self.odometry_seconds += time.process_time() - t0
+        self.odometry_frames += 1
+        g = sensor_pose(frame, self.origin, "gps")
+        if g is not None:
+            self._gps_offsets.append(g[:2, 3] - T[:2, 3])
+        return T
 
     def feed_points(self, world_points: np.ndarray, sensor_position: np.ndarray) -> FrameSurfaces:
         t0 = time.process_time()
@@ -103,8 +172,12 @@ class ReconPipeline:
         self.tree_patches += s.tree_patches
         return s
 
-    def feed(self, frame: Frame) -> FrameSurfaces | None:
-        T = sensor_pose(frame, self.origin, self.config.position)
+    def feed(self, frame: Frame, extract: bool = True) -> FrameSurfaces | None:
+        """Place a frame and (when `extract`: frames on the recon lines) extract its rooftops.
+        Transit frames (take-off, climb, turns) are fed with extract=False: odometry needs them."""
+        T = self.pose(frame)
+        if not extract:
+            return None
         if T is None:
             self.skipped += 1
             return None
@@ -144,16 +217,31 @@ class ReconPipeline:
             roofs.append(est)
         ms = 1000.0 * self.seconds / max(self.frames, 1)
         msg = f"{len(buildings)} building(s) found in {self.frames} frames" if buildings else f"{EMPTY_MESSAGE} ({self.frames} frames)"
-        return ReconResult(buildings, kept, roofs, self.frames, ms, self.tree_patches, msg)
+        odo_ms = 1000.0 * self.odometry_seconds / max(self.odometry_frames, 1)
+        offset = np.mean(self._gps_offsets, axis=0).round(3).tolist() if self._gps_offsets else None
+        return ReconResult(buildings, kept, roofs, self.frames, ms, self.tree_patches, msg, odo_ms, offset)
 
 
-def recon_frames(frames, origin: LocalFrame = DEFAULT_ORIGIN, config: ReconConfig | None = None, every: int = 1) -> ReconResult:
-    """Run the pipeline over an iterable of Frames, keeping every `every`-th (10 -> 1 Hz at 10 Hz)."""
+def subsample(frames, every: int):
+    """Every `every`-th frame (10 -> 1 Hz at 10 Hz), each carrying all IMU samples since the last
+    one kept (what a streamer sending every N-th frame sends, and what odometry needs)."""
     require(int(every) >= 1, "every", every, "must be >= 1")
-    pipe = ReconPipeline(config, origin)
+    held = []
     for k, f in enumerate(frames):
+        held.append(f.imu)
         if k % int(every) == 0:
-            pipe.feed(f)
+            f.imu = np.concatenate(held) if len(held) > 1 else f.imu
+            held = []
+            yield f
+
+
+def recon_frames(frames, origin: LocalFrame = DEFAULT_ORIGIN, config: ReconConfig | None = None, every: int = 1,
+                 recon_legs=None) -> ReconResult:
+    """Run the pipeline over an iterable of Frames from take-off on, keeping every `every`-th;
+    rooftops are extracted on frames whose leg is in `recon_legs` (all frames when None)."""
+    pipe = ReconPipeline(config, origin)
+    for f in subsample(frames, every):
+        pipe.feed(f, recon_legs is None or f.leg in recon_legs)
     return pipe.result()
 
 

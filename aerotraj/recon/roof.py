@@ -11,11 +11,14 @@ slopes each direction has:
   three or more directions              hipped, or pyramidal when all faces pass through one
                                         point above the centre, or mansard when there is a flat
                                         top or a second, shallower slope
+  too few sloped cells for that         flat, or mansard when most of the boundary band lies well
+                                        below the flat top (steep sides too narrow for planes)
 
-Eave height is a low percentile (the 25th) of the heights of the cells along the boundary (eaves are the
-lowest roof edges); roof height is the top minus the eave, the top being where the main planes
-stand above the footprint's centre (ridge or apex) for gabled, hipped and pyramidal roofs, else
-a high percentile of the cell heights.
+Eave height: for pitched roofs, where the fitted sloped planes meet the boundary (the lowest plane,
+a low percentile along it); for flat roofs and as a fallback, a low percentile (the 25th) of the
+heights of the cells along the boundary (eaves are the lowest roof edges). Roof height is the top
+minus the eave, the top being where the main planes stand above the footprint's centre (ridge or
+apex) for gabled, hipped and pyramidal roofs, else a high percentile of the cell heights.
 """
 
 from __future__ import annotations
@@ -36,6 +39,9 @@ class RoofConfig:
     edge_band: float = 0.8  # m inside the boundary that counts as "along the boundary"
     eave_percentile: float = 25.0  # of the band's heights: low (eaves are the low edges), not so low that noise rules
     pyramid_spread: float = 0.25  # faces' heights over the centre agree to this share of the roof height
+    mansard_drop: float = 1.0  # m below the flat top: a mansard's steep sides
+    mansard_eave_percentile: float = 5.0
+    mansard_edge_share: float = 0.25  # of the boundary band's cells that lie that low (measured: 0.4 on the mansard preset, whose one flight line sees the sides along it but barely the ends; 0 on flat roofs)
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -88,6 +94,25 @@ def _long_axis(polygon) -> float:
     return default_ridge(np.asarray(polygon.exterior.coords)[:-1])
 
 
+def _eave_from_planes(sloped, xy: np.ndarray, dist: np.ndarray, polygon, cfg: RoofConfig) -> float | None:
+    """Where the sloped planes meet the walls: each plane's height at the boundary points nearest
+    its cells along the boundary (a low percentile: a plane also reaches the boundary at gable
+    ends, higher up), the lowest over the planes. Read off the fitted planes rather than the
+    cells, because on a steep face (a gambrel's lower slopes) a cell's mean height sits well above
+    the wall top, and GPS noise blurs cells across the slope."""
+    import shapely
+
+    ring = polygon.exterior
+    out = []
+    for pl, m in sloped:
+        sel = m & (dist <= cfg.edge_band)
+        if sel.sum() < 3:
+            continue
+        near = shapely.get_coordinates(shapely.line_interpolate_point(ring, shapely.line_locate_point(ring, shapely.points(xy[sel]))))
+        out.append(float(np.percentile(-(pl[0] * near[:, 0] + pl[1] * near[:, 1] + pl[3]) / pl[2], cfg.eave_percentile)))
+    return min(out) if out else None
+
+
 def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig = RoofConfig()) -> RoofEstimate:
     import shapely
 
@@ -106,6 +131,18 @@ def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig =
     flat_share = sum(m.sum() for pl, m in planes if math.acos(min(1.0, pl[2])) <= cfg.flat_slope) / n
     plane_info = [(pl[:3].tolist(), float(m.sum() / n)) for pl, m in planes]
     if not sloped or sum(m.sum() for _, m in sloped) < 0.3 * n:
+        flat_planes = [pl for pl, m in planes if math.acos(min(1.0, pl[2])) <= cfg.flat_slope]
+        if flat_planes:
+            # A mansard's steep sides are too narrow to make planes of their own (a few % of the
+            # cells each) but put most of the boundary well below the flat top.
+            top_z = -(flat_planes[0][0] * xy[:, 0] + flat_planes[0][1] * xy[:, 1] + flat_planes[0][3]) / flat_planes[0][2]
+            low = height < top_z - cfg.mansard_drop
+            edge = dist <= cfg.edge_band
+            if edge.sum() >= 3 and np.mean(low[edge]) >= cfg.mansard_edge_share and low.sum() >= 3:
+                # The eave: the lowest of the low boundary cells (a steep side rises fast, so the
+                # outermost cells, whose centres sit a little inside the wall, read somewhat high).
+                eave_m = float(np.percentile(height[low & edge], cfg.mansard_eave_percentile))
+                return RoofEstimate("mansard", eave_m, float(np.median(top_z)) - eave_m, axis, plane_info)
         return RoofEstimate("flat", float(np.median(height)), 0.0, axis, plane_info)
 
     # Group sloped planes by the direction they face (downslope azimuth of the upward normal).
@@ -129,6 +166,7 @@ def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig =
 
     main = groups[0][0][0]
     ridge = (main + math.pi / 2) % math.pi
+    eave = _eave_from_planes(sloped, xy, dist, polygon, cfg) or eave
     roof_height = max(0.0, top - eave)
     centre_z = [g[0][3] for g in groups]
     if len(groups) == 1:

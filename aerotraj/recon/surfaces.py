@@ -46,6 +46,11 @@ class SurfaceConfig:
     rim: float = 0.75  # m: high points this close to a roof patch (parapets, edges) vote roof too
     normal_agree_angle: float = math.radians(20.0)
     min_normal_agreement: float = 0.75  # share of a patch's point normals near the plane normal
+    # Steep faces a few metres wide (a mansard's sides) fail the normal test: their points'
+    # neighbourhoods take in the wall and the roof above. Such a patch is still roof when it is
+    # steeper than this, touches a roof patch, and its cells hold (almost) no returns above it.
+    steep_face: float = math.radians(45.0)
+    max_above_share: float = 0.05
     seed: int = 0
 
     def __post_init__(self):
@@ -104,6 +109,26 @@ def _unit_up(model: np.ndarray) -> np.ndarray:
 def _height_above(plane: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Vertical height of points above a non-vertical plane."""
     return (pts @ plane[:3] + plane[3]) / plane[2]
+
+
+def _cell_keys(xy: np.ndarray, cell: float) -> np.ndarray:
+    return np.floor(xy[:, :2] / cell).astype(np.int64) @ np.array([1 << 32, 1], np.int64)
+
+
+def _steep_roof_face(pts: np.ndarray, cand: np.ndarray, patch: np.ndarray, plane: np.ndarray, roof: np.ndarray, cfg: SurfaceConfig) -> bool:
+    """A steep patch that failed the normal test but is a roof face: it touches a roof patch
+    (crowns stand apart from walls) and no return over its cells lies above its plane (nothing
+    stands on a roof face; a slab that RANSAC cut through a crown has crown above it). Returns
+    below are allowed: the wall under the face's lower edge."""
+    if math.acos(min(1.0, abs(plane[2]))) < cfg.steep_face or not roof.any():
+        return False
+    own = _cell_keys(pts[cand[patch]], cfg.voxel)
+    ring = np.concatenate([own + di * (1 << 32) + dj for di in (-1, 0, 1) for dj in (-1, 0, 1)])
+    if not np.isin(ring, _cell_keys(pts[roof], cfg.voxel)).any():
+        return False
+    over = np.isin(_cell_keys(pts[cand], cfg.voxel), own)
+    above = pts[cand[over]] @ plane[:3] + plane[3] > 2 * cfg.plane_threshold
+    return float(np.mean(above)) <= cfg.max_above_share
 
 
 def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg: SurfaceConfig = SurfaceConfig()) -> FrameSurfaces:
@@ -184,7 +209,7 @@ def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg:
                 continue
             # Trees: a RANSAC plane through a crown catches points whose own normals scatter.
             agree = np.mean(np.abs(normals[patch] @ plane[:3]) >= cos_agree)
-            if agree < cfg.min_normal_agreement:
+            if agree < cfg.min_normal_agreement and not _steep_roof_face(pts, cand, patch, plane, roof, cfg):
                 out.tree_patches += 1
                 tree[patch] = True
                 continue

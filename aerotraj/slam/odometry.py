@@ -5,10 +5,16 @@ returns a car-mounted LiDAR gets (paper, "SLAM"), and much of it is planar (wall
 registration is weak along the wall. Unmodified KISS-ICP barely moves on such a flight and
 frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
 
-* **Scan-to-local-map registration** (small_gicp GICP, one thread): the target is the last
-  `local_map_keyframes` keyframes of the current session, in the session's world frame, merged and
-  voxelised by `small_gicp.preprocess_points`; a keyframe is taken every `keyframe_distance` metres
-  or `keyframe_angle` radians.
+* **Scan-to-map registration** (small_gicp VGICP, one thread): the target is one incremental
+  `small_gicp.GaussianVoxelMap` per session (`map_voxel_resolution`), in the session's world frame;
+  a frame's downsampled cloud, with the covariances already computed for its registration, is
+  inserted every `keyframe_distance` metres or `keyframe_angle` radians. The whole session stays in
+  the map (LRU horizon `map_horizon` insertions), so a tour that comes back past what it saw
+  registers to its own start, and there is no map rebuild. Measured on the demo-campus house
+  (stride 4): the earlier sliding window of 10 keyframes 5 m apart lost the map during the take-off
+  climb (the only keyframe was taken on the ground; inliers fell to 6 %, the IMU prior carried the
+  pose for 2 s and left a 0.4 m offset for the whole side tour: 0.59 m max error, model accuracy
+  0.20 m); with the session map the side tour's max error is 0.14 m and accuracy 0.06 m.
 * **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
   (through the body <- sensor mount), velocity from the previous estimate propagated with the
   gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
@@ -18,7 +24,7 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   degrees in a minute); the prior's sigmas grow in proportion to gaps longer than `prior_dt`
   (bias and velocity errors grow with the gap), so sparse streams (every 4th or 8th frame) are
   not held to a stale prediction.
-* **Fusion** of registration and prior: small_gicp returns the Gauss-Newton Hessian H of the GICP
+* **Fusion** of registration and prior: small_gicp returns the Gauss-Newton Hessian H of the VGICP
   cost at its solution (6x6, [rotation, translation], right perturbation T exp(delta)). The prior
   enters as a Gaussian on the same perturbation, and one information-weighted step
   ``delta = (s H + P)^-1 P delta_prior`` moves the pose towards the prior only along the directions
@@ -38,7 +44,6 @@ from __future__ import annotations
 
 import json
 import logging
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -59,16 +64,16 @@ class OdometryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     downsampling_resolution: float = Field(0.5, gt=0, description="voxel size of the scan used for registration (0.5: small buildings keep enough structure; 1.0 drifted 0.9 m around an 8 m house)")
-    map_resolution: float = Field(0.5, gt=0, description="voxel size of the local map")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(20, ge=1)
     min_range: float = Field(1.0, ge=0, description="returns closer than this are the drone itself")
     max_range: float = Field(100.0, gt=0)
     min_points: int = Field(200, ge=10, description="fewer registrable points than this: use the motion prior")
-    keyframe_distance: float = Field(5.0, gt=0)
-    keyframe_angle: float = Field(0.17, gt=0)
-    local_map_keyframes: int = Field(10, ge=1)
+    map_voxel_resolution: float = Field(1.0, gt=0, description="voxel size of the session map's Gaussians (VGICP)")
+    map_horizon: int = Field(100000, ge=1, description="map voxels not matched for this many insertions are dropped (small_gicp's LRU)")
+    keyframe_distance: float = Field(1.0, gt=0, description="a frame enters the map after this much motion")
+    keyframe_angle: float = Field(0.05, gt=0)
     registration_information_scale: float = Field(0.02, gt=0, description="scale from small_gicp's H to information (1/m², 1/rad²)")
     prior_sigma_translation: float = Field(0.05, gt=0, description="1-sigma of the predicted translation over `prior_dt`")
     prior_sigma_rotation: float = Field(0.002, gt=0, description="1-sigma of the gyro-predicted rotation over `prior_dt`")
@@ -142,10 +147,9 @@ class Odometry:
         self._session += 1
         self._pose = pose.copy()
         self._velocity = np.zeros(3) if velocity is None else np.asarray(velocity, float).reshape(3)
-        self._keyframes: deque[np.ndarray] = deque(maxlen=self.config.local_map_keyframes)
         self._last_keyframe_pose: np.ndarray | None = None
         self._target = None
-        self._target_tree = None
+        self._source = None  # this frame's registration cloud (with covariances), reused for the map
         self._fresh_session = True
 
     @property
@@ -185,6 +189,7 @@ class Odometry:
         else:
             dt_motion = dt
         points = self._clean_points(frame)
+        self._source = None
         mount_R = np.asarray(frame.mount, float)[:3, :3] if np.isfinite(frame.mount).all() else np.eye(3)
         if self._fresh_session:
             predicted, velocity = self._pose, self._velocity
@@ -237,13 +242,18 @@ class Odometry:
         if len(imu) >= 2 and dt > 0:
             # Each sample holds over the interval that ends at its time stamp.
             steps = np.diff(np.concatenate([[frame.t - dt], imu[:, 0]]))
-            R = R_wb.copy()
-            for (_, ax, ay, az, gx, gy, gz), h in zip(imu, steps):
-                acc = R @ np.array([ax, ay, az]) + GRAVITY
-                position += velocity * h + 0.5 * acc * h * h
-                velocity = velocity + acc * h
-                R = R @ Rotation.from_rotvec((np.array([gx, gy, gz]) - self._gyro_bias) * h).as_matrix()
-            R_ws_new = R @ mount_R
+            # Vectorised: sample i uses the attitude after the i gyro increments before it.
+            increments = Rotation.from_rotvec((imu[:, 4:7] - self._gyro_bias) * steps[:, None]).as_matrix()
+            attitudes = np.empty((len(imu) + 1, 3, 3))
+            attitudes[0] = R_wb
+            for i, E in enumerate(increments):
+                attitudes[i + 1] = attitudes[i] @ E
+            acc = np.einsum("nij,nj->ni", attitudes[:-1], imu[:, 1:4]) + GRAVITY
+            dv = acc * steps[:, None]
+            v_before = velocity + np.cumsum(dv, axis=0) - dv
+            position += (v_before * steps[:, None] + 0.5 * dv * steps[:, None]).sum(axis=0)
+            velocity = velocity + dv.sum(axis=0)
+            R_ws_new = attitudes[-1] @ mount_R
         else:
             position += velocity * dt
             R_ws_new = R_ws
@@ -277,15 +287,13 @@ class Odometry:
         if self._target is None:
             return None
         c = self.config
-        source, _ = self._sg.preprocess_points(points, downsampling_resolution=c.downsampling_resolution, num_neighbors=c.num_neighbors, num_threads=1)
+        source = self._source_cloud(points)
         if source.size() < c.min_points:
             return None
         result = self._sg.align(
             self._target,
             source,
-            self._target_tree,
             init_T_target_source=predicted,
-            registration_type="GICP",
             max_correspondence_distance=c.max_correspondence_distance,
             num_threads=1,
             max_iterations=c.max_iterations,
@@ -311,14 +319,19 @@ class Odometry:
         d = _difference(self._last_keyframe_pose, pose)
         return bool(np.linalg.norm(d[3:]) >= self.config.keyframe_distance or np.linalg.norm(d[:3]) >= self.config.keyframe_angle)
 
+    def _source_cloud(self, points: np.ndarray):
+        """The frame's downsampled cloud with covariances; computed once per frame, reused by the map."""
+        if self._source is None:
+            c = self.config
+            self._source, _ = self._sg.preprocess_points(points, downsampling_resolution=c.downsampling_resolution, num_neighbors=c.num_neighbors, num_threads=1)
+        return self._source
+
     def _add_keyframe(self, points: np.ndarray, pose: np.ndarray) -> None:
-        c = self.config
-        down = np.asarray(self._sg.voxelgrid_sampling(points, c.map_resolution, num_threads=1).points())[:, :3]
-        self._keyframes.append(down @ pose[:3, :3].T + pose[:3, 3])
+        if self._target is None:
+            self._target = self._sg.GaussianVoxelMap(self.config.map_voxel_resolution)
+            self._target.set_lru(horizon=self.config.map_horizon, clear_cycle=10)
+        self._target.insert(self._source_cloud(points), pose)
         self._last_keyframe_pose = pose.copy()
-        self._target, self._target_tree = self._sg.preprocess_points(
-            np.concatenate(self._keyframes), downsampling_resolution=c.map_resolution, num_neighbors=c.num_neighbors, num_threads=1
-        )
 
     def summary(self) -> dict:
         return {"config": json.loads(self.config.model_dump_json()), "sessions": self._session + 1, **self.stats}
