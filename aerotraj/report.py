@@ -31,13 +31,15 @@ def _png(fig) -> str:
 
 def _crop(mission, result, truth_all: np.ndarray):
     """(true building, model points, truth points) inside that building's region, or None."""
-    from aerotraj.model.metrics import building_region
+    from aerotraj.model.metrics import building_region, on_buildings
 
     truth_b = next((b for b in mission.scene.buildings if b.name == result.truth_name), None)
     if truth_b is None or not result.summary.get("points"):
         return None
     model = np.load(result.summary["model_xyz"])
     model = model[building_region(model, [truth_b])]
+    if len(model):
+        model = model[on_buildings(model, mission.scene.mesh())]
     truth = truth_all[building_region(truth_all, [truth_b], margin=0.5, ground_clearance=0.0)]
     return truth_b, model, truth
 

@@ -56,3 +56,16 @@ def test_result_serialises():
     q = evaluate(grid(4, 4) + [0, 0, 0.1], grid(4, 4))
     d = q.to_dict()
     assert set(d) == {"accuracy", "completeness"} and d["accuracy"]["count"] == 16
+
+
+def test_points_nearest_a_tree_are_not_counted_as_building():
+    from aerotraj.model.metrics import nearest_surface_labels, on_buildings
+    from aerotraj.world.mesh import TREE, WALL, SceneMesh
+
+    # A wall in the plane x = 0 and a tree crown (a flat square) at x = 3 beside it.
+    wall = SceneMesh([[0, -5, 0], [0, 5, 0], [0, 5, 10], [0, -5, 10]], [[0, 1, 2], [0, 2, 3]], [WALL] * 2)
+    crown = SceneMesh([[3, -1, 8], [5, -1, 8], [5, 1, 8], [3, 1, 8]], [[0, 1, 2], [0, 2, 3]], [TREE] * 2)
+    mesh = SceneMesh.concatenate([wall, crown])
+    pts = np.array([[0.05, 0, 5], [-0.1, 2, 1], [4, 0, 8.1], [3.2, 0.5, 7.9], [1.2, 0, 8]])
+    np.testing.assert_array_equal(nearest_surface_labels(pts, mesh), [WALL, WALL, TREE, TREE, WALL])
+    np.testing.assert_array_equal(on_buildings(pts, mesh), [True, True, False, False, True])

@@ -55,7 +55,7 @@ class DriftInjection(BaseModel):
 class PipelineConfig(BaseModel):
     origin: tuple[float, float, float] = (DEFAULT_ORIGIN.lat0, DEFAULT_ORIGIN.lon0, DEFAULT_ORIGIN.alt0)  # mission frame: lat, lon, alt
     density: float = Field(7.5, gt=0)
-    voxel_size: float = Field(0.1, gt=0, description="model thinning voxel (m); the cap keeps the target density")
+    voxel_size: float = Field(0.05, gt=0, description="model thinning voxel (m): one point per voxel keeps ~400 points/m², so completeness is not set by the thinning")
     model_max_range: float = Field(60.0, gt=0, description="returns farther than this stay out of the model (sparse, far from the building)")
     positioning: Literal["slam", "gps", "fused"] = Field("slam", description="fused: odometry + GPS + origin loop closures in a pose graph (aerotraj.slam.posegraph)")
     recalibrate: bool = True

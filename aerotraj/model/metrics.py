@@ -91,3 +91,24 @@ def building_region(points, buildings, margin: float = 2.0, ground_clearance: fl
         idx = np.flatnonzero(inz & ~keep)
         keep[idx[shapely.contains_xy(zone, pts[idx, 0], pts[idx, 1])]] = True
     return keep
+
+
+def nearest_surface_labels(points, mesh) -> np.ndarray:
+    """Label (aerotraj.world.mesh) of the scene surface nearest each point (Open3D's closest-point
+    query on the scene mesh)."""
+    import open3d as o3d
+
+    pts = _points("points", points)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    ids = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))["primitive_ids"].numpy()
+    return mesh.labels[ids.astype(np.int64)]
+
+
+def on_buildings(points, mesh) -> np.ndarray:
+    """Mask of the points whose nearest scene surface belongs to a building. The truth holds
+    building surfaces only, so a tree's crown over the building's region would otherwise count
+    against the model (the returns are right; they are just not the building)."""
+    from aerotraj.world.mesh import BUILDING_LABELS
+
+    return np.isin(nearest_surface_labels(points, mesh), BUILDING_LABELS)
