@@ -40,7 +40,9 @@ def _crop(mission, result, truth_all: np.ndarray):
     model = model[building_region(model, [truth_b])]
     if len(model):
         model = model[on_buildings(model, mission.scene.mesh())]
-    truth = truth_all[building_region(truth_all, [truth_b], margin=0.5, ground_clearance=0.0)]
+    # The same region for both: a truth cropped lower than the model counted the roof's parapets
+    # and clutter against it, and wall feet the model leaves out (near the ground) against it too.
+    truth = truth_all[building_region(truth_all, [truth_b])]
     return truth_b, model, truth
 
 

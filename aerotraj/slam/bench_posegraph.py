@@ -101,7 +101,7 @@ def run(stride: int = 4, yaw_bias_deg_s: float = 0.03, scene_name: str = "pyrami
     truth_traj = flight.trajectory()
     truth_all = scene.truth_points(0.05)
     building = scene.buildings[0]
-    truth = truth_all[building_region(truth_all, [building], margin=0.5, ground_clearance=0.0)]
+    truth = truth_all[building_region(truth_all, [building])]  # the region the model is cropped to
     f = scene.frame
     base = {"origin": [f.lat0, f.lon0, f.alt0], "recalibrate": False, "write_model": False,
             "inject_drift": {"start_t": 20.0, "yaw_rate": float(np.radians(yaw_bias_deg_s))}}
