@@ -65,6 +65,18 @@ class Frame:
     def __len__(self) -> int:
         return len(self.points)
 
+    def shift_time(self, dt: float) -> None:
+        """Move the frame's clock by `dt` s (its stamp, IMU samples and GPS fix): a later flight of
+        the same mission keeps one clock."""
+        from dataclasses import replace
+
+        self.t += dt
+        if len(self.imu):
+            self.imu = self.imu.copy()
+            self.imu[:, 0] += dt
+        if self.gps is not None:
+            self.gps = replace(self.gps, t=self.gps.t + dt)
+
     def world_points(self, pose: np.ndarray | None = None) -> np.ndarray:
         """Points in the world frame under `pose` (default: the true pose)."""
         T = self.pose_true if pose is None else pose

@@ -16,7 +16,6 @@ is the knob that keeps a three-building demo inside minutes of compute on two co
 from __future__ import annotations
 
 import asyncio
-import json
 import shutil
 import threading
 import time
@@ -128,16 +127,9 @@ class Mission:
         t_local = 0.0
         positions, nbytes, sent = [], 0, 0
         command = None
-        prev_t = None
-        for k in range(0, n, stride):
-            frame, _ = flight.simulate(k)
-            if prev_t is not None:
-                # A simulated frame holds the IMU samples since the previous *simulated* frame; with
-                # a stride the odometry needs all of those since the previous streamed one.
-                times = flight.imu[:, 0]
-                frame.imu = flight.imu[np.searchsorted(times, prev_t, side="right"):np.searchsorted(times, frame.t, side="right")]
-            t_local = prev_t = float(frame.t)
-            self._shift_times(frame, self.clock)
+        for k, frame in flight.strided(stride):
+            t_local = float(frame.t)
+            frame.shift_time(self.clock)
             frame.seq = self.seq
             session = slam_session + int(flight.motion.tour[int(flight.motion.index(t_local))])
             c0 = time.perf_counter()
@@ -164,17 +156,6 @@ class Mission:
         self.segments.append(FlownSegment(kind, building, self.clock, self.clock + t_local, np.array(positions)[:: max(1, 10 // stride)], sent, nbytes))
         self.clock += t_local + 1.0 / self.spec.rate_hz
         return command, t_local, session
-
-    @staticmethod
-    def _shift_times(frame, dt: float) -> None:
-        frame.t += dt
-        if len(frame.imu):
-            frame.imu = frame.imu.copy()
-            frame.imu[:, 0] += dt
-        if frame.gps is not None:
-            from dataclasses import replace
-
-            frame.gps = replace(frame.gps, t=frame.gps.t + dt)
 
     def _fly(self, plan):
         from aerotraj.sim.flight import fly

@@ -105,6 +105,17 @@ def _next(ws, kind: str, timeout: float = 60) -> dict:
     return m
 
 
+def _stream(client: DroneClient, frames) -> dict:
+    """Send (frame, payload) pairs on a started client, finish the session and close; its summary."""
+    try:
+        assert client.wait_connected(60)
+        for f, p in frames:
+            assert client.send_frame(protocol.frame_message(f, p, 1.0, time.time(), time.time()))
+        return client.finish(len(frames) - 1, timeout=120)
+    finally:
+        client.close()
+
+
 def _closed(ws, timeout: float = 10.0):
     """Read until the service closes the connection; returns (messages read, close code)."""
     got = []
@@ -234,13 +245,7 @@ def test_tls(running, frames, tmp_path):
     with pytest.raises(ssl.SSLError):  # a client that does not trust the certificate is turned away
         connect(r.url, open_timeout=10).close()
     client = DroneClient(r.url, "d1", token, "tls", ssl=ssl.create_default_context(cafile=str(cert))).start()
-    try:
-        assert client.wait_connected(60)
-        for f, p in frames[:3]:
-            assert client.send_frame(protocol.frame_message(f, p, 1.0, time.time(), time.time()))
-        summary = client.finish(2, timeout=120)
-    finally:
-        client.close()
+    summary = _stream(client, frames[:3])
     assert summary["odometry"]["frames"] == 3 and summary["points"] > 0 and client.stats.acked == 3
 
 
@@ -373,14 +378,7 @@ def test_service_session_logs_to_rerun(running, frames, tmp_path):
 
     target = per_session(str(tmp_path / "view.rrd"))
     r = running(ServiceConfig(pipeline_config={"rerun": target}))
-    client = DroneClient(r.url, "d1", r.add("d1"), "s1").start()
-    try:
-        assert client.wait_connected(60)
-        for f, p in frames[:4]:
-            client.send_frame(protocol.frame_message(f, p, 1.0, time.time(), time.time()))
-        summary = client.finish(3, timeout=120)
-    finally:
-        client.close()
+    summary = _stream(DroneClient(r.url, "d1", r.add("d1"), "s1").start(), frames[:4])
     path = tmp_path / "view.s1.rrd"
     chunks = list(RrdReader(path).stream())
     assert {"/world/drone", "/world/drone/lidar", "/world/gps", "/world/model", "/drift/segment_rmse"} <= {c.entity_path for c in chunks}
@@ -394,13 +392,6 @@ def test_a_drone_cannot_choose_where_the_server_writes_its_view(running, frames,
     otherwise let a client write anywhere on the server)."""
     r = running()
     target = tmp_path / "planted.rrd"
-    client = DroneClient(r.url, "d1", r.add("d1"), "s1", mission={"rerun": str(target)}).start()
-    try:
-        assert client.wait_connected(60)
-        for f, p in frames[:2]:
-            client.send_frame(protocol.frame_message(f, p, 1.0, time.time(), time.time()))
-        summary = client.finish(1, timeout=120)
-    finally:
-        client.close()
+    summary = _stream(DroneClient(r.url, "d1", r.add("d1"), "s1", mission={"rerun": str(target)}).start(), frames[:2])
     assert "error" not in summary and not target.exists()
     assert "rerun" not in json.loads((r.data / "sessions" / "s1" / "session.json").read_text())["mission"]

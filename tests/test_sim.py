@@ -266,3 +266,10 @@ def test_a_flight_stopped_early_is_the_prefix_of_the_whole_one():
     # No phantom stop at the cut: the true gyro stays as calm at the end as in mid-flight.
     gyro = np.linalg.norm(true_imu(cut)[:, 4:7], axis=1)
     assert gyro[-50:].max() < 0.5
+
+
+def test_a_strided_stream_carries_every_imu_sample_once(flight):
+    ks, frames = zip(*flight.strided(4))
+    assert ks == tuple(range(0, len(flight), 4))
+    np.testing.assert_array_equal(np.concatenate([f.imu for f in frames]), flight.imu[flight.imu[:, 0] <= frames[-1].t])
+    assert frames[2].t == flight.simulate(8)[0].t and np.array_equal(frames[2].points, flight.simulate(8)[0].points)

@@ -125,7 +125,7 @@ def recon_flights(scene, configs: dict, lidar: str = "ouster-os1-64", seed: int 
     Returns ({name: ReconResult}, plan)."""
     from aerotraj.lidar import preset
     from aerotraj.plan.recon import plan_recon
-    from aerotraj.recon.pipeline import ReconPipeline, subsample
+    from aerotraj.recon.pipeline import ReconPipeline
     from aerotraj.sim.flight import fly
 
     spec = preset(lidar)
@@ -136,7 +136,7 @@ def recon_flights(scene, configs: dict, lidar: str = "ouster-os1-64", seed: int 
     pipes = {name: ReconPipeline(cfg, scene.frame) for name, cfg in configs.items()}
     legs = {k for k, s in enumerate(plan.segments) if s.surface == "recon"}
     last = max(k for k in range(len(flight)) if int(flight.motion.leg[flight.motion.index(flight.frame_times[k])]) in legs)
-    for frame in subsample((flight.simulate(k)[0] for k in range(last + 1)), every):
+    for _, frame in flight.strided(every, stop=last + 1):  # only the streamed frames are ray cast
         if profile is not None:
             from aerotraj.compress import decode, encode
 

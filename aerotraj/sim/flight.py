@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, Field
 
-from aerotraj.errors import InputError
+from aerotraj.errors import InputError, require
 from aerotraj.frame import Frame, GpsFix
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.lidar import LidarSpec
@@ -104,14 +104,17 @@ class Flight:
         """True world <- sensor poses at the frame times."""
         return Trajectory(self.frame_times, np.stack([self.sensor_pose(k) for k in range(len(self))]))
 
-    def simulate(self, k: int) -> tuple[Frame, Scan]:
-        """Frame k and its scan (which also holds each point's triangle label)."""
+    def simulate(self, k: int, previous: int | None = None) -> tuple[Frame, Scan]:
+        """Frame k and its scan (which also holds each point's triangle label). The frame carries
+        the IMU samples since frame `previous` (default k - 1; a stream of every n-th frame passes
+        the last frame it sent, so no sample is lost)."""
         t = float(self.frame_times[k])
         i = int(self.motion.index(t))
         pose = self.motion.pose_sensor(i)
         scan = self.raycaster.scan(pose, self.spec, _rng(self.seed, _LIDAR, k))
         # IMU samples in (previous frame, this frame]; the latest GPS fix at or before t.
-        lo = np.searchsorted(self.imu[:, 0], self.frame_times[k - 1], side="right") if k > 0 else 0
+        previous = k - 1 if previous is None else previous
+        lo = np.searchsorted(self.imu[:, 0], self.frame_times[previous], side="right") if previous >= 0 else 0
         imu = self.imu[lo : np.searchsorted(self.imu[:, 0], t, side="right")]
         j = int(np.searchsorted(self._gps_t, t, side="right")) - 1
         frame = Frame(
@@ -129,6 +132,15 @@ class Flight:
             leg=int(self.motion.leg[i]),
         )
         return frame, scan
+
+    def strided(self, stride: int = 1, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, Frame]]:
+        """(k, frame) for every `stride`-th frame from `start`, each with the IMU samples since the
+        one before it in this stream (only the frames streamed are ray cast)."""
+        require(int(stride) >= 1, "stride", stride, "must be >= 1")
+        previous = None
+        for k in range(start, len(self) if stop is None else min(stop, len(self)), int(stride)):
+            yield k, self.simulate(k, previous)[0]
+            previous = k
 
     def frames(self, progress: Callable[[int, int], None] | None = None) -> Iterator[Frame]:
         """All frames in order; `progress(done, total)` is called after each."""

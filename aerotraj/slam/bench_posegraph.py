@@ -43,23 +43,12 @@ def flight_messages(flight, stride: int = 1, profile: str = "high", session: int
     """Protocol frame messages of frames start, start + stride, ... of a simulated flight, as the
     mission streams them: every IMU sample since the previous streamed frame, times moved by
     `t_offset` (a later flight of the same mission), seq from `seq0`."""
-    from dataclasses import replace
-
     from aerotraj.cloud.protocol import frame_message
     from aerotraj.compress.codec import encode
 
-    out, prev_t = [], None
-    times = flight.imu[:, 0]
-    for n, k in enumerate(range(start, len(flight) if stop is None else min(stop, len(flight)), stride)):
-        frame, _ = flight.simulate(k)
-        if prev_t is not None:
-            frame.imu = flight.imu[np.searchsorted(times, prev_t, side="right"):np.searchsorted(times, frame.t, side="right")]
-        prev_t = frame.t
-        frame.t += t_offset
-        frame.imu = frame.imu.copy()
-        frame.imu[:, 0] += t_offset
-        if frame.gps is not None:
-            frame.gps = replace(frame.gps, t=frame.gps.t + t_offset)
+    out = []
+    for n, (_, frame) in enumerate(flight.strided(stride, start, stop)):
+        frame.shift_time(t_offset)
         frame.seq = seq0 + n
         out.append(frame_message(frame, encode(frame, profile), 0.0, 0.0, 0.0, slam_session=session))
     return out
