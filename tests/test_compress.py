@@ -233,6 +233,17 @@ def test_future_version_absurd_sizes_and_sensor(payloads):
         decode("not bytes")
 
 
+def test_draco_declared_sizes_checked_before_decoding(payloads):
+    """A Draco body declaring 2^31 points once made DracoPy allocate 25 GB (CI was OOM-killed)."""
+    data = payloads["draco"]
+    start = data.index(b"DRACO")
+    for offset, fmt, value, match in [(11, "<i", 0x7F001388, "declares"), (7, "<B", 1, "kd-tree"),
+                                      (9, "<H", 0x8000, "metadata"), (19, "<B", 0xFF, "layout")]:
+        bad = _resign(_patch(data, fmt, start + offset, value))
+        with pytest.raises(CodecError, match=match):
+            decode(bad)
+
+
 @settings(max_examples=150, deadline=2000, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.binary(max_size=4096))
 def test_fuzz_random_bytes(data):

@@ -9,6 +9,11 @@ maximum error is half the grid diagonal, step * sqrt(3) / 2. "lossless" here is 
 (grid step 0.58 mm); Draco cannot be bit-exact on float input. Draco's kd-tree coder reorders the
 points (keeping their order, `preserve_order`, costs it about 40 % more), so the decoded frame is
 unorganised (no ring / column) and its error is measured point to nearest point (MPEG's D1).
+
+Draco's decoder allocates what the bitstream declares before it reads the body, so a payload from
+a bad client saying 2^31 points would take the server's memory. `_check_bitstream` therefore
+accepts only the layout this encoder writes (a kd-tree point cloud with one float32 xyz attribute,
+no metadata) and the point count the frame header fixed, before DracoPy sees the bytes.
 """
 
 from __future__ import annotations
@@ -24,6 +29,24 @@ from aerotraj.frame import Frame
 from aerotraj.lidar import LidarSpec
 
 MAX_BITS = 30
+# Draco bitstream 2.x: "DRACO", major, minor, encoder type (0 = point cloud), method (1 = kd-tree),
+# flags (uint16, 0 = no metadata), int32 point count, then the attribute layout our encoder writes:
+# one attributes decoder holding one attribute, POSITION (0), DT_FLOAT32 (9), 3 components.
+_DRACO_HEAD = struct.Struct("<5sBBBBHi")
+_DRACO_LAYOUT = bytes([1, 1, 0, 9, 3])
+
+
+def _check_bitstream(data: bytes, count: int) -> None:
+    if len(data) < _DRACO_HEAD.size + len(_DRACO_LAYOUT):
+        raise CodecError(f"Draco payload of {len(data)} bytes is shorter than its header")
+    magic, major, _minor, kind, method, flags, n = _DRACO_HEAD.unpack_from(data)
+    if magic != b"DRACO" or major != 2 or kind != 0 or method != 1 or flags != 0:
+        raise CodecError(f"Draco header {data[:_DRACO_HEAD.size - 4]!r} is not a kd-tree point cloud "
+                         "without metadata (bitstream 2.x), which is all this codec writes")
+    if n != count:
+        raise CodecError(f"Draco payload declares {n} points, header says {count}")
+    if data[_DRACO_HEAD.size:_DRACO_HEAD.size + len(_DRACO_LAYOUT)] != _DRACO_LAYOUT:
+        raise CodecError("Draco attribute layout is not one float32 xyz position attribute")
 
 
 class DracoCodec:
@@ -65,8 +88,10 @@ class DracoCodec:
         reader.take(1)
         pts = np.zeros((0, 3), np.float32)
         if n:
+            data = bytes(reader.blob())
+            _check_bitstream(data, n)
             try:
-                cloud = DracoPy.decode(bytes(reader.blob()))
+                cloud = DracoPy.decode(data)
             except Exception as exc:  # DracoPy raises its own types, and ValueError for bad buffers
                 raise CodecError(f"corrupt Draco payload: {exc}") from exc
             pts = np.asarray(cloud.points, dtype=np.float32).reshape(-1, 3)
