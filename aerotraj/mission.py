@@ -62,6 +62,9 @@ class FlownSegment:
     positions: np.ndarray  # true positions, decimated, for pictures
     frames: int = 0
     bytes: int = 0
+    # Added to the times this building's flights carried (they all start at recon's end, see
+    # Mission.run) to place them on the one drone's mission clock.
+    time_shift_s: float = 0.0
 
 
 @dataclass
@@ -326,6 +329,7 @@ class Mission:
                     seg.t0, seg.t1 = seg.t0 + shift, seg.t1 + shift
                 for r in result.recalibrations:
                     r["t"] += shift
+                result.time_shift_s = shift
                 self.segments += segments
                 self.bandwidth += [(t + shift, n) for t, n in bandwidth]
                 self.clock += flown

@@ -78,10 +78,11 @@ def _merged_model(mission):
     from aerotraj.model.assemble import PointModel
     from aerotraj.model.io import read_laz
 
-    parts = [read_laz(r.summary["model_laz"], mission.scene.frame)[0] for r in mission.results if r.summary.get("model_laz")]
+    done = [r for r in mission.results if r.summary.get("model_laz")]
+    parts = [read_laz(r.summary["model_laz"], mission.scene.frame)[0] for r in done]
     if not parts:
         return None
-    return PointModel(np.concatenate([p.xyz for p in parts]), np.concatenate([p.gps_time for p in parts]),
+    return PointModel(np.concatenate([p.xyz for p in parts]), np.concatenate([p.gps_time + r.time_shift_s for p, r in zip(parts, done)]),
                       np.concatenate([p.session + 100 * k for k, p in enumerate(parts)]).astype(np.uint16),
                       np.concatenate([p.intensity if p.intensity is not None else np.zeros(len(p.xyz), np.float32) for p in parts]))
 

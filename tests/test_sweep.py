@@ -246,4 +246,8 @@ def test_buildings_reconstructed_in_parallel_on_ray_match_the_sequential_mission
     east = [s for s in par.segments if s.building == "east"]
     assert min(s.t0 for s in east) >= max(s.t1 for s in west)
     assert par.clock == pytest.approx(sum(r.flight_time_s for r in par.results))
+    from aerotraj.report import _merged_model
+
+    model = _merged_model(par)  # its GPS times are the one drone's: east's points come after west's
+    assert model.gps_time[model.session >= 100].min() >= model.gps_time[model.session < 100].max()
     print(f"mission wall time: 1 worker {t_seq:.0f} s, 2 workers {t_par:.0f} s")
