@@ -75,16 +75,43 @@ def _boundaries(mission) -> dict:
 
 
 def _merged_model(mission):
+    """All buildings' models as one. Each building's flights keep the points in their own building's
+    region (the surfaces they were planned and posed for); a flight's view of another building is
+    left to that building's flights. What lies outside every building's region (ground, trees) was
+    seen by several flights and is thinned across them to one point per model voxel, the earliest
+    flight's. Concatenating the sessions held the ground and the neighbours up to three times: the
+    demo's model had 37.8 M points, a 1.5 GB PLY."""
+    from aerotraj.cloud.pipeline import PipelineConfig
     from aerotraj.model.assemble import PointModel
     from aerotraj.model.io import read_laz
+    from aerotraj.model.metrics import building_region
 
-    done = [r for r in mission.results if r.summary.get("model_laz")]
-    parts = [read_laz(r.summary["model_laz"], mission.scene.frame)[0] for r in done]
-    if not parts:
+    done = [(k, r) for k, r in enumerate(mission.results) if r.summary.get("model_laz")]
+    if not done:
         return None
-    return PointModel(np.concatenate([p.xyz for p in parts]), np.concatenate([p.gps_time + r.time_shift_s for p, r in zip(parts, done)]),
-                      np.concatenate([p.session + 100 * k for k, p in enumerate(parts)]).astype(np.uint16),
-                      np.concatenate([p.intensity if p.intensity is not None else np.zeros(len(p.xyz), np.float32) for p in parts]))
+    regions = list(mission.buildings)
+    parts, outside = [], []
+    for k, r in done:
+        p = read_laz(r.summary["model_laz"], mission.scene.frame)[0]
+        own = building_region(p.xyz, [regions[k]], ground_clearance=0.0)
+        elsewhere = building_region(p.xyz, regions[:k] + regions[k + 1:], ground_clearance=0.0) & ~own
+        parts.append((k, r, p, own))
+        outside.append(~own & ~elsewhere)
+    # One point per voxel of what no building owns, over all flights in mission order.
+    voxel = PipelineConfig().voxel_size
+    keys = np.concatenate([np.floor(p.xyz[out] / voxel).astype(np.int64) for (_, _, p, _), out in zip(parts, outside)])
+    first = np.zeros(len(keys), bool)
+    if len(keys):
+        packed = (keys[:, 0] + (1 << 20)) << 42 | (keys[:, 1] + (1 << 20)) << 21 | (keys[:, 2] + (1 << 20))
+        first[np.unique(packed, return_index=True)[1]] = True
+    chunks, at = [], 0
+    for (k, r, p, own), out in zip(parts, outside):
+        keep = own.copy()
+        keep[np.flatnonzero(out)] = first[at:at + int(out.sum())]
+        at += int(out.sum())
+        intensity = p.intensity if p.intensity is not None else np.zeros(len(p.xyz), np.float32)
+        chunks.append((p.xyz[keep], p.gps_time[keep] + r.time_shift_s, (p.session[keep] + 100 * k).astype(np.uint16), intensity[keep]))
+    return PointModel(*(np.concatenate([c[i] for c in chunks]) for i in range(4)))
 
 
 def _latency(results) -> dict:

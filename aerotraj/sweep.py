@@ -282,7 +282,8 @@ def run_sweep(cells: list[SweepCell], out: Path, workers: int = 1, address: str 
     out = Path(out)
     require(workers >= 1, "workers", workers, "at least 1")
     results = load_done(out, cells)
-    todo = [c for c in cells if c.key not in results]
+    # Longest first (frames flown ~ pass length / speed), so no long cell is left alone at the end.
+    todo = sorted((c for c in cells if c.key not in results), key=lambda c: -c.pass_length / c.speed)
     total = len(cells)
     if progress:
         progress(len(results), total, None)
