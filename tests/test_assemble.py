@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from aerotraj.errors import InputError
-from aerotraj.model.assemble import ModelAssembler, _VoxelCounts
+from aerotraj.model.assemble import _CHUNK, ModelAssembler, _VoxelCounts
 
 
 class Reference:
@@ -92,15 +92,19 @@ def test_voxel_counts_saturate_at_the_cap_across_calls():
     rng = np.random.default_rng(7)
     for cap in (1, 3, 255):  # 255: the uint8 counts must stop at the cap, never wrap
         vc, counts = _VoxelCounts(cap), {}
-        for size, pool in [(3000, 50), (20000, 10**12), (5000, 200), (30000, 10**12), (3000, 50)]:
-            keys = rng.integers(0, pool, size)
+        # Few voxels (the cap bites), a huge spread up to the ±2^20 voxel range (new blocks, so
+        # the table rehashes and the pool grows), runs of one block, negative coordinates, and a
+        # batch of more points than one kernel call takes (_CHUNK).
+        for size, span in [(3000, 4), (20000, 2**20 - 1), (5000, 6), (30000, 2**20 - 1), (3000, 4), (4000, 40), (2 * _CHUNK + 5, 60)]:
+            ijk = rng.integers(-span, span, (size, 3))
             expect = np.zeros(size, dtype=bool)
-            for i, key in enumerate(keys.tolist()):
+            for i, key in enumerate(map(tuple, ijk.tolist())):
                 if counts.get(key, 0) < cap:
                     counts[key] = counts.get(key, 0) + 1
                     expect[i] = True
-            np.testing.assert_array_equal(vc.admit(keys), expect)
-        assert vc.used == len(counts) and 2 * vc.used <= len(vc.keys)
+            np.testing.assert_array_equal(vc.admit(ijk + 0.5, 1.0), expect)  # voxel centres, 1 m voxels
+        blocks = {(x >> 2, y >> 2, z >> 2) for x, y, z in counts}
+        assert vc.used == len(counts) and vc.blocks == len(blocks) and 2 * vc.blocks <= len(vc.table)
 
 
 def test_nonfinite_and_out_of_range_points_are_dropped_and_counted():

@@ -108,6 +108,7 @@ class ReconstructionPipeline:
         self.events: list[dict] = []
         self.skipped: dict[str, int] = {}  # what bad input was left out, by reason
         self.drift_history: list[dict] = []
+        self._last_check = (None, 0.0)  # the detector's latest report (handled once) and its worst RMSE
         self.take_off_pose: np.ndarray | None = None
         self.take_off_mount: np.ndarray | None = None
         self._last_fix_t = -np.inf
@@ -204,10 +205,15 @@ class ReconstructionPipeline:
 
     def _clean(self, frame: Frame) -> None:
         """Drop non-finite points (keeping ring/column/intensity in step), IMU rows and a bad mount."""
-        finite = np.isfinite(frame.points).all(axis=1)
-        if frame.intensity is not None:
-            finite &= np.isfinite(frame.intensity)
-        if not finite.all():
+        # A whole-array sum is non-finite if any value is (or it overflows): the per-point mask,
+        # 25x slower, only then.
+        if np.isfinite(frame.points.sum()) and (frame.intensity is None or np.isfinite(np.sum(frame.intensity))):
+            finite = None
+        else:
+            finite = np.isfinite(frame.points).all(axis=1)
+            if frame.intensity is not None:
+                finite &= np.isfinite(frame.intensity)
+        if finite is not None and not finite.all():
             self.skipped["nonfinite_points"] = self.skipped.get("nonfinite_points", 0) + int((~finite).sum())
             log.info("frame %s: %d non-finite points dropped", frame.seq, int((~finite).sum()))
             frame.points = frame.points[finite]
@@ -320,7 +326,10 @@ class ReconstructionPipeline:
         report = self.detector.update([frame.t], [pose[:3, 3]], fixes)
         if not report.checked:
             return {}
+        if report is self._last_check[0]:  # no check ran (not due): the last one's figure, handled already
+            return {"drift": {"max_segment_rmse": self._last_check[1]}}
         worst = max((s.rmse for s in report.segments), default=0.0)
+        self._last_check = (report, worst)
         self.drift_history.append({"t": frame.t, "session": self.slam_session, "max_segment_rmse": worst,
                                    "segments": [[s.t_start, s.t_end, s.rmse] for s in report.segments]})
         onset = drift_onset(report)

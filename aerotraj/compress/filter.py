@@ -65,10 +65,16 @@ class FilterReport:
         return {**asdict(self), "fraction_kept": self.fraction_kept, "fraction_of_sensor": self.fraction_of_sensor}
 
 
+_RAYS: dict[str, np.ndarray] = {}
+
+
 def _rays(frame: Frame, spec) -> np.ndarray:
     """Unit ray of every return: its nominal ray when organised (so zero returns have one too)."""
     if frame.ring is not None and frame.column is not None:
-        return spec.ray_directions()[np.asarray(frame.ring, int), np.asarray(frame.column, int)]
+        if spec.name not in _RAYS:  # the sensor's ray table, flat, computed once (0.6 ms for an OS1-64)
+            _RAYS[spec.name] = spec.ray_directions().reshape(-1, 3)
+        pixel = np.asarray(frame.ring, np.int64) * spec.horizontal_samples + np.asarray(frame.column, np.int64)
+        return np.take(_RAYS[spec.name], pixel, axis=0)
     norm = np.linalg.norm(frame.points.astype(np.float64), axis=1, keepdims=True)
     return np.divide(frame.points, norm, out=np.zeros((len(frame.points), 3)), where=norm > 0)
 
@@ -92,17 +98,22 @@ def viewpoint_mask(frame: Frame, config: ViewpointFilter | None = None,
         rot = rot[:3, :3]
     up = _rays(frame, spec) @ rot[2]  # z of each ray in the world = sin(elevation)
     body = np.asarray(frame.mount, float)
-    in_body = pts @ body[:3, :3].T + body[:3, 3]
+    in_body = pts @ body[:3, :3].T
+    in_body += body[:3, 3]
+    inside = np.ones(len(pts), bool)
+    for k in range(3):  # per axis, on columns: np.all(..., axis=1) on (N, 3) is the slow part otherwise
+        inside &= (in_body[:, k] >= config.body_min[k]) & (in_body[:, k] <= config.body_max[k])
     reasons = {
         "zero": rng < lo,
         "beyond": rng > hi,
-        "body": np.all((in_body >= config.body_min) & (in_body <= config.body_max), axis=1),
+        "body": inside,
         "sky": up > math.sin(config.sky_elevation),
     }
     keep = np.ones(len(pts), bool)
     dropped = {}
     for name, hit in reasons.items():
-        dropped[name] = int((hit & keep).sum())
+        hit &= keep
+        dropped[name] = int(np.count_nonzero(hit))
         keep &= ~hit
     return keep, FilterReport(len(pts), int(keep.sum()), dropped, spec.points_per_frame)
 

@@ -11,8 +11,10 @@ Coding, per frame:
 * per block of 64 columns of a row, one of three predictors from already decoded neighbours
   (chosen by the encoder for the fewest estimated bits): LEFT (previous return in the row), UP
   (the last return above in the same column) and PLANAR (left + up - up-left, i.e. LEFT applied
-  to the vertical differences). All three decode with one segmented cumulative sum per row, so
-  decoding is a 64-step loop of vectorised NumPy;
+  to the vertical differences), each a sum along the row or the column, so prediction and its
+  inverse are one pass over the pixels (numba loops; measured on OS1-64 frames of the demo-campus
+  office flight at profile high, CPU time per frame: decoding 6.1 -> 4.0 ms and encoding 11.5 ->
+  7.6 ms against the earlier whole-image NumPy passes, with the same bytes and points);
 * per block also an activity class (quartile of its residual cost), sent with the predictor: the
   ANS coder keeps one symbol histogram per class (forward-adaptive context modelling, so that
   decoding stays one vectorised call per class);
@@ -22,7 +24,7 @@ Coding, per frame:
   by zstd (kept to show what the entropy coder buys); the mask runs always by zstd.
 
 Why by hand: no library codes organised LiDAR range images (Draco and PCL's octree coder see
-unordered points); constriction and zstandard do the entropy coding.
+unordered points); constriction and zstandard do the entropy coding, numba the per-pixel loops.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from aerotraj.compress.codec import (
@@ -79,7 +82,9 @@ def ray_points(spec: LidarSpec, pixel: np.ndarray, steps: np.ndarray, step: floa
     float32 throughout, the same arithmetic as the simulator (aerotraj.sim.raycast: float32 rays
     times float32 quantised range), so lossless round trips of its frames are bit-exact."""
     r = steps.astype(np.float32) * np.float32(step)
-    return ray_directions(spec)[pixel] * r[:, None]
+    out = np.take(ray_directions(spec), pixel, axis=0)  # np.take: 3x faster than fancy indexing here
+    out *= r[:, None]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -182,18 +187,21 @@ def decode_symbols(reader: Reader, count: int, backend: str, classes: np.ndarray
         if k < 1 or (len(classes) and classes.max() >= k):
             raise CodecError(f"{k} symbol classes")
         hists = []
+        per_class = np.bincount(classes, minlength=k)
         for c in range(k):
             size = struct.unpack("<H", reader.take(2))[0]
             if not 1 <= size <= ALPHABET:
                 raise CodecError(f"symbol alphabet of {size}")
             counts = np.frombuffer(unzstd(reader.blob(), 4 * size), dtype="<u4").astype(np.float64)
-            if counts.sum() != (classes == c).sum():
-                raise CodecError(f"class {c} histogram sums to {counts.sum():.0f}, expected {(classes == c).sum()}")
+            if counts.sum() != per_class[c]:
+                raise CodecError(f"class {c} histogram sums to {counts.sum():.0f}, expected {per_class[c]}")
             hists.append(counts)
         words = reader.blob()
         if len(words) % 4:
             raise CodecError("ANS stream is not whole 32-bit words")
         sym = np.zeros(count, np.int64)
+        at = np.argsort(classes, kind="stable")  # each class's positions, in order, one after the other
+        ends = np.cumsum(per_class)
         coder = constriction.stream.stack.AnsCoder(np.frombuffer(words, dtype="<u4").astype(np.uint32))
         for c, counts in enumerate(hists):
             n = int(counts.sum())
@@ -205,7 +213,7 @@ def decode_symbols(reader: Reader, count: int, backend: str, classes: np.ndarray
                 raise CodecError(f"corrupt ANS stream: {exc}") from exc
             if got.min() < 0 or got.max() >= len(counts) or (np.bincount(got, minlength=len(counts)) != counts).any():
                 raise CodecError("ANS stream does not match its histogram")
-            sym[classes == c] = got
+            sym[at[ends[c] - n : ends[c]]] = got
     big = sym >= DIRECT
     low = _raw_bits(sym[big])
     rest = _unpack_low_bits(reader, low)
@@ -240,26 +248,6 @@ def _mask_from_runs(runs: np.ndarray, pixels: int, count: int) -> np.ndarray:
 # Prediction.
 
 
-def _previous_in_row(rows: np.ndarray, values: np.ndarray, first: np.ndarray) -> np.ndarray:
-    """For each valid pixel (row-major order) the value of the previous valid pixel in its row;
-    `first` where it starts its row."""
-    prev = np.empty_like(values)
-    prev[1:] = values[:-1]
-    start = np.ones(len(rows), bool)
-    start[1:] = rows[1:] != rows[:-1]
-    return np.where(start, first, prev)
-
-
-def _up_fill(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """U[r, c]: the last valid value in column c strictly above row r (0 where none)."""
-    h = image.shape[0]
-    last = np.maximum.accumulate(np.where(mask, np.arange(h)[:, None], -1), axis=0)
-    filled = np.where(last >= 0, np.take_along_axis(image, np.maximum(last, 0), axis=0), 0)
-    up = np.zeros_like(image)
-    up[1:] = filled[:-1]
-    return up
-
-
 @dataclass
 class _Layout:
     """Where the valid pixels are, computed once per frame from the mask."""
@@ -273,22 +261,60 @@ class _Layout:
     @classmethod
     def of(cls, mask: np.ndarray) -> "_Layout":
         h, w = mask.shape
-        rows, cols = np.nonzero(mask)
         nb = -(-w // BLOCK)
-        bounds = np.zeros(h + 1, np.int64)
-        np.cumsum(mask.sum(axis=1), out=bounds[1:])
-        return cls(rows, cols, rows * nb + cols // BLOCK, bounds, h * nb)
+        return cls(*_layout_arrays(np.ascontiguousarray(mask), nb), h * nb)
+
+
+# The per-pixel passes over the image are numba loops, one pass over the valid pixels in row-major
+# order each, where NumPy needed a dozen whole-image passes (nonzero, a cumulative maximum down the
+# columns, gathers, shifted copies).
+
+
+@numba.njit(cache=True, nogil=True)
+def _layout_arrays(mask, nb):
+    h, w = mask.shape
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            n += mask[r, c]
+    rows, cols, blk = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    bounds = np.zeros(h + 1, np.int64)
+    k = 0
+    for r in range(h):
+        for c in range(w):
+            if mask[r, c]:
+                rows[k], cols[k], blk[k] = r, c, r * nb + c // BLOCK
+                k += 1
+        bounds[r + 1] = k
+    return rows, cols, blk, bounds
+
+
+@numba.njit(cache=True, nogil=True)
+def _predictions(image, cols, bounds):
+    """(3, n) residuals of the LEFT, UP and PLANAR predictors for each valid pixel. U is the last
+    valid value above in the column (0 where none); at a row's first pixel LEFT starts from U and
+    PLANAR from a zero vertical step, so all three are the vertical residual there."""
+    out = np.empty((3, len(cols)), np.int64)
+    col_last = np.zeros(image.shape[1], np.int64)
+    for r in range(len(bounds) - 1):
+        v_prev, vert_prev = np.int64(0), np.int64(0)
+        for i in range(bounds[r], bounds[r + 1]):
+            c = cols[i]
+            v = image[r, c]
+            vert = v - col_last[c]
+            first = i == bounds[r]
+            out[0, i] = vert if first else v - v_prev
+            out[1, i] = vert
+            out[2, i] = vert if first else vert - vert_prev
+            col_last[c] = v  # a row holds each column once: the next pixel reads another
+            v_prev, vert_prev = v, vert
+    return out
 
 
 def _residuals(image: np.ndarray, mask: np.ndarray, lay: _Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-block predictor and activity class (blocks,) and each valid pixel's residual."""
-    rows, blk, nblk = lay.rows, lay.blk, lay.blocks
-    vals = image[mask]
-    up = _up_fill(image, mask)[mask]
-    left = vals - _previous_in_row(rows, vals, up)
-    vert = vals - up
-    planar = vert - _previous_in_row(rows, vert, np.zeros_like(vert))
-    cands = np.stack([left, vert, planar])  # indexed by LEFT, UP, PLANAR
+    blk, nblk = lay.blk, lay.blocks
+    cands = _predictions(np.ascontiguousarray(image, np.int64), lay.cols, lay.bounds)  # indexed by LEFT, UP, PLANAR
     # log2(1 + |d|) tracks a residual's coded bits: pick the predictor with the fewest per block.
     cost = np.log2(1.0 + np.abs(cands).astype(np.float32))
     per_block = np.stack([np.bincount(blk, weights=c, minlength=nblk) for c in cost])
@@ -305,44 +331,35 @@ def _residuals(image: np.ndarray, mask: np.ndarray, lay: _Layout) -> tuple[np.nd
 
 
 def _reconstruct(modes: np.ndarray, mask: np.ndarray, lay: _Layout, resid: np.ndarray) -> np.ndarray:
-    """Inverse of `_residuals`: the valid pixels' values, row-major. Per row, a segmented
-    cumulative sum: UP pixels and the row's first pixel restart the chain at U + d, LEFT adds d
-    to the previous pixel, PLANAR adds d and the step of U between the two columns. Everything
-    that does not depend on the row above is computed once, outside the row loop."""
-    h, w = mask.shape
-    n = len(resid)
-    m = modes[lay.blk]
-    reset = m == UP
-    starts = lay.bounds[:-1][lay.bounds[:-1] < lay.bounds[1:]]
-    reset[starts] = True
-    planar = (m == PLANAR) & ~reset
-    idx = np.arange(n)
-    last = np.maximum.accumulate(np.where(reset, idx, 0))
-    chain = np.cumsum(np.where(reset, 0, resid))
-    base = resid[last] + chain - chain[last]  # the d part of every pixel's chain
-    row_has_planar = np.bincount(lay.rows[planar], minlength=h) > 0
-    out = np.empty(n, np.int64)
-    col_last = np.zeros(w, np.int64)
-    inc = np.zeros(n, np.int64)
-    for r in range(h):
-        a, b = int(lay.bounds[r]), int(lay.bounds[r + 1])
-        if a == b:
-            continue
-        c = lay.cols[a:b]
-        up = col_last[c]
-        x = out[a:b]
-        lr = last[a:b] - a
-        if row_has_planar[r]:
-            seg = inc[a:b]
-            np.subtract(up[1:], up[:-1], out=seg[1:])
-            seg *= planar[a:b]
-            cs = np.cumsum(seg)
-            np.add((up - cs)[lr], cs, out=x)
-            x += base[a:b]
-        else:  # LEFT / UP only: the chains start from U and add d
-            np.add(up[lr], base[a:b], out=x)
-        col_last[c] = x
+    """Inverse of `_residuals`: the valid pixels' values, row-major."""
+    out = np.empty(len(resid), np.int64)
+    _reconstruct_rows(modes, lay.blk, lay.cols, lay.bounds, np.ascontiguousarray(resid, np.int64), mask.shape[1], out)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _reconstruct_rows(modes, blk, cols, bounds, resid, w, out):
+    """Pixel by pixel, row by row: the row's first pixel and UP pixels are U + d, LEFT adds d to
+    the previous pixel, PLANAR adds d and the step of U between the two columns (U: the last value
+    decoded in the column). A loop because each row needs the row above: the vectorised form was a
+    64-step loop of NumPy calls, 2.3 ms a frame against 0.2 ms here. int64 sums wrap alike in any
+    order, so corrupt residuals give the same values (and the same range error) as before."""
+    col_last = np.zeros(w, np.int64)
+    for r in range(len(bounds) - 1):
+        x, u_prev = np.int64(0), np.int64(0)
+        for i in range(bounds[r], bounds[r + 1]):
+            c = cols[i]
+            u = col_last[c]
+            m = modes[blk[i]]
+            if i == bounds[r] or m == UP:
+                x = u + resid[i]
+            elif m == PLANAR:
+                x = x + resid[i] + (u - u_prev)
+            else:
+                x = x + resid[i]
+            col_last[c] = x  # a row holds each column once: the next pixel reads another
+            u_prev = u
+            out[i] = x
 
 
 # ---------------------------------------------------------------------------------------------
@@ -369,12 +386,15 @@ class RangeImageCodec:
         header.step = step
         h, w = spec.beams, spec.horizontal_samples
         pixel = np.asarray(frame.ring, np.int64) * w + np.asarray(frame.column, np.int64)
-        order = np.arange(len(pixel)) if (np.diff(pixel) > 0).all() else np.argsort(pixel, kind="stable")
-        pixel = pixel[order]
-        if len(pixel) > 1 and (np.diff(pixel) == 0).any():
-            raise InputError("ring/column", "duplicate", "an organised frame has at most one return per pixel")
-        pts = frame.points[order].astype(np.float64)
-        dirs = unit_rays(spec)[pixel]
+        if (np.diff(pixel) > 0).all():  # already in image order (the sensor's): no reordering copies
+            order, pts = np.arange(len(pixel)), np.asarray(frame.points, np.float64)
+        else:
+            order = np.argsort(pixel, kind="stable")
+            pixel = pixel[order]
+            if len(pixel) > 1 and (np.diff(pixel) == 0).any():
+                raise InputError("ring/column", "duplicate", "an organised frame has at most one return per pixel")
+            pts = np.asarray(frame.points)[order].astype(np.float64)
+        dirs = np.take(unit_rays(spec), pixel, axis=0)
         along = np.einsum("ij,ij->i", pts, dirs)
         off2 = np.einsum("ij,ij->i", pts, pts) - along**2  # exact unit rays: no cancellation beyond 1e-6 m
         if len(off2) and off2.max() > RAY_TOLERANCE**2:
@@ -414,13 +434,12 @@ class RangeImageCodec:
         modes, classes = side & 3, side >> 2
         if (modes > PLANAR).any() or (classes >= CLASSES).any():
             raise CodecError("unknown predictor or class")
-        zz = decode_symbols(reader, header.count, backend, classes[lay.blk].astype(np.int64))
+        zz = decode_symbols(reader, header.count, backend, classes[lay.blk])
         steps = _reconstruct(modes, mask, lay, _unzigzag(zz))
         if len(steps) and (steps.min() < 0 or steps.max() >= MAX_STEPS):
             raise CodecError("decoded range out of bounds")
-        pixel = np.flatnonzero(mask)
-        return DecodedFrame(ray_points(spec, pixel, steps, header.step), (pixel // w).astype(np.int32),
-                            (pixel % w).astype(np.int32), None, "rangeimage" if backend == "ans" else "rangeimage-zstd", "",
+        return DecodedFrame(ray_points(spec, lay.rows * w + lay.cols, steps, header.step), lay.rows.astype(np.int32),
+                            lay.cols.astype(np.int32), None, "rangeimage" if backend == "ans" else "rangeimage-zstd", "",
                             header.step, header.sensor)
 
 

@@ -8,12 +8,17 @@ voxel that a surface crosses keeps at least `density` points per m² of that sur
 points it had. Only voxels over the cap lose points; sparse regions are never thinned.
 
 Non-finite points (NaN / inf in the sensor frame or after the pose) are skipped and counted; a frame
-with a non-finite or non-rigid pose is skipped whole. Per-voxel counts live in an open-addressing
-hash table held in two NumPy arrays (int64 keys, uint8 counts; linear probing of all of a frame's
-keys at once), written here because no library offers an incremental capped voxel filter (Open3D's
-voxel_down_sample keeps one averaged point per voxel and is not incremental; a Python dict per voxel
-and Open3D's core HashMap measured 3-5x slower per frame, dense 16³ count blocks behind a dict of
-blocks, thousands of dict look-ups per 40,000-point frame, 2.5-3x slower).
+with a non-finite or non-rigid pose is skipped whole. Per-voxel counts live in blocks of 4³ voxels
+behind an open-addressing hash table (`_VoxelCounts`), filled point by point in arrival order by a
+small numba kernel. Written here because no library offers an incremental capped voxel filter
+(Open3D's voxel_down_sample keeps one averaged point per voxel and is not incremental). Measured
+per 35,000-point OS1-64 frame of the demo-campus office flight (300 frames at stride 4, one
+core, CPU time, fed as the cloud pipeline feeds it): `add` with the earlier NumPy hash table of
+voxels (all of a frame's keys probed at once) took 7.9 ms a frame (p99 26 ms), 2.2 ms of it growing
+the table and 3.4 ms probing and grouping; with this kernel 4.2 ms (p99 9 ms), about 2 ms of it the
+look-ups, which wait on memory (0.65 ms when the frame's blocks are in cache). A Python dict
+per voxel and Open3D's core HashMap measured 3-5x slower than the NumPy table, dense 16³ count
+blocks behind a dict 2.5-3x slower, 8³ blocks here no faster than 4³ at 2.3x the memory.
 """
 
 from __future__ import annotations
@@ -21,13 +26,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from aerotraj.errors import require
 
-_BLOCK = 4  # keys are block-major over blocks of 16³ voxels (log2 of the block edge)
-_BITS = 17  # per axis for the block index: ±2^16 blocks (±52 km at 0.05 m voxels)
-_OFF = 1 << (_BITS - 1)
+_REACH = 1 << 20  # voxel coordinates must be within ±2^20 (±52 km at 0.05 m voxels)
+_OFF = 1 << 20  # block coordinates (voxel >> 2) + _OFF are in [0, 2^21): 21 bits per axis, keys >= 0
+_EMPTY = -1
+_CHUNK = 1 << 17  # points per kernel call (a frame is one call)
+_MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * 2^64/phi
 
 
 @dataclass
@@ -62,103 +70,100 @@ class _Session:
     voxels: _VoxelCounts | None = None
 
 
-def _pack(ijk: np.ndarray) -> np.ndarray:
-    """Voxel key, block-major (block index, then the voxel within its block), so sorting keys groups blocks."""
-    b = (ijk >> _BLOCK) + _OFF
-    m = (1 << _BLOCK) - 1
-    block = (b[:, 0] << (2 * _BITS)) | (b[:, 1] << _BITS) | b[:, 2]
-    local = (((ijk[:, 0] & m) << _BLOCK | (ijk[:, 1] & m)) << _BLOCK) | (ijk[:, 2] & m)
-    return (block << (3 * _BLOCK)) | local
+def _shift(keys: np.ndarray) -> int:
+    return 64 - (len(keys).bit_length() - 1)
 
 
-def _cap_ranks(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per point: its arrival rank within its voxel and its voxel's index; per voxel: key, count."""
-    order = np.argsort(keys, kind="stable")
-    sk = keys[order]
-    start = np.flatnonzero(np.concatenate([[True], sk[1:] != sk[:-1]]))  # sorted already: no np.unique
-    counts = np.diff(np.append(start, len(sk)))
-    rank = np.empty(len(keys), dtype=np.int64)
-    rank[order] = np.arange(len(keys)) - np.repeat(start, counts)
-    inverse = np.empty(len(keys), dtype=np.int64)
-    inverse[order] = np.repeat(np.arange(len(start)), counts)
-    return rank, inverse, sk[start], counts
+@numba.njit(cache=True, nogil=True)
+def _slot(table: np.ndarray, key: int, shift: int) -> int:
+    """The slot holding `key`, or the empty slot where it goes (linear probing; 2^(64 - shift) slots)."""
+    mask = len(table) - 1
+    h = np.int64((np.uint64(key) * _MUL) >> np.uint64(shift))
+    while table[h, 0] != key and table[h, 0] != _EMPTY:
+        h = (h + 1) & mask
+    return h
+
+
+@numba.njit(cache=True, nogil=True)
+def _admit(xyz, voxel, cap, table, shift, pool, blocks, keep):
+    """Per point in order: find (or open) its block, keep it if its voxel (floor(xyz / voxel), as
+    NumPy computes it) has room. Returns the block count and how many voxels got their first point."""
+    new, last, b = 0, np.int64(_EMPTY), 0
+    for i in range(len(xyz)):
+        x, y, z = np.int64(math.floor(xyz[i, 0] / voxel)), np.int64(math.floor(xyz[i, 1] / voxel)), np.int64(math.floor(xyz[i, 2] / voxel))
+        key = (((x >> 2) + _OFF) << 42) | (((y >> 2) + _OFF) << 21) | ((z >> 2) + _OFF)
+        if key != last:  # a return often falls into the block of the one before: no probe then
+            h = _slot(table, key, shift)
+            if table[h, 0] == _EMPTY:
+                table[h, 0], table[h, 1] = key, blocks
+                blocks += 1
+            b, last = table[h, 1], key
+        v = ((x & 3) << 4) | ((y & 3) << 2) | (z & 3)
+        c = pool[b, v]
+        keep[i] = c < cap
+        if c < cap:
+            new += c == 0
+            pool[b, v] = c + 1
+    return blocks, new
+
+
+@numba.njit(cache=True, nogil=True)
+def _rehash(old, table, shift):
+    for h in range(len(old)):
+        if old[h, 0] != _EMPTY:
+            g = _slot(table, old[h, 0], shift)
+            table[g, 0], table[g, 1] = old[h, 0], old[h, 1]
 
 
 class _VoxelCounts:
-    """Points kept per voxel in an open-addressing hash table (voxel key -> uint8 count), probed
-    for all of a frame's points at once: Python work per frame is per probe round (a few tens),
-    not per voxel or block."""
-
-    _EMPTY = -1  # keys are non-negative (see _pack)
-    _MUL = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the top bits of key * 2^64/phi
+    """Points kept per voxel, in 4³-voxel blocks: an open-addressing hash table (block key ->
+    block index; linear probing, Fibonacci hashing) over a pool of 64 uint8 counts per block (one
+    cache line). 30 % of a frame's consecutive returns fall into the block before them, which
+    saves their probe, and a block's counts share a cache line; the table holds 8x fewer keys than
+    one per voxel would (it never rehashes a voxel). The points are taken one by one in arrival
+    order: exactly first come, first kept."""
 
     def __init__(self, cap: int):
         self.cap = cap
-        self.used = 0
-        self._alloc(1 << 16)
-
-    def _alloc(self, size: int) -> None:
-        self.bits = size.bit_length() - 1
-        self.keys = np.full(size, self._EMPTY, dtype=np.int64)
-        self.counts = np.zeros(size, dtype=np.uint8)
-
-    def _slots(self, keys: np.ndarray) -> np.ndarray:
-        """Each key's slot, claiming empty slots for new keys (linear probing, all keys per round).
-
-        Keys that race for one empty slot all write it; one wins and the rest, like any key that
-        meets another key, move to the next slot. Slots are never freed, so this is exact."""
-        mask = len(self.keys) - 1
-        slot = ((keys.view(np.uint64) * self._MUL) >> np.uint64(64 - self.bits)).astype(np.int64)
-        h, k, todo = slot, keys, None  # round one works on all keys in place
-        while len(h):
-            cur = self.keys[h]
-            empty = np.flatnonzero(cur == self._EMPTY)
-            if len(empty):
-                self.keys[h[empty]] = k[empty]
-                cur[empty] = self.keys[h[empty]]
-            miss = np.flatnonzero(cur != k)
-            if todo is not None:
-                hit = np.ones(len(h), dtype=bool)
-                hit[miss] = False
-                slot[todo[hit]] = h[hit]
-            todo = miss if todo is None else todo[miss]
-            h, k = (h[miss] + 1) & mask, k[miss]
-        return slot
+        self.used = 0  # voxels holding >= 1 point
+        self.blocks = 0
+        self.table = np.full((1 << 12, 2), _EMPTY, dtype=np.int64)  # per slot: block key, block index
+        self.pool = np.zeros((1 << 11, 64), dtype=np.uint8)
 
     def _reserve(self, extra: int) -> None:
-        """Keep the load under 1/2 even if all `extra` keys are new, so probe runs stay short."""
-        if 2 * (self.used + extra) <= len(self.keys):
-            return
-        full = self.keys != self._EMPTY
-        old_keys, old_counts = self.keys[full], self.counts[full]
-        size = len(self.keys)
-        while 2 * (self.used + extra) > size:
-            size *= 2
-        self._alloc(size)
-        self.counts[self._slots(old_keys)] = old_counts
+        """Room for `extra` new blocks: table load under 1/2 (short probe runs) and pool rows."""
+        if 2 * (self.blocks + extra) > len(self.table):
+            size = len(self.table)
+            while 2 * (self.blocks + extra) > size:
+                size *= 2
+            table = np.full((size, 2), _EMPTY, dtype=np.int64)
+            _rehash(self.table, table, _shift(table))
+            self.table = table
+        if self.blocks + extra > len(self.pool):
+            pool = np.zeros((max(2 * len(self.pool), self.blocks + extra), 64), dtype=np.uint8)
+            pool[: self.blocks] = self.pool[: self.blocks]
+            self.pool = pool
 
-    def admit(self, keys: np.ndarray) -> np.ndarray:
-        """Mask of the points (by key, in arrival order) that still fit under the cap; counts them."""
-        self._reserve(len(keys))
-        slot = self._slots(keys)
-        # Group by slot in arrival order: slot * n + index is unique, so a plain value sort (4x
-        # faster than a stable argsort) does it, while the product fits in int64.
-        n = len(keys)
-        if n * len(self.keys) < 1 << 62:
-            order = np.sort(slot * n + np.arange(n)) % n
-        else:
-            order = np.argsort(slot, kind="stable")
-        ss = slot[order]
-        start = np.flatnonzero(np.concatenate([[True], ss[1:] != ss[:-1]]))
-        per = np.diff(np.append(start, n))
-        voxel = ss[start]
-        have = self.counts[voxel].astype(np.int64)
-        self.used += int(np.count_nonzero(have == 0))  # every voxel in the table keeps >= 1 point
-        room = np.maximum(self.cap - have, 0)
-        self.counts[voxel] += np.minimum(per, room).astype(np.uint8)
-        keep = np.empty(n, dtype=bool)
-        keep[order] = np.arange(n) - np.repeat(start, per) < np.repeat(room, per)
+    def admit(self, xyz: np.ndarray, voxel: float) -> np.ndarray:
+        """Mask of the points ((N, 3) in arrival order, |xyz / voxel| < 2^20) that still fit under
+        the cap of their voxel of edge `voxel`; counts them."""
+        xyz = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3)
+        keep = np.empty(len(xyz), dtype=bool)
+        # In chunks: room is reserved as if every point opened a block, which for a whole model
+        # at once (`model()` across sessions) would be gigabytes.
+        for a in range(0, len(xyz), _CHUNK):
+            chunk = xyz[a : a + _CHUNK]
+            self._reserve(len(chunk))
+            self.blocks, new = _admit(chunk, float(voxel), self.cap, self.table, _shift(self.table), self.pool, self.blocks, keep[a : a + _CHUNK])
+            self.used += new
         return keep
+
+
+def _transform(pts: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """pts @ R.T + t, the translation added in place (a third of the time of a new array)."""
+    world = pts @ T[:3, :3].T
+    world += T[:3, 3]
+    return world
 
 
 class ModelAssembler:
@@ -192,14 +197,14 @@ class ModelAssembler:
             self.stats.points_in += len(pts)
             return 0
         self.stats.points_in += len(pts)
-        reach = ((_OFF - 1) << _BLOCK) * self.voxel_size  # the key range
+        reach = (_REACH - 1) * self.voxel_size  # the voxel coordinate range
         # Fast path, whole-array reductions only: a NaN / inf anywhere makes the sum non-finite.
-        world = pts @ T[:3, :3].T + T[:3, 3] if np.isfinite(pts.sum()) else None
+        world = _transform(pts, T) if np.isfinite(pts.sum()) else None
         if world is not None and np.abs(world).max() < reach:
             ok = None
         else:
             ok = np.isfinite(pts).all(axis=1)
-            world = np.where(ok[:, None], pts, 0.0) @ T[:3, :3].T + T[:3, 3]
+            world = _transform(np.where(ok[:, None], pts, 0.0), T)
             ok &= (np.abs(world) < reach).all(axis=1)
             self.stats.points_nonfinite += len(ok) - int(np.count_nonzero(ok))
         inten = None if intensity is None else np.asarray(intensity, dtype=np.float32).reshape(-1)
@@ -208,14 +213,14 @@ class ModelAssembler:
             if not np.isfinite(inten.sum()):
                 ok = np.isfinite(inten) if ok is None else ok & np.isfinite(inten)
             self._any_intensity = True
-        if ok is not None:
-            world = world[ok]
+        if ok is not None:  # np.compress: 8x faster than a boolean index on (N, 3)
+            world = np.compress(ok, world, axis=0)
             inten = None if inten is None else inten[ok]
         s = self._sessions.setdefault(int(session), _Session())
         if self.cap is not None and len(world):
             keep = self._thin(world, s)
             self.stats.points_thinned += len(keep) - int(np.count_nonzero(keep))
-            world = world[keep]
+            world = np.compress(keep, world, axis=0)
             inten = None if inten is None else inten[keep]
         if len(world):
             s.xyz.append(world)
@@ -229,13 +234,12 @@ class ModelAssembler:
         T = frame.pose_true if pose is None else pose
         return self.add(frame.points, T if T is not None else np.full((4, 4), np.nan), session, frame.t, frame.intensity)
 
-    def _keys(self, world: np.ndarray) -> np.ndarray:
-        return _pack(np.floor(world / self.voxel_size).astype(np.int64))
-
-    def _thin(self, world: np.ndarray, s: _Session) -> np.ndarray:
-        if s.voxels is None:
-            s.voxels = _VoxelCounts(self.cap)
-        return s.voxels.admit(self._keys(world))
+    def _thin(self, world: np.ndarray, s: _Session | None) -> np.ndarray:
+        """Keep-mask of `world` under the cap, counted into session `s` (None: fresh counts)."""
+        voxels = _VoxelCounts(self.cap) if s is None else s.voxels
+        if s is not None and voxels is None:
+            voxels = s.voxels = _VoxelCounts(self.cap)
+        return voxels.admit(world, self.voxel_size)
 
     def drop_session_after(self, session: int, t: float) -> int:
         """Remove a session's points from frames later than t (e.g. after its last good segment)."""
@@ -265,8 +269,7 @@ class ModelAssembler:
         inten = np.concatenate([a for i in ids for a in self._sessions[i].intensity])
         sid = np.concatenate([np.full(sum(len(a) for a in self._sessions[i].xyz), i, np.uint16) for i in ids])
         if self.cap is not None and len(ids) > 1 and thin_across_sessions:
-            rank, *_ = _cap_ranks(self._keys(xyz))
-            keep = rank < self.cap
+            keep = self._thin(xyz, None)
             xyz, t, inten, sid = xyz[keep], t[keep], inten[keep], sid[keep]
         return PointModel(xyz, t, sid, inten if self._any_intensity else None)
 
