@@ -7,12 +7,24 @@ no recon flight), one replay of the AeroTraj flight through unmodified KISS-ICP 
 is named by what it runs, so tables share runs (AeroTraj on small-rect is one run for the building,
 recalibration, baseline and compression tables). Each case's figures go to DIR/cases/<key>.json the
 moment it finishes; a rerun skips saved cases, so a full run (hours) can be stopped and resumed.
-After every case DIR/experiments.md and DIR/results.json are rebuilt from all saved cases.
+After every case DIR/experiments.md and DIR/results.json are rebuilt from all saved cases. A mission
+without recalibration is not flown again when its recalibrating twin detected no excessive drift
+(`same_run`: recalibration acts only on a drift event, so it is the same run, frame for frame).
+
+`--quick` (about 15 minutes on two cores) flies 0.4x-size buildings, every 10th frame, small-rect
+only beyond the first table; the GPS-only and KISS-ICP baselines fly only the flight's first HEAD_S
+seconds (unmodified KISS-ICP diverges at the first LiDAR-mount change and then takes seconds per
+frame: 19 of the old quick run's 44 minutes; GPS-only's metre-off points make the metrics' nearest
+neighbour queries slow: 5 minutes); the density table is left out (at that size both densities plan the
+same flight) and the sweep cells fly 10 m passes. Each table's note says what it leaves out.
+Frames are not cached across cases: ray casting is about 0.02 s of a mission's 0.1 s per frame
+(the cloud's odometry is the rest), and one flight's frames would take about 400 MB in DIR.
 
 Quality is aerotraj.report's per-building crop and metrics (the numbers `aerotraj demo` reports).
 Flight time is the collection flight with its return and recalibration legs (no recon: the paper's
-tables add about 75-150 s of recon). Libraries: pydantic (case JSON), rich (progress, in the
-command), KISS-ICP via aerotraj.slam.baselines.
+tables add about 75-150 s of recon). SLAM error: position RMSE of the cloud's (or KISS-ICP's) sensor
+poses against the truth over the first collection flight, and over its first HEAD_S seconds.
+Libraries: pydantic (case JSON), rich (progress, in the command), KISS-ICP via aerotraj.slam.baselines.
 """
 
 from __future__ import annotations
@@ -23,6 +35,7 @@ import re
 import shutil
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Callable, Literal
@@ -34,23 +47,28 @@ from aerotraj.errors import InputError
 
 BUILDINGS = ("tall-rect", "large-rect", "pentagon", "small-rect", "gabled", "plus")  # the paper's order
 FULL_STRIDE = 4  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
-QUICK_STRIDE = 8
+QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
 QUICK_SCALE = 0.4  # --quick flies the same shapes at 40 % size (small-rect: 20 x 20 x 8 m)
+HEAD_S = 60.0  # s: the piece of the flight --quick's baselines fly, and over which every run's SLAM error is also given
+QUICK_PASS_M = 10.0  # m of wall each --quick sweep cell flies (aerotraj.sweep's default: 20)
 
 
 class Case(BaseModel):
-    """One run. `config`: MissionConfig fields (mission, kiss-icp) or SweepCell fields (sweep)."""
+    """One run. `config`: MissionConfig fields (mission, kiss-icp) or SweepCell fields (sweep).
+    `replay_s`: only the first `replay_s` seconds of the (first) flight are flown (None: all)."""
 
     model_config = ConfigDict(frozen=True)
     method: Literal["mission", "kiss-icp", "sweep"] = "mission"
     building: str = "small-rect"
     scale: float = Field(1.0, gt=0)
     config: dict = Field(default_factory=dict)
+    replay_s: float | None = Field(None, gt=0)
 
     @property
     def key(self) -> str:
         items = [f"{k}={v}" for k, v in sorted(self.config.items())]
-        text = "_".join([self.method, self.building, f"x{self.scale:g}", *items])
+        head = [] if self.replay_s is None else [f"first{self.replay_s:g}s"]  # absent when None: full-run keys stay as they were
+        text = "_".join([self.method, self.building, f"x{self.scale:g}", *head, *items])
         slug = re.sub(r"[^A-Za-z0-9.=_-]+", "-", text)
         return f"{slug[:90]}-{hashlib.sha1(text.encode()).hexdigest()[:8]}"
 
@@ -71,11 +89,13 @@ class Table:
     columns: tuple[tuple[str, str], ...]  # (result key, header)
     rows: list[Row]
     verdict: Callable[[dict[str, dict]], str]  # {row label: our result} -> one line
+    note: str = ""  # how this mode's table departs from the paper's (printed under the source)
 
 
 ACC, COMP, FLIGHT, RECAL, BW, SLAM = (("accuracy_m", "accuracy (m)"), ("completeness_m", "completeness (m)"),
                                       ("flight_time_s", "flight (s)"), ("recalibrations", "recalibrations"),
                                       ("uplink_mbps", "uplink at 10 Hz (Mbps)"), ("slam_error_m", "SLAM error (m)"))
+SLAM_HEAD = ("slam_error_head_m", f"SLAM error, first {HEAD_S:g} s (m)")
 
 
 # ------------------------------------------------------------------------------------ the plan
@@ -109,8 +129,13 @@ def plan_tables(quick: bool) -> list[Table]:
     def mission(building: str, **cfg) -> Case:
         return Case(building=building, scale=scale, config=canonical(**cfg))
 
+    head = HEAD_S if quick else None  # --quick flies the baselines' first HEAD_S seconds only
+
     def kiss(building: str) -> Case:
-        return Case(method="kiss-icp", building=building, scale=scale, config=canonical(recalibrate=False))
+        return Case(method="kiss-icp", building=building, scale=scale, config=canonical(recalibrate=False), replay_s=head)
+
+    def gps(building: str) -> Case:
+        return Case(building=building, scale=scale, config=canonical(positioning="gps", recalibrate=False), replay_s=head)
 
     paper = _paper_buildings()
     real = {"AeroTraj": {"accuracy_m": 0.13, "completeness_m": 0.09}, "GPS-only": {"accuracy_m": 1.60, "completeness_m": 0.53},
@@ -122,11 +147,17 @@ def plan_tables(quick: bool) -> list[Table]:
               (FLIGHT, ACC, COMP, RECAL), [Row(f"{b} {w}", mission(b, recalibrate=(w == "w")), paper[b]["with" if w == "w" else "without"])
                                            for b in compared for w in ("w/o", "w")], _verdict_recalibration),
         Table("baselines", "AeroTraj vs GPS-only vs SLAM-only", "tab:e2e_reconstruction_quality_real (paper: one real 70x40x20 m building)",
-              (ACC, COMP, FLIGHT), [r for b in compared for r in (
+              (ACC, COMP, SLAM_HEAD if quick else SLAM, FLIGHT), [r for b in compared for r in (
                   Row(f"{b} AeroTraj", mission(b), real["AeroTraj"]),
-                  Row(f"{b} GPS-only", mission(b, positioning="gps", recalibrate=False), real["GPS-only"]),
-                  Row(f"{b} SLAM-only (unmodified KISS-ICP)", kiss(b), real["SLAM-only"]),
-                  Row(f"{b} SLAM-only (our LIO, no recalibration)", mission(b, recalibrate=False)))], _verdict_baselines),
+                  Row(f"{b} GPS-only", gps(b), real["GPS-only"], f"first {HEAD_S:g} s of the flight only (--quick)" if quick else ""),
+                  Row(f"{b} SLAM-only (unmodified KISS-ICP)", kiss(b), real["SLAM-only"],
+                      f"first {HEAD_S:g} s of the flight only (--quick)" if quick else ""),
+                  Row(f"{b} SLAM-only (our LIO, no recalibration)", mission(b, recalibrate=False)))],
+              partial(_verdict_baselines, baseline_keys=("slam_error_head_m",) if quick else QA),
+              (f"--quick: the two baselines fly only the first {HEAD_S:g} s of the flight (unmodified KISS-ICP slows to seconds per "
+               f"frame once it diverges; GPS-only's metre-off points make the nearest-neighbour metrics slow), so their models cover "
+               f"part of the building and their completeness is not comparable: the verdict compares the SLAM error (position RMSE "
+               f"against the truth) of every row over those {HEAD_S:g} s. A full run flies the whole flight.") if quick else ""),
         Table("planner", "AeroTraj-st (rectilinear trajectory) vs AeroTraj", "tab:trajectory_planning",
               (ACC, COMP, FLIGHT, RECAL), [r for b, st, at in (("large-rect", (0.21, 0.24, 1520), (0.09, 0.05, 1430)),
                                                                ("small-rect", (0.25, 0.14, 900), (0.12, 0.09, 864)))
@@ -144,9 +175,11 @@ def plan_tables(quick: bool) -> list[Table]:
               [Row(f"{s:g} m/s", mission("small-rect" if quick else "large-rect", speed=s), dict(zip(("accuracy_m", "completeness_m", "flight_time_s"), v)))
                for s, v in ((0.5, (0.43, 0.34, 2045)), (1.0, (0.09, 0.05, 1145)), (2.0, (0.91, 0.45, 768)))], _verdict_speed),
         Table("density", "Target density", "text, Sensitivity: Target Density (tall rectangle)", (ACC, COMP, FLIGHT, RECAL),
-              [Row(f"{d:g} points/m²", mission("small-rect" if quick else "tall-rect", density=d), v)
+              [Row(f"{d:g} points/m²", None if quick else mission("tall-rect", density=d), v, "not run in --quick" if quick else "")
                for d, v in ((1.0, {"accuracy_m": 0.18, "completeness_m": 0.24, "flight_time_s": "31 % of 7.5's"}),
-                            (7.5, {"accuracy_m": 0.08, "completeness_m": 0.06}))], _verdict_density),
+                            (7.5, {"accuracy_m": 0.08, "completeness_m": 0.06}))], _verdict_density,
+              f"--quick does not run this table: at {QUICK_SCALE:g}x size one swath covers each wall, so the 1 and 7.5 points/m² "
+              "plans are the same flight; a full run flies the paper's tall rectangle at both densities." if quick else ""),
     ]
     tables += _sweep_tables(quick)
     return tables
@@ -158,14 +191,16 @@ def _sweep_tables(quick: bool) -> list[Table]:
     angles = (0.0, 90.0) if quick else (0.0, 45.0, 90.0)
     paper_d = {10.0: "lowest", 20.0: "about 1 m", 30.0: "> 1 m", 40.0: "> 1 m"}
     paper_o = {0.0: "lowest (parallel)", 90.0: "highest (perpendicular)"}
-    extra = {"pass_length": 20.0} if quick else {}  # aerotraj.sweep flies 40 m of the wall by default
+    extra = {"pass_length": QUICK_PASS_M} if quick else {}
     cell = lambda d, o: Case(method="sweep", building="small-rect-wall", config={"lidar": "ouster-os1-64", "speed": 1.0,  # noqa: E731
                                                                                   "distance": d, "orientation_deg": o, "seed": 0, **extra})
+    note = (f"--quick: {', '.join(f'{d:g}' for d in distances)} m / {', '.join(f'{o:g}°' for o in angles)} only, each a "
+            f"{QUICK_PASS_M:g} m pass along the wall (a full run: 20 m)." if quick else "")
     return [
         Table("distance", "Distance from the building (parallel orientation, 1 m/s)", "fig:parallel_slam_vs_height_speed", (SLAM, ACC, COMP, FLIGHT),
-              [Row(f"{d:g} m", cell(d, 0.0), {"slam_error_m": paper_d[d]}) for d in distances], _verdict_distance),
+              [Row(f"{d:g} m", cell(d, 0.0), {"slam_error_m": paper_d[d]}) for d in distances], _verdict_distance, note),
         Table("orientation", "LiDAR orientation (20 m, 1 m/s; 0° = parallel)", "fig:parallel_vs_other_orientations", (SLAM, ACC, COMP, FLIGHT),
-              [Row(f"{o:g}°", cell(20.0, o), {"slam_error_m": paper_o.get(o, "between")}) for o in angles], _verdict_orientation),
+              [Row(f"{o:g}°", cell(20.0, o), {"slam_error_m": paper_o.get(o, "between")}) for o in angles], _verdict_orientation, note),
     ]
 
 
@@ -200,27 +235,37 @@ def _verdict_buildings(res: dict[str, dict]) -> str:
             f"{len(goal)} of {len(got)} meet the issue's goal (≤ 0.08 / ≤ 0.05 m)" + (f"; short of the goal: {misses}" if misses else ""))
 
 
-def _pairs(res: dict[str, dict], a: str, b: str) -> list[tuple[str, dict, dict]]:
+QA = ("accuracy_m", "completeness_m")
+
+
+def _pairs(res: dict[str, dict], a: str, b: str, keys=QA) -> list[tuple[str, dict, dict]]:
     """(building, result a, result b) for rows labelled '<building> <a>' and '<building> <b>', both run."""
     out = []
     for lab, r in res.items():
         if lab.endswith(f" {a}"):
             name = lab[: -len(a) - 1]
             other = res.get(f"{name} {b}", {})
-            if r.get("accuracy_m") is not None and other.get("accuracy_m") is not None:
+            if r.get(keys[0]) is not None and other.get(keys[0]) is not None:
                 out.append((name, r, other))
     return out
 
 
-def _pair_verdict(pairs, claim: str, a: str, b: str, same_reason: str = "identical results") -> str:
-    """'holds' when a is better than b on accuracy and completeness for every building, else the numbers."""
+def _figures(r: dict, keys) -> str:
+    return _qa(r) if tuple(keys) == QA else "/".join(_fmt(r.get(k)) for k in keys) + " m"
+
+
+def _pair_verdict(pairs, claim: str, a: str, b: str, same_reason: str = "identical results", keys=QA) -> str:
+    """'holds' when a is better than b on every key (accuracy and completeness unless told) for every
+    building, else the numbers."""
     if not pairs:
         return "not run yet"
-    same = [n for n, x, y in pairs if all(abs(x[k] - y[k]) < 1e-4 for k in ("accuracy_m", "completeness_m"))]
-    fails = [f"{n}: {a} {_qa(x)} vs {b} {_qa(y)}" for n, x, y in pairs if n not in same and not _better(x, y)]
-    text = f"{claim} on {len(pairs) - len(same) - len(fails)} of {len(pairs)} buildings (accuracy and completeness)"
+    same = [n for n, x, y in pairs if all(abs(x[k] - y[k]) < 1e-4 for k in keys)]
+    fails = [f"{n}: {a} {_figures(x, keys)} vs {b} {_figures(y, keys)}" for n, x, y in pairs if n not in same and not _better(x, y, keys)]
+    what = " and ".join({"accuracy_m": "accuracy", "completeness_m": "completeness", "slam_error_head_m": f"SLAM error over the first {HEAD_S:g} s"}.get(k, k)
+                        for k in keys)
+    text = f"{claim} on {len(pairs) - len(same) - len(fails)} of {len(pairs)} buildings ({what})"
     if same:
-        text += f"; {same_reason} on {', '.join(same)} ({_qa(next(x for n, x, _ in pairs if n == same[0]))})"
+        text += f"; {same_reason} on {', '.join(same)} ({_figures(next(x for n, x, _ in pairs if n == same[0]), keys)})"
     return ("holds: " if not fails and not same else "does NOT hold: ") + text + ("; worse or mixed: " + "; ".join(fails) if fails else "")
 
 
@@ -229,10 +274,13 @@ def _verdict_recalibration(res):
                          "no drift exceeded the threshold, so no recalibration flew and w = w/o")
 
 
-def _verdict_baselines(res):
-    parts = [_pair_verdict(_pairs(res, "AeroTraj", other), "AeroTraj better", "AeroTraj", other,
-                           "no recalibration flew, so the two are the same flight" if "our LIO" in other else "identical results")
-             for other in ("GPS-only", "SLAM-only (unmodified KISS-ICP)", "SLAM-only (our LIO, no recalibration)")]
+def _verdict_baselines(res, baseline_keys=QA):
+    """AeroTraj against each baseline; against GPS-only and KISS-ICP on `baseline_keys` (--quick: the
+    SLAM error over the piece they flew)."""
+    parts = [_pair_verdict(_pairs(res, "AeroTraj", other, keys), "AeroTraj better", "AeroTraj", other,
+                           "no recalibration flew, so the two are the same flight" if "our LIO" in other else "identical results", keys)
+             for other, keys in (("GPS-only", baseline_keys), ("SLAM-only (unmodified KISS-ICP)", baseline_keys),
+                                 ("SLAM-only (our LIO, no recalibration)", QA))]
     return " | ".join(f"vs {o}: {p}" for o, p in zip(("GPS-only", "KISS-ICP", "our LIO w/o recalibration"), parts))
 
 
@@ -312,24 +360,52 @@ def _uplink(frames: int, nbytes: int, rate_hz: float) -> float:
     return round(nbytes * 8 / max(frames, 1) * rate_hz / 1e6, 3)
 
 
+def _slam_errors(t: np.ndarray, errors: np.ndarray, whole: bool) -> dict:
+    """Position RMSE against the truth over the run (only when it covered the whole flight) and over
+    its first HEAD_S seconds (the piece --quick's baselines fly)."""
+    rmse = lambda e: round(float(np.sqrt(np.mean(np.square(e)))), 3) if len(e) else None  # noqa: E731
+    return {"slam_error_m": rmse(errors) if whole else None, "slam_error_head_m": rmse(errors[t <= HEAD_S + 1e-6])}
+
+
 def _run_mission(case: Case, work: Path, progress) -> dict:
     from aerotraj.mission import Mission, MissionConfig
     from aerotraj.report import TRUTH_SPACING, _crop, _evaluate
+    from aerotraj.sim.flight import SimConfig, fly
 
     scene = case_scene(case)
     config = MissionConfig(**case.config)
-    mission = Mission(scene, config, work, progress)
+    flights = []
+
+    class Recorded(Mission):  # keeps the flights, whose truth the cloud's trajectory is compared with
+        def _fly(self, plan):
+            flight = super()._fly(plan)
+            if case.replay_s is not None and not flights:  # the same flight (seed), stopped after replay_s
+                flight = fly(self.scene, plan, self.spec, seed=flight.seed, config=SimConfig(duration=case.replay_s))
+            flights.append(flight)
+            return flight
+
+    mission = Recorded(scene, config, work, progress)
     mission.run()
     r = mission.results[0]
     q = _evaluate(_crop(mission, r, scene.truth_points(TRUTH_SPACING)))
+    # The first collection flight (no recon: it starts the mission clock at 0): its frames' cloud poses against the truth.
+    first = next(s for s in mission.segments if s.kind == "collection")
+    traj = np.load(r.summary["trajectory"])
+    traj = traj[traj[:, 0] <= first.t1 + 1e-6]
+    k = np.clip(np.rint(traj[:, 0] * mission.spec.rate_hz).astype(int), 0, len(flights[0]) - 1)
+    truth = np.array([flights[0].sensor_pose(i)[:3, 3] for i in k]).reshape(-1, 3)
+    errors = np.linalg.norm(traj[:, 2:].reshape(-1, 3, 4)[:, :, 3] - truth, axis=1)
+    drift = sum(e.get("event") == "excessive_drift" for e in r.summary.get("events", []))
     return {"accuracy_m": q["accuracy_m"], "completeness_m": q["completeness_m"], "flight_time_s": round(r.flight_time_s, 1),
-            "recalibrations": len(r.recalibrations), "uplink_mbps": _uplink(r.frames, r.bytes, mission.spec.rate_hz),
+            "recalibrations": len(r.recalibrations), "drift_events": drift, "uplink_mbps": _uplink(r.frames, r.bytes, mission.spec.rate_hz),
+            **_slam_errors(traj[:, 0], errors, whole=case.replay_s is None),
             "frames_streamed": r.frames, "planned_length_m": round(r.plans[0].length, 1), "model_points": q.get("model_points", 0)}
 
 
 def _run_kiss(case: Case, work: Path, progress) -> dict:
-    """Unmodified KISS-ICP (aerotraj.slam.baselines) on AeroTraj's planned flight, every streamed
-    frame uncompressed (the paper's SLAM baselines took raw LiDAR), model assembled like the cloud's."""
+    """Unmodified KISS-ICP (aerotraj.slam.baselines) on AeroTraj's planned flight (its first
+    `case.replay_s` seconds when set), every streamed frame uncompressed (the paper's SLAM baselines
+    took raw LiDAR), model assembled like the cloud's."""
     from aerotraj.lidar import preset
     from aerotraj.mission import BuildingResult, MissionConfig
     from aerotraj.model.assemble import ModelAssembler
@@ -347,13 +423,14 @@ def _run_kiss(case: Case, work: Path, progress) -> dict:
     flight = fly(scene, plan, spec, seed=cfg.seed * 1000 + 1)
     pipe = PipelineConfig(density=cfg.density)
     assembler = ModelAssembler(target_density=cfg.density, voxel_size=pipe.voxel_size)
-    odometry, n, errors = None, len(flight), []
-    for k in range(0, n, cfg.frame_stride):
-        frame, _ = flight.simulate(k)
+    n = len(flight) if case.replay_s is None else min(len(flight), int(np.floor(case.replay_s * spec.rate_hz + 1e-9)) + 1)
+    odometry, t, errors = None, [], []
+    for k, frame in flight.strided(cfg.frame_stride, stop=n):
         if odometry is None:
-            # The take-off pose, as the cloud pipeline uses; two threads: nothing else of ours runs meanwhile.
-            odometry = KissIcpOdometry(start_pose=frame.pose_true, num_threads=2)
+            # The take-off pose, as the cloud pipeline uses; one thread: TBB's parallel sums would make reruns differ.
+            odometry = KissIcpOdometry(start_pose=frame.pose_true, num_threads=1)
         pose = odometry.register_frame(frame)
+        t.append(frame.t)
         errors.append(float(np.linalg.norm(pose[:3, 3] - frame.pose_true[:3, 3])))
         near = np.einsum("ij,ij->i", frame.points, frame.points) <= pipe.model_max_range**2
         assembler.add(frame.points[near], pose, session=0, t=frame.t)
@@ -363,8 +440,10 @@ def _run_kiss(case: Case, work: Path, progress) -> dict:
     np.save(work / "model_xyz.npy", model.xyz)
     result = BuildingResult(building.name, building.name, summary={"points": len(model), "model_xyz": str(work / "model_xyz.npy")})
     q = _evaluate(_crop(SimpleNamespace(scene=scene), result, scene.truth_points(TRUTH_SPACING)))
-    return {"accuracy_m": q["accuracy_m"], "completeness_m": q["completeness_m"], "flight_time_s": round(plan.duration, 1),
-            "recalibrations": 0, "slam_error_m": round(float(np.sqrt(np.mean(np.square(errors)))), 3) if errors else None,
+    whole = n == len(flight)
+    return {"accuracy_m": q["accuracy_m"], "completeness_m": q["completeness_m"],
+            "flight_time_s": round(plan.duration if whole else float(flight.frame_times[n - 1]), 1), "recalibrations": 0,
+            **_slam_errors(np.array(t), np.array(errors), whole), "replayed_s": round(float(flight.frame_times[n - 1]), 1),
             "frames_streamed": len(errors), "model_points": q.get("model_points", 0)}
 
 
@@ -378,6 +457,20 @@ def _run_sweep(case: Case, work: Path, progress) -> dict:
 
 
 RUNNERS = {"mission": _run_mission, "kiss-icp": _run_kiss, "sweep": _run_sweep}
+
+
+def same_run(case: Case, done: dict[str, dict]) -> dict | None:
+    """The result of `case` without running it, where a saved run is provably the same flight: a
+    mission without recalibration is the recalibrating mission's run when that one detected no
+    excessive drift (recalibration only acts on a drift event: same frames, same pipeline). None
+    otherwise (also when the twin is not run, or was saved without its drift count)."""
+    if case.method != "mission" or case.config.get("recalibrate") is not False:
+        return None
+    twin = case.model_copy(update={"config": {k: v for k, v in case.config.items() if k != "recalibrate"}})  # recalibrate=True: the default
+    r = done.get(twin.key)
+    if r is None or r.get("drift_events") != 0 or r.get("recalibrations") != 0:
+        return None
+    return {**r, "same_run_as": twin.key, "wall_s": 0.0}
 
 
 def run_case(case: Case, work: Path, progress=None) -> dict:
@@ -430,7 +523,8 @@ def table_results(table: Table, done: dict[str, dict]) -> dict[str, dict]:
 
 def render(tables: list[Table], done: dict[str, dict], quick: bool) -> tuple[str, dict]:
     """experiments.md text and the results.json document, from the saved cases."""
-    mode = (f"--quick: small-rect (and gabled in the first table) at {QUICK_SCALE:g}x size in every table, every {QUICK_STRIDE}th frame streamed" if quick
+    mode = (f"--quick: small-rect (and gabled in the first table) at {QUICK_SCALE:g}x size in every table, every {QUICK_STRIDE}th frame "
+            f"streamed; fewer rows than a full run (each table's note says what --quick leaves out)" if quick
             else f"full: paper-size buildings, every {FULL_STRIDE}th frame streamed")
     lines = ["# AeroTraj experiments: the paper's tables in simulation", "",
              f"Mode {mode}. OS1-64, 20 m, 1 m/s, 7.5 points/m², low compression unless a table varies it; buildings from the "
@@ -438,19 +532,20 @@ def render(tables: list[Table], done: dict[str, dict], quick: bool) -> tuple[str
     doc = {"mode": "quick" if quick else "full", "tables": []}
     for t in tables:
         res = table_results(t, done)
-        verdict = t.verdict(res)
-        lines += [f"## {t.title}", "", f"Paper: {t.source}.", "",
+        verdict = t.verdict(res) if any(r.case for r in t.rows) else "not run in this mode (see the note)"
+        lines += [f"## {t.title}", "", f"Paper: {t.source}.", "", *([f"Note: {t.note}", ""] if t.note else []),
                   "| case | " + " | ".join(h for _, h in t.columns) + " | note |",
                   "|---" * (len(t.columns) + 2) + "|"]
         rows = []
         for r in t.rows:
             ours = res[r.label]
-            note = r.note or ours.get("skipped", "") or ("" if ours else "not run yet")
+            same = "same run as the recalibrating one: it detected no excessive drift, so nothing differs" if ours.get("same_run_as") else ""
+            note = "; ".join(n for n in (r.note, ours.get("skipped", ""), same) if n) or ("" if ours else "not run yet")
             cells = [f"{_fmt(ours.get(k))} ({_fmt(r.paper.get(k))})" for k, _ in t.columns]
             lines.append(f"| {r.label} | " + " | ".join(cells) + f" | {note} |")
             rows.append({"label": r.label, "case": r.case.key if r.case else None, "ours": ours, "paper": r.paper, "note": note})
         lines += ["", f"**Verdict:** {verdict}", ""]
-        doc["tables"].append({"name": t.name, "title": t.title, "source": t.source, "rows": rows, "verdict": verdict})
+        doc["tables"].append({"name": t.name, "title": t.title, "source": t.source, "note": t.note, "rows": rows, "verdict": verdict})
     return "\n".join(lines), doc
 
 
@@ -481,10 +576,11 @@ def run_experiments(out: Path, quick: bool = False, only: list[str] | None = Non
             if r.case is not None and r.case.key not in done and r.case.key not in seen:
                 seen.add(r.case.key)
                 todo.append(r.case)
+    todo.sort(key=lambda c: c.method == "mission" and c.config.get("recalibrate") is False)  # the recalibrating twins first (same_run)
     on_case = on_case or (lambda i, n, case, result: None)
     for i, case in enumerate(todo):
         on_case(i, len(todo), case, None)
-        result = run_case(case, out / "work" / case.key, progress)
+        result = same_run(case, done) or run_case(case, out / "work" / case.key, progress)
         _save_case(out, case, result)
         done[case.key] = result
         on_case(i, len(todo), case, result)

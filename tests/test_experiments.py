@@ -8,12 +8,16 @@ from typer.testing import CliRunner
 
 from aerotraj.errors import InputError
 from aerotraj.experiments import (
-    Case, Row, Table, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, run_experiments, select)
+    HEAD_S, Case, Row, Table, _verdict_baselines, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, render,
+    run_experiments, same_run, select)
 
 # A half-size pyramidal-roof house (10 x 10 x 5 m) flown at 10 m, every 8th frame streamed: a real
 # mission of about 240 s flight and 350 frames (every 16th frame is too sparse for the odometry).
 TINY = Case(building="pyramidal", scale=0.5, config={"frame_stride": 8, "distance": 10.0, "recon": False})
 OTHER = Case(building="pyramidal", scale=0.5, config={"frame_stride": 8, "distance": 10.0, "recon": False, "positioning": "gps"})
+NO_RECAL = Case(building="pyramidal", scale=0.5, config={**TINY.config, "recalibrate": False})
+KISS = Case(method="kiss-icp", building="pyramidal", scale=0.5, config=NO_RECAL.config, replay_s=20.0)
+GPS_HEAD = Case(building="pyramidal", scale=0.5, config={**NO_RECAL.config, "positioning": "gps"}, replay_s=20.0)
 
 
 def _tables():
@@ -87,12 +91,54 @@ def test_rerun_skips_saved_cases_and_rebuilds_the_tables(tiny_run):
 
 def test_equal_runs_share_one_case_across_tables():
     tables = {t.name: t for t in plan_tables(True)}
-    aerotraj = {t: [r.case.key for r in tables[t].rows if r.label.endswith("AeroTraj") or r.label in ("small-rect", "small-rect w", "low", "1 m/s", "7.5 points/m²")]
-                for t in ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "density")}
+    aerotraj = {t: [r.case.key for r in tables[t].rows if r.label.endswith("AeroTraj") or r.label in ("small-rect", "small-rect w", "low", "1 m/s")]
+                for t in ("buildings", "recalibration", "baselines", "planner", "compression", "speed")}
     keys = {k for v in aerotraj.values() for k in v}
     assert len(keys) == 1, aerotraj
     full = {r.case.key for t in plan_tables(False) for r in t.rows if r.case}
     assert len(full) == 38
+    quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
+    assert len(quick) == 13
+    # --quick: KISS-ICP replays the first HEAD_S seconds, a full run the whole flight; density is left out, and says so.
+    kiss = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if r.case.method == "kiss-icp"]
+    assert kiss[0].replay_s == HEAD_S and all(c.replay_s is None for c in kiss[1:]) and len(kiss) == 7
+    gps = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if "GPS" in r.label]
+    assert gps[0].replay_s == HEAD_S and all(c.replay_s is None for c in gps[1:])
+    assert all(r.case is None and r.note for r in tables["density"].rows) and "does not run" in tables["density"].note
+    assert "first" in tables["baselines"].note and tables["baselines"].columns[2][0] == "slam_error_head_m"
+
+
+def test_quick_tables_say_what_they_leave_out():
+    md, doc = render(plan_tables(True), {}, quick=True)
+    density = md.split("## Target density")[1].split("## ")[0]
+    assert "Note: --quick does not run this table" in density and "**Verdict:** not run in this mode (see the note)" in density
+    assert "| 1 points/m² | — (0.180) | — (0.240) | — (31 % of 7.5's) | — (—) | not run in --quick |" in density
+    assert md.count(f"first {HEAD_S:g} s of the flight only (--quick)") == 2 and "10 m pass along the wall" in md
+    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True]
+
+
+def test_a_run_without_recalibration_is_the_recalibrating_run_only_when_nothing_drifted():
+    twin = {"accuracy_m": 0.04, "completeness_m": 0.03, "recalibrations": 0, "drift_events": 0, "wall_s": 50.0}
+    tables = {t.name: t for t in plan_tables(True)}
+    wo, w = (r.case for r in tables["recalibration"].rows)
+    got = same_run(wo, {w.key: twin})
+    assert got == {**twin, "same_run_as": w.key, "wall_s": 0.0}
+    assert same_run(wo, {w.key: {**twin, "drift_events": 1}}) is None  # drift detected: recalibration changes the run
+    assert same_run(wo, {w.key: {k: v for k, v in twin.items() if k != "drift_events"}}) is None  # saved before the count existed
+    assert same_run(wo, {}) is None and same_run(w, {w.key: twin}) is None
+    gps = next(r.case for r in tables["baselines"].rows if "GPS" in r.label)
+    assert same_run(gps, {w.key: twin}) is None  # GPS-only positions differently: never the same run
+    md, _ = render([tables["recalibration"]], {w.key: twin, wo.key: got}, quick=True)
+    assert "same run as the recalibrating one" in md and "no drift exceeded the threshold" in md
+
+
+def test_quick_baseline_verdict_compares_kiss_on_the_replayed_piece():
+    res = {"b AeroTraj": {"accuracy_m": 0.04, "completeness_m": 0.03, "slam_error_head_m": 0.05},
+           "b SLAM-only (unmodified KISS-ICP)": {"accuracy_m": 0.03, "completeness_m": 2.0, "slam_error_head_m": 0.09}}
+    quick = {t.name: t for t in plan_tables(True)}["baselines"].verdict(res)
+    assert f"vs KISS-ICP: holds: AeroTraj better on 1 of 1 buildings (SLAM error over the first {HEAD_S:g} s)" in quick and "vs GPS-only: not run yet" in quick
+    full = _verdict_baselines(res)
+    assert "vs KISS-ICP: does NOT hold" in full and "0.030/2.000 m" in full
 
 
 def test_verdicts_say_plainly_when_the_papers_order_does_not_hold():
@@ -118,3 +164,26 @@ def test_cli_refuses_unknown_table_before_writing(tmp_path):
     r = CliRunner().invoke(app, ["experiments", "--only", "buildings,nope", "--out", str(out)])
     assert r.exit_code == 2 and "error: only = 'nope'" in r.output and "Traceback" not in r.output
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_mission_reports_its_slam_error_and_kiss_replays_a_piece(tiny_run):
+    out, _, _ = tiny_run
+    ours = json.loads((out / "cases" / f"{TINY.key}.json").read_text())["result"]
+    assert 0 < ours["slam_error_head_m"] < 0.3 and 0 < ours["slam_error_m"] < 0.3 and ours["drift_events"] == 0
+    cols = (("accuracy_m", "accuracy (m)"), ("slam_error_head_m", "head"))
+    table = Table("c", "Tiny house without recalibration, and KISS-ICP", "tab:reconstruction_with_recalibration", cols,
+                  [Row("pyramidal w/o", NO_RECAL), Row("pyramidal kiss", KISS), Row("pyramidal gps", GPS_HEAD)], _verdict_buildings)
+    calls = []
+    doc = run_experiments(out, only=["c"], tables=[table], on_case=lambda i, n, case, result: calls.append((case.key, result)))
+    done = {k: r for k, r in calls if r is not None}
+    # No drift on the recalibrating run: the run without recalibration is that run, not flown again.
+    assert done[NO_RECAL.key]["same_run_as"] == TINY.key and done[NO_RECAL.key]["accuracy_m"] == ours["accuracy_m"]
+    kiss = done[KISS.key]
+    assert kiss["replayed_s"] == kiss["flight_time_s"] == 20.0 and kiss["frames_streamed"] == 26 and kiss["slam_error_m"] is None
+    assert 0 <= kiss["slam_error_head_m"] < 1.0 and kiss["accuracy_m"] is not None
+    gps = done[GPS_HEAD.key]  # the mission's first 20 s only: the same flight, stopped
+    assert gps["frames_streamed"] == 26 and gps["flight_time_s"] <= 20.2 and gps["slam_error_m"] is None
+    assert gps["slam_error_head_m"] > 3 * kiss["slam_error_head_m"] and gps["accuracy_m"] > ours["accuracy_m"]
+    assert [k for k, _ in calls][::2] == [KISS.key, NO_RECAL.key, GPS_HEAD.key]  # missions without recalibration last
+    assert doc["tables"][0]["rows"][0]["note"].startswith("same run as the recalibrating one")

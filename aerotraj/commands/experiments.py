@@ -15,7 +15,7 @@ def register(app: typer.Typer) -> None:
     @friendly_errors
     def experiments(
         out: Path = typer.Option(Path("runs/experiments"), "--out", help="folder for experiments.md, results.json and the saved cases"),
-        quick: bool = typer.Option(False, "--quick", help="the reduced set: smaller buildings, fewer cases (about 15 minutes on 2 cores)"),
+        quick: bool = typer.Option(False, "--quick", help="the reduced set: 0.4x buildings, fewer cases, the baselines on the first 60 s (about 15 minutes on 2 cores)"),
         only: list[str] = typer.Option(None, "--only", help="tables to run, by name (repeat or comma-separate): buildings, recalibration, "
                                        "baselines, planner, compression, speed, density, distance, orientation"),
     ):
