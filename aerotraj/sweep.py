@@ -498,10 +498,13 @@ def write_outputs(results: list[dict], out: Path, tol: Tolerance | None = None) 
 
 # ----------------------------------------------------------------------------------- benchmark
 
-def bench(speeds=(1.0, 2.0, 3.0), distances=(10.0, 20.0, 30.0), orientations=(0.0, 90.0), pass_length: float = 2.0) -> dict:
-    """`aerotraj bench sweep`: a 3 x 3 x 2 grid of small cells with 1 and with 2 Ray workers, one
-    after the other in this run (goal: >= 1.7x), each from scratch; the tables must be the same
-    file, and a rerun over the finished cells computes nothing and writes the same table again."""
+def bench(speeds=(1.0, 2.0, 3.0), distances=(10.0, 20.0, 30.0), orientations=(0.0, 90.0),
+          pass_length: float = SweepCell.model_fields["pass_length"].default) -> dict:
+    """`aerotraj bench sweep`: a 3 x 3 x 2 grid of the sweep's own cells with 1 and with 2 Ray
+    workers, one after the other in this run (goal: >= 1.7x), each from scratch; the tables must be
+    the same file, and a rerun over the finished cells computes nothing and writes the same table
+    again. The cells are the ones `aerotraj sweep` flies: with 2 m passes (2 s cells) Ray's start
+    and each worker's set-up, which do not parallelise, were a sixth of the 1-worker wall time."""
     import tempfile
 
     for var in _THREAD_VARS:
