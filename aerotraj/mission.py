@@ -209,16 +209,22 @@ class Mission:
 
     def collect(self, service, building, index: int) -> BuildingResult:
         from aerotraj.plan.collection import (
-            Clearance, PlannerConfig, SafeConnector, cell_nodes_visited, plan_remaining, run_collection)
+            Clearance, PlannerConfig, SafeConnector, cell_nodes_visited, default_origin, plan_remaining, run_collection)
+        from aerotraj.sim.flight import SENSOR_HEIGHT_ON_GROUND
         from aerotraj.plan.baseline import plan_rectilinear
         from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
 
         cfg = PlannerConfig(density=self.config.density, distance=self.config.distance, speed=self.config.speed,
                             battery_s=self.config.battery_s)
-        run = run_collection(building, self.spec, cfg)
+        # The take-off pad is where the drone stands: on the terrain there, not at the building's
+        # base height from recon (the demo's house pad was 0.36 m under the ground, so the LiDAR saw
+        # only the terrain's underside for the first seconds of each tour and SLAM started 0.4 m off).
+        pad = default_origin(building, cfg.distance)
+        pad[2] = float(self.scene.ground_height(pad[:1], pad[1:2])[0]) + SENSOR_HEIGHT_ON_GROUND
+        run = run_collection(building, self.spec, cfg, origin=pad)
         result = BuildingResult(building.name, self._truth_match(building))
         # AeroTraj-st flies the rectilinear plan first; recalibration re-plans its remaining cells like AeroTraj.
-        first = run.plan if self.config.planner == "aerotraj" else plan_rectilinear(building, self.spec, cfg.density, cfg.distance, cfg.speed)
+        first = run.plan if self.config.planner == "aerotraj" else plan_rectilinear(building, self.spec, cfg.density, cfg.distance, cfg.speed, origin=pad)
         result.plans.append(first)
         remaining = {g.surface: list(range(1, g.n_nodes)) for g in run.graphs}
         session = f"building-{index}"

@@ -14,7 +14,10 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   (stride 4): the earlier sliding window of 10 keyframes 5 m apart lost the map during the take-off
   climb (the only keyframe was taken on the ground; inliers fell to 6 %, the IMU prior carried the
   pose for 2 s and left a 0.4 m offset for the whole side tour: 0.59 m max error, model accuracy
-  0.20 m); with the session map the side tour's max error is 0.14 m and accuracy 0.06 m.
+  0.20 m); with the session map the side tour's max error is 0.14 m and accuracy 0.06 m. Returns
+  beyond `far_range` (30 m) are downsampled at 1 m instead of 0.5 m: far returns are sparse, so
+  there each 0.5 m voxel held about one point, and the kNN covariances and the registration cost
+  per voxel (bench loop, one core: 43 -> 32 ms per frame, drift 0.14 -> 0.21 % of the distance).
 * **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
   (through the body <- sensor mount), velocity from the previous estimate propagated with the
   gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
@@ -23,7 +26,13 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   registration adds to the gyro's (a 0.002 rad/s turn-on bias alone tilts the prediction by
   degrees in a minute); the prior's sigmas grow in proportion to gaps longer than `prior_dt`
   (bias and velocity errors grow with the gap), so sparse streams (every 4th or 8th frame) are
-  not held to a stale prediction.
+  not held to a stale prediction. Velocity and the accelerometer's bias are corrected from each
+  frame's position correction (alpha-beta-gamma filter terms). Measured on the demo's house, whose
+  take-off pad lies 0.35 m under the terrain (the LiDAR sees only the terrain's underside for
+  5 s): without the bias term a 0.05 m/s² turn-on bias, and a velocity blended with
+  (pose - last pose) / dt that lagged while accelerating, made the pose drift off wherever the scan
+  constrained little, and that offset went into the map for the whole tour (side tour 0.47 m RMS,
+  model accuracy 0.23 m; with them 0.20 m RMS and 0.07 m).
 * **Fusion** of registration and prior: small_gicp returns the Gauss-Newton Hessian H of the VGICP
   cost at its solution (6x6, [rotation, translation], right perturbation T exp(delta)). The prior
   enters as a Gaussian on the same perturbation, and one information-weighted step
@@ -35,7 +44,9 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   recalibration); the trajectory keeps every session, `session_ids` says which pose is whose.
 * **Bad input** never reaches the estimate: frames with a non-finite or non-increasing time are
   skipped (logged, counted in `stats`, not in the trajectory), NaN/inf points are dropped, a frame
-  with too few points or a registration that fails its checks falls back to the motion prior.
+  with too few points or a registration that fails its checks falls back to the motion prior. The
+  inlier check is low (5 % of the scan): when the horizon comes into view the scan holds far more
+  than the map, and rejecting those registrations left the pose to the prior at the worst moment.
 
 Uses small_gicp (registration, voxelisation, covariances) and SciPy (rotations).
 """
@@ -64,6 +75,8 @@ class OdometryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     downsampling_resolution: float = Field(0.5, gt=0, description="voxel size of the scan used for registration (0.5: small buildings keep enough structure; 1.0 drifted 0.9 m around an 8 m house)")
+    far_range: float = Field(30.0, gt=0, description="returns farther than this are downsampled at `far_downsampling_resolution`")
+    far_downsampling_resolution: float = Field(1.0, gt=0, description="far returns are sparse and weak; a coarser voxel there halves their share of the per-frame cost")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(20, ge=1)
@@ -80,10 +93,12 @@ class OdometryConfig(BaseModel):
     prior_dt: float = Field(0.1, gt=0, description="frame gap the prior sigmas hold for; they grow in proportion to longer gaps")
     gyro_bias_gain: float = Field(0.1, ge=0, le=1, description="weight of each registered frame's rotation innovation in the gyro bias estimate")
     max_gyro_bias: float = Field(0.05, ge=0, description="rad/s per axis; the bias estimate is held within it (a bad registration cannot run it away)")
-    velocity_gain: float = Field(0.3, gt=0, le=1, description="weight of the measured velocity against the IMU-propagated one")
+    velocity_gain: float = Field(0.3, gt=0, le=1, description="share of each frame's position correction per second taken into the velocity")
+    accel_bias_gain: float = Field(0.05, ge=0, le=1, description="share of each frame's position correction per second² taken into the accelerometer bias estimate")
+    max_accel_bias: float = Field(0.3, ge=0, description="m/s² per axis; the accelerometer bias estimate is held within it")
     commanded_velocity_weight: float = Field(0.0, ge=0, le=1, description="weight of the plan's commanded velocity in the prediction")
     max_correction: float = Field(1.0, gt=0, description="a registration moving the pose further than this from the prior is rejected")
-    min_inlier_fraction: float = Field(0.3, gt=0, le=1)
+    min_inlier_fraction: float = Field(0.05, gt=0, le=1, description="registrations matching fewer of the scan's points are rejected; low, because the view can open up faster than the map grows (the H of the matched part weights the result)")
     max_frame_gap: float = Field(1.0, gt=0, description="longer gaps between frames drop the velocity")
 
     def save(self, path) -> Path:
@@ -136,6 +151,8 @@ class Odometry:
         self._session = -1
         self._last_t = -np.inf
         self._gyro_bias = np.zeros(3)  # body frame, rad/s; the IMU is the same across sessions
+        self._far = np.zeros(0, bool)  # which of the frame's clean points are beyond `far_range`
+        self._accel_bias = np.zeros(3)  # body frame, m/s²
         self.start_session(np.eye(4) if start_pose is None else start_pose)
 
     # ---- sessions ----------------------------------------------------------------------------
@@ -208,9 +225,7 @@ class Odometry:
         if not np.isfinite(pose).all():  # cannot happen with finite inputs; keep the promise anyway
             pose = self._pose
         if dt_motion > 0 and not self._fresh_session:  # a session's first pose is given, not measured
-            measured = (pose[:3, 3] - self._pose[:3, 3]) / dt_motion
-            g = self.config.velocity_gain
-            velocity = (1 - g) * velocity + g * measured
+            velocity = self._update_velocity_and_accel_bias(predicted, pose, velocity, mount_R, dt_motion)
         self._pose, self._velocity, self._last_t = pose, velocity, t
         if self._fresh_session or self._is_keyframe(pose):
             if len(points) >= self.config.min_points:
@@ -224,12 +239,13 @@ class Odometry:
     # ---- pieces ------------------------------------------------------------------------------
     def _clean_points(self, frame: Frame) -> np.ndarray:
         pts = np.asarray(frame.points, dtype=np.float64).reshape(-1, 3)
-        finite = np.isfinite(pts).all(axis=1)
+        r2 = np.einsum("ij,ij->i", pts, pts)  # NaN or inf in any coordinate makes it non-finite
+        finite = np.isfinite(r2)
         if not finite.all():
             self.stats["nan_points_dropped"] += int((~finite).sum())
-            pts = pts[finite]
-        r = np.linalg.norm(pts, axis=1)
-        return pts[(r >= self.config.min_range) & (r <= self.config.max_range)]
+        keep = (r2 >= self.config.min_range**2) & (r2 <= self.config.max_range**2)
+        self._far = r2[keep] > self.config.far_range**2  # for _source_cloud
+        return pts[keep]
 
     def _predict(self, frame: Frame, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pose and velocity at the frame's time from the IMU (and the plan's commanded velocity)."""
@@ -248,7 +264,7 @@ class Odometry:
             attitudes[0] = R_wb
             for i, E in enumerate(increments):
                 attitudes[i + 1] = attitudes[i] @ E
-            acc = np.einsum("nij,nj->ni", attitudes[:-1], imu[:, 1:4]) + GRAVITY
+            acc = np.einsum("nij,nj->ni", attitudes[:-1], imu[:, 1:4] - self._accel_bias) + GRAVITY
             dv = acc * steps[:, None]
             v_before = velocity + np.cumsum(dv, axis=0) - dv
             position += (v_before * steps[:, None] + 0.5 * dv * steps[:, None]).sum(axis=0)
@@ -274,6 +290,20 @@ class Odometry:
         innovation = mount_R @ Rotation.from_matrix(predicted[:3, :3].T @ pose[:3, :3]).as_rotvec()
         bound = self.config.max_gyro_bias
         self._gyro_bias = np.clip(self._gyro_bias - self.config.gyro_bias_gain * innovation / dt, -bound, bound)
+
+    def _update_velocity_and_accel_bias(self, predicted: np.ndarray, pose: np.ndarray, velocity: np.ndarray, mount_R: np.ndarray, dt: float) -> np.ndarray:
+        """Velocity and accelerometer bias from the position correction dp = pose - prediction, the
+        correction terms of an alpha-beta-gamma filter: v += g_v dp / dt, b -= g_b R_bw dp / dt².
+        A velocity blended with the measured (pose - last pose) / dt lagged by a dt / 2 while
+        accelerating; without the bias term an unmodelled 0.05 m/s² turn-on bias made the poses lag
+        the prediction steadily wherever the scan constrains little (the demo house's take-off:
+        ~0.15 m, then frozen into the map)."""
+        c = self.config
+        dp = pose[:3, 3] - predicted[:3, 3]
+        R_wb = self._pose[:3, :3] @ mount_R.T
+        bound = c.max_accel_bias
+        self._accel_bias = np.clip(self._accel_bias - c.accel_bias_gain * (R_wb.T @ dp) / dt**2, -bound, bound)
+        return velocity + c.velocity_gain * dp / dt
 
     def _commanded_velocity(self, frame: Frame) -> np.ndarray | None:
         if self.plan is None or not 0 <= frame.leg < len(self.plan.waypoints) - 1:
@@ -320,10 +350,18 @@ class Odometry:
         return bool(np.linalg.norm(d[3:]) >= self.config.keyframe_distance or np.linalg.norm(d[:3]) >= self.config.keyframe_angle)
 
     def _source_cloud(self, points: np.ndarray):
-        """The frame's downsampled cloud with covariances; computed once per frame, reused by the map."""
+        """The frame's downsampled cloud with covariances; computed once per frame, reused by the map.
+        small_gicp's preprocess_points with two voxel sizes: near and far returns are downsampled
+        apart, then the covariances come from the merged cloud's neighbours."""
         if self._source is None:
             c = self.config
-            self._source, _ = self._sg.preprocess_points(points, downsampling_resolution=c.downsampling_resolution, num_neighbors=c.num_neighbors, num_threads=1)
+            sg = self._sg
+            far = self._far
+            near_ds = sg.voxelgrid_sampling(points[~far], c.downsampling_resolution, num_threads=1).points()
+            far_ds = sg.voxelgrid_sampling(points[far], c.far_downsampling_resolution, num_threads=1).points()
+            cloud = sg.PointCloud(np.vstack([near_ds, far_ds]))
+            sg.estimate_covariances(cloud, sg.KdTree(cloud, num_threads=1), num_neighbors=c.num_neighbors, num_threads=1)
+            self._source = cloud
         return self._source
 
     def _add_keyframe(self, points: np.ndarray, pose: np.ndarray) -> None:
