@@ -129,6 +129,12 @@ def test_bad_input_names_the_field():
         ReconConfig(position="slam")
     with pytest.raises(InputError, match="gps_bias_tau"):
         ReconConfig(gps_bias_tau=0.0)
+    from aerotraj.recon.surfaces import SurfaceConfig
+
+    with pytest.raises(InputError, match="min_drop_share"):
+        SurfaceConfig(min_drop_share=1.5)
+    with pytest.raises(InputError, match="patch_gap"):
+        SurfaceConfig(patch_gap=0.0)
     with pytest.raises(InputError, match="every"):
         list(subsample([], 0))
 
@@ -225,3 +231,85 @@ def test_cli_recon_on_a_recorded_flight(tmp_path):
     assert (tmp_path / "rec" / "recon.png").stat().st_size > 10_000 and "odometry" in r.output
     r = runner.invoke(app, ["recon", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "recording" in r.output
+
+
+def _building_on_a_levelled_pad(seed: int = 0):
+    """A 20 x 20 m, 10 m building on a levelled pad in ground that falls away at 6 % (the
+    demo-campus hall's setting): the pad stands 3.6 m above the plane the frame's ground fits."""
+    import shapely
+
+    from aerotraj.world.building import Building
+
+    rng = np.random.default_rng(seed)
+    b = Building("pad", np.array([[-60, -10], [-40, -10], [-40, 10], [-60, 10]], float), 10.0)
+    xy = rng.uniform([-110, -50], [40, 50], size=(60000, 2))
+    # Level within 3 m of the walls, blending into the slope by 30 m (aerotraj.world.scene.Terrain).
+    t = np.clip((shapely.distance(b.polygon, shapely.points(xy)) - 3) / 27, 0, 1)
+    z = t * t * (3 - 2 * t) * 0.06 * (xy[:, 0] - 10) + rng.normal(0, 0.03, len(xy))
+    z[shapely.contains_xy(b.polygon, xy[:, 0], xy[:, 1])] = b.height
+    return b, np.column_stack([xy, z])
+
+
+def test_terrain_above_a_tilted_ground_plane_is_not_roof():
+    """Ground rising above the frame's ground plane passes the height and normal tests; it has no
+    walls under it, so it is terrain. Before, the pad merged with the roof (the demo hall's
+    boundary was 3 m off) and the building was lost."""
+    import shapely
+
+    from aerotraj.recon.surfaces import SurfaceConfig, extract_surfaces
+
+    b, pts = _building_on_a_levelled_pad()
+    s = extract_surfaces(pts, np.array([-50.0, 0.0, 70.0]), SurfaceConfig(crop_radius=200))
+    on = shapely.contains_xy(b.polygon.buffer(0.5), s.points[:, 0], s.points[:, 1])
+    assert (s.roof & on).sum() > 0.8 * on.sum() and (s.roof & ~on).sum() == 0 and s.terrain_points > 1000
+    (m,) = score(recon_cloud(pts), [b])["per_building"]
+    assert m["found"] and m["accuracy"] <= 0.5 and m["completeness"] <= 0.5, m
+
+
+def test_narrow_steep_faces_crossed_by_scan_lines_stay_roof():
+    """From recon altitude the scan lines lie about a metre apart; a mansard's 2 m wide sides,
+    crossed by them, must stay one patch per plane, not strips too small to keep (before: 0 %)."""
+    import shapely
+
+    from aerotraj.recon.surfaces import extract_surfaces
+    from aerotraj.world.building import Building
+
+    b = Building("mansard", np.array([[-20, -15], [20, -15], [20, 15], [-20, 15]], float), 15.0, "mansard", 5.0)
+    rng = np.random.default_rng(0)
+    X, Y = np.meshgrid(np.arange(-60, 60, 1.1), np.arange(-60, 60, 0.2))  # lines along y, 1.1 m apart
+    xy = np.column_stack([X.ravel(), Y.ravel()])
+    z = np.zeros(len(xy))
+    inside = shapely.contains_xy(b.polygon, xy[:, 0], xy[:, 1])
+    z[inside] = b.roof_z(xy[inside, 0], xy[inside, 1])
+    s = extract_surfaces(np.column_stack([xy, z + rng.normal(0, 0.03, len(z))]), np.array([0.0, 0.0, 80.0]))
+    p = s.points
+    sides = shapely.contains_xy(b.polygon, p[:, 0], p[:, 1]) & (s.height > 15.3) & (s.height < 19.5) & (np.abs(p[:, 1]) > 13)
+    assert sides.sum() > 100 and (s.roof & sides).sum() > 0.8 * sides.sum()
+
+
+@pytest.mark.slow
+def test_demo_campus_recon_as_the_mission_streams_it():
+    """The demo's recon (aerotraj.mission.Mission.recon: plan at density 3, every frame fed as the
+    cloud's recon session feeds them, take-off and turns included, through `high`), at 1 Hz. The
+    hall's pad stands metres above the ground plane of the frames taken over the falling ground
+    south of it (the take-off climb sees it for 25 s); before, it joined the hall (3 m off)."""
+    from aerotraj.compress import decode, encode
+    from aerotraj.lidar import preset
+    from aerotraj.plan.recon import plan_recon
+    from aerotraj.recon.pipeline import ReconPipeline
+    from aerotraj.sim.flight import fly
+    from aerotraj.world.presets import scene_preset
+
+    sc = scene_preset("demo-campus")
+    spec = preset("ouster-os1-64")
+    plan = plan_recon(sc.buildings, spec, nominal_roof_height=max(b.top - b.base for b in sc.buildings),
+                      ground=float(np.median([b.base for b in sc.buildings])), density=3.0, origin=sc.origin + np.array([0, 0, 0.5]))
+    pipe = ReconPipeline(ReconConfig(position="true"), sc.frame)
+    for _, frame in fly(sc, plan, spec, seed=1).strided(10):
+        d = decode(encode(frame, "high"))
+        frame.points = d.points
+        pipe.feed(frame)
+    s = score(pipe.result(), sc.buildings)
+    assert s["found"] == "3/3" and s["phantom"] == 0, s
+    for m in s["per_building"]:
+        assert m["accuracy"] <= 0.5 and m["completeness"] <= 0.5 and m["roof_shape"] == m["true_shape"] and abs(m["eave_error_m"]) <= 0.5, m

@@ -11,8 +11,9 @@ in simulation) in every mode:
 * "odometry" (default): LiDAR-inertial odometry (aerotraj.slam.odometry.Odometry) from the
   take-off pad over every streamed frame, transit included: a rigid trajectory anchored where the
   collection flights' odometry is anchored too. Measured (`aerotraj bench recon`, 5 Hz stream):
-  boundary 0.19-0.43 m on the presets but the mansard (0.6, an extraction limit), 0.70 m on the
-  campus (GPS: 0.69-0.90 and 1.10). `result()` reports the mean GPS-minus-odometry offset as a
+  boundary 0.19-0.39 m on the presets, 0.62 m on the campus, also at 1 Hz and through `high`
+  (true poses: 0.22; the rest is odometry drift over its 1 km flight, metres by the end)
+  (GPS: 0.48-0.90 and 1.08). `result()` reports the mean GPS-minus-odometry offset as a
   check (a failed odometry shows as an offset far beyond the GPS error).
 * "gps": the GPS fix, less the GPS bias seen on the take-off pad decayed with the bias's
   correlation time. The GPS error (aerotraj/sim/sensors.py) is a Gauss-Markov bias of metres with a

@@ -4,14 +4,20 @@ Steps, as the paper describes them: voxel downsample (so normals stay cheap on o
 normals, RANSAC plane segmentation, removal of the plane furthest from the drone (the ground),
 removal of planes whose points' normals disagree with the plane (trees), and what is left is roof.
 Each RANSAC plane is split into connected patches (DBSCAN), because one plane can cut several roofs
-or tree crowns at the same height, and each patch is judged on its own.
+or tree crowns at the same height, and each patch is judged on its own. Last, terrain: ground that
+rises above the frame's ground plane (relief, a levelled pad on falling ground) passes all of that,
+so every roof surface must stand on walls: the returns beside its edge drop a storey somewhere,
+where terrain's continue into the ground (measured on demo-campus: the hall's pad, 3-4 m above
+the planes of the frames over the lower ground south of it, joined the hall and put its boundary
+3 m off).
 
 Heights are kept *relative to this frame's ground plane*: the GPS vertical error (metres) is common
 to the roof and the ground of one frame, so it cancels, and eave heights stay within centimetres.
 
 Libraries: Open3D (estimate_normals with KDTreeSearchParamHybrid, segment_plane, cluster_dbscan),
-scipy (cKDTree for the rim). By hand: the per-patch tests, and the voxel downsample (one NumPy
-unique; Open3D's voxel_down_sample cost more than half the per-frame budget).
+scipy (cKDTree for the rim; ndimage filters and csgraph components for the terrain test). By hand:
+the per-patch tests, the terrain test, and the voxel downsample (one NumPy unique; Open3D's
+voxel_down_sample cost more than half the per-frame budget).
 """
 
 from __future__ import annotations
@@ -42,6 +48,10 @@ class SurfaceConfig:
     roof_max_slope: float = math.radians(75.0)  # steeper planes are walls (mansard sides reach 70)
     min_height: float = 2.5  # roof patches lie at least this far above the ground plane
     min_patch_points: int = 12
+    # One plane's inliers closer than this are one patch (DBSCAN eps). From recon altitude the scan
+    # lines lie about a metre apart on a roof; a narrow face (a mansard's 2 m sides) crossed by
+    # them would fall apart into strips under `min_patch_points` each and be lost.
+    patch_gap: float = 1.6
     min_patch_area: float = 4.0  # m²
     rim: float = 0.75  # m: high points this close to a roof patch (parapets, edges) vote roof too
     normal_agree_angle: float = math.radians(20.0)
@@ -51,6 +61,14 @@ class SurfaceConfig:
     # steeper than this, touches a roof patch, and its cells hold (almost) no returns above it.
     steep_face: float = math.radians(45.0)
     max_above_share: float = 0.05
+    # Terrain: the ground plane fits the whole frame (150 m across), real ground has metres of
+    # relief over that, so ground rising above the plane passes every test above. A roof stands on
+    # walls: along its edge, some return within `wall_ring` outside lies `min_height` below it;
+    # terrain continues into the ground instead. Judged per surface (roof points joined across
+    # steps under `min_height`: a strip per scan line on one roof is one surface, a roof and the
+    # ground at its wall's foot are two), on the edge cells that see anything outside.
+    wall_ring: float = 4.0
+    min_drop_share: float = 0.2
     seed: int = 0
 
     def __post_init__(self):
@@ -58,6 +76,9 @@ class SurfaceConfig:
         require(self.normal_radius > self.voxel, "normal_radius", self.normal_radius, f"must exceed the voxel size {self.voxel} m")
         require(self.min_height > 0, "min_height", self.min_height, "must be > 0 m")
         require(0 < self.min_normal_agreement <= 1, "min_normal_agreement", self.min_normal_agreement, "must be in (0, 1]")
+        require(self.patch_gap > 0, "patch_gap", self.patch_gap, "must be > 0 m")
+        require(self.wall_ring >= self.voxel, "wall_ring", self.wall_ring, f"must be at least the voxel size {self.voxel} m")
+        require(0 <= self.min_drop_share <= 1, "min_drop_share", self.min_drop_share, "must be in [0, 1]")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -78,6 +99,7 @@ class FrameSurfaces:
     tree_patches: int = 0
     wall_planes: int = 0
     rim: np.ndarray | None = None
+    terrain_points: int = 0
 
     @classmethod
     def empty(cls, points: np.ndarray | None = None) -> "FrameSurfaces":
@@ -129,6 +151,57 @@ def _steep_roof_face(pts: np.ndarray, cand: np.ndarray, patch: np.ndarray, plane
     over = np.isin(_cell_keys(pts[cand], cfg.voxel), own)
     above = pts[cand[over]] @ plane[:3] + plane[3] > 2 * cfg.plane_threshold
     return float(np.mean(above)) <= cfg.max_above_share
+
+
+def _terrain(pts: np.ndarray, height: np.ndarray, idx: np.ndarray, cfg: SurfaceConfig) -> np.ndarray:
+    """Mask over `idx` (roof points) of those on surfaces without walls under them (terrain).
+    Surfaces: connected components of the roof points' grid cells, neighbours up to two cells
+    apart (the gap between scan lines) whose lowest heights differ by less than `min_height`.
+    Edge: the outline of all roof cells (scan-line gaps closed), so that where two surfaces meet
+    (terrain at a wall's foot, a tower on its podium) neither is judged by the other."""
+    from scipy import ndimage, sparse
+    from scipy.sparse.csgraph import connected_components
+
+    ring = max(1, int(round(cfg.wall_ring / cfg.voxel)))
+    ij = np.floor(pts[:, :2] / cfg.voxel).astype(np.int64)
+    ij -= ij[idx].min(axis=0) - ring - 3  # a grid over the roof points and a ring around them
+    shape = tuple(ij[idx].max(axis=0) + ring + 4)
+    inside = np.flatnonzero((ij >= 0).all(axis=1) & (ij < shape).all(axis=1))
+    low = np.full(shape, np.inf)  # lowest return per cell, all points
+    np.minimum.at(low, (ij[inside, 0], ij[inside, 1]), height[inside])
+    own = np.full(shape, np.inf)  # lowest roof return per cell
+    np.minimum.at(own, (ij[idx, 0], ij[idx, 1]), height[idx])
+    mask = np.isfinite(own)
+    closed = mask | ndimage.binary_closing(mask, np.ones((5, 5), bool))
+    near = ndimage.minimum_filter(np.where(closed, np.inf, low), size=2 * ring + 1, mode="constant", cval=np.inf)
+    edge = mask & ~ndimage.binary_erosion(closed, np.ones((3, 3), bool))
+    drop = edge & (near < own - cfg.min_height)
+    # Continuing: the lowest return beside the edge is ground-level (below min_height) yet not a
+    # storey down. Returns beside the edge that stand higher (roof clutter, another roof) say
+    # nothing, nor does an edge with nothing seen beside it (hidden behind a wall).
+    cont = edge & ~drop & (near < cfg.min_height)
+    if not cont.any():
+        return np.zeros(len(idx), bool)
+    cells = np.argwhere(mask)
+    cid = np.full(shape, -1, np.int64)
+    cid[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
+    a, b = [], []
+    n0, n1 = shape
+    for di, dj in [(di, dj) for di in range(0, 3) for dj in range(-2, 3) if (di, dj) > (0, 0)]:
+        sa = (slice(0, n0 - di), slice(max(0, -dj), n1 - max(0, dj)))
+        sb = (slice(di, n0), slice(max(0, dj), n1 - max(0, -dj)))
+        with np.errstate(invalid="ignore"):  # inf - inf off the roof cells
+            hit = mask[sa] & mask[sb] & (np.abs(own[sa] - own[sb]) < cfg.min_height)
+        a.append(cid[sa][hit])
+        b.append(cid[sb][hit])
+    a, b = np.concatenate(a), np.concatenate(b)
+    count, label = connected_components(sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(len(cells),) * 2), directed=False)
+    lab = np.full(shape, -1, np.int64)
+    lab[cells[:, 0], cells[:, 1]] = label
+    n_drop = np.bincount(lab[drop], minlength=count)
+    n_cont = np.bincount(lab[cont], minlength=count)
+    terrain = (n_cont > 0) & (n_drop < cfg.min_drop_share * (n_drop + n_cont))
+    return terrain[lab[ij[idx, 0], ij[idx, 1]]]
 
 
 def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg: SurfaceConfig = SurfaceConfig()) -> FrameSurfaces:
@@ -202,7 +275,7 @@ def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg:
         if math.acos(min(1.0, abs(plane[2]))) > cfg.roof_max_slope:
             out.wall_planes += 1
             continue
-        labels = np.asarray(_cloud(o3d, pts[cand[members]]).cluster_dbscan(eps=2.1 * cfg.voxel, min_points=3))
+        labels = np.asarray(_cloud(o3d, pts[cand[members]]).cluster_dbscan(eps=cfg.patch_gap, min_points=3))
         for lab in np.unique(labels[labels >= 0]):
             patch = members[labels == lab]
             if len(patch) < min_pts:
@@ -215,6 +288,11 @@ def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg:
                 continue
             roof[cand[patch]] = True
             idle = 0
+    if roof.any():
+        idx = np.flatnonzero(roof)
+        ground_above = idx[_terrain(pts, height, idx, cfg)]
+        roof[ground_above] = False
+        out.terrain_points = len(ground_above)
     # Parapets and the last returns at a roof edge fit no roof plane; the boundary needs them.
     rest = np.flatnonzero(~roof[cand] & ~tree)
     out.rim = np.zeros(n, bool)
