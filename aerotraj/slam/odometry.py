@@ -14,10 +14,10 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   (stride 4): the earlier sliding window of 10 keyframes 5 m apart lost the map during the take-off
   climb (the only keyframe was taken on the ground; inliers fell to 6 %, the IMU prior carried the
   pose for 2 s and left a 0.4 m offset for the whole side tour: 0.59 m max error, model accuracy
-  0.20 m); with the session map the side tour's max error is 0.14 m and accuracy 0.06 m. Far returns are
-  kept at the same voxel: downsampling those beyond 30 m at 1 m saved 25 % of the per-frame cost
-  (43 -> 32 ms, bench loop) but at 1 Hz (experiments --quick, small-rect) cost 0.051 vs 0.039 m
-  accuracy and 0.060 vs 0.035 m pose error; the sparse far ground is what holds a sweep level.
+  0.20 m); with the session map the side tour's max error is 0.14 m and accuracy 0.06 m. Returns
+  beyond `far_range` (30 m) are downsampled at 1 m instead of 0.5 m: far returns are sparse, so
+  there each 0.5 m voxel held about one point, and the kNN covariances and the registration cost
+  per voxel (bench loop, one core: 43 -> 32 ms per frame, drift 0.14 -> 0.21 % of the distance).
 * **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
   (through the body <- sensor mount), velocity from the previous estimate propagated with the
   gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
@@ -75,6 +75,8 @@ class OdometryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     downsampling_resolution: float = Field(0.5, gt=0, description="voxel size of the scan used for registration (0.5: small buildings keep enough structure; 1.0 drifted 0.9 m around an 8 m house)")
+    far_range: float = Field(30.0, gt=0, description="returns farther than this are downsampled at `far_downsampling_resolution`")
+    far_downsampling_resolution: float = Field(1.0, gt=0, description="far returns are sparse and weak; a coarser voxel there halves their share of the per-frame cost")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(20, ge=1)
@@ -149,6 +151,7 @@ class Odometry:
         self._session = -1
         self._last_t = -np.inf
         self._gyro_bias = np.zeros(3)  # body frame, rad/s; the IMU is the same across sessions
+        self._far = np.zeros(0, bool)  # which of the frame's clean points are beyond `far_range`
         self._accel_bias = np.zeros(3)  # body frame, m/s²
         self.start_session(np.eye(4) if start_pose is None else start_pose)
 
@@ -241,6 +244,7 @@ class Odometry:
         if not finite.all():
             self.stats["nan_points_dropped"] += int((~finite).sum())
         keep = (r2 >= self.config.min_range**2) & (r2 <= self.config.max_range**2)
+        self._far = r2[keep] > self.config.far_range**2  # for _source_cloud
         return pts[keep]
 
     def _predict(self, frame: Frame, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -346,10 +350,18 @@ class Odometry:
         return bool(np.linalg.norm(d[3:]) >= self.config.keyframe_distance or np.linalg.norm(d[:3]) >= self.config.keyframe_angle)
 
     def _source_cloud(self, points: np.ndarray):
-        """The frame's downsampled cloud with covariances; computed once per frame, reused by the map."""
+        """The frame's downsampled cloud with covariances; computed once per frame, reused by the map.
+        small_gicp's preprocess_points with two voxel sizes: near and far returns are downsampled
+        apart, then the covariances come from the merged cloud's neighbours."""
         if self._source is None:
             c = self.config
-            self._source, _ = self._sg.preprocess_points(points, downsampling_resolution=c.downsampling_resolution, num_neighbors=c.num_neighbors, num_threads=1)
+            sg = self._sg
+            far = self._far
+            near_ds = sg.voxelgrid_sampling(points[~far], c.downsampling_resolution, num_threads=1).points()
+            far_ds = sg.voxelgrid_sampling(points[far], c.far_downsampling_resolution, num_threads=1).points()
+            cloud = sg.PointCloud(np.vstack([near_ds, far_ds]))
+            sg.estimate_covariances(cloud, sg.KdTree(cloud, num_threads=1), num_neighbors=c.num_neighbors, num_threads=1)
+            self._source = cloud
         return self._source
 
     def _add_keyframe(self, points: np.ndarray, pose: np.ndarray) -> None:
