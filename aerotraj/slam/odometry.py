@@ -17,7 +17,10 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   0.20 m); with the session map the side tour's max error is 0.14 m and accuracy 0.06 m. Returns
   beyond `far_range` (30 m) are downsampled at 1 m instead of 0.5 m: far returns are sparse, so
   there each 0.5 m voxel held about one point, and the kNN covariances and the registration cost
-  per voxel (bench loop, one core: 43 -> 32 ms per frame, drift 0.14 -> 0.21 % of the distance).
+  per voxel (bench loop, one core: 43 -> 32 ms per frame, drift 0.14 -> 0.21 % of the distance). The demo
+  (stride 4) with and without it: office 0.042 / 0.048, hall 0.042 / 0.045, house 0.049 / 0.079 m
+  accuracy; at 1 Hz on small-rect (experiments --quick) it costs 0.051 vs 0.039 m. It stays, but
+  the odometry is sensitive at the centimetre level to such choices.
 * **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
   (through the body <- sensor mount), velocity from the previous estimate propagated with the
   gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
