@@ -144,7 +144,10 @@ def test_refused_before_any_frame(running, frames, caplog):
         with connect(r.url) as ws:
             if hello is not None:
                 ws.send(protocol.pack(hello))
-            ws.send(frame)  # sent straight after: must never reach a pipeline
+            try:
+                ws.send(frame)  # sent straight after: must never reach a pipeline
+            except ConnectionClosed:
+                pass  # the refusal closed the connection first (a race the service may win)
             got, close = _closed(ws)
         assert close == code and got and got[0]["type"] == "error" and got[0]["code"] == err, name
         assert r.logged(session) == {}, name
