@@ -62,9 +62,6 @@ class FlownSegment:
     positions: np.ndarray  # true positions, decimated, for pictures
     frames: int = 0
     bytes: int = 0
-    # Added to the times this building's flights carried (they all start at recon's end, see
-    # Mission.run) to place them on the one drone's mission clock.
-    time_shift_s: float = 0.0
 
 
 @dataclass
@@ -77,6 +74,9 @@ class BuildingResult:
     flight_time_s: float = 0.0
     frames: int = 0
     bytes: int = 0
+    # Added to the times this building's flights carried (they all start at recon's end, see
+    # Mission.run) to place them on the one drone's mission clock.
+    time_shift_s: float = 0.0
 
 
 class LocalService:

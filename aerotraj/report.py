@@ -82,28 +82,20 @@ def _merged_model(mission):
     flight's. Concatenating the sessions held the ground and the neighbours up to three times: the
     demo's model had 37.8 M points, a 1.5 GB PLY."""
     from aerotraj.cloud.pipeline import PipelineConfig
-    from aerotraj.model.assemble import PointModel
+    from aerotraj.model.assemble import PointModel, first_come
     from aerotraj.model.io import read_laz
     from aerotraj.model.metrics import building_region
 
     done = [(k, r) for k, r in enumerate(mission.results) if r.summary.get("model_laz")]
     if not done:
         return None
-    regions = list(mission.buildings)
     parts, outside = [], []
     for k, r in done:
         p = read_laz(r.summary["model_laz"], mission.scene.frame)[0]
-        own = building_region(p.xyz, [regions[k]], ground_clearance=0.0)
-        elsewhere = building_region(p.xyz, regions[:k] + regions[k + 1:], ground_clearance=0.0) & ~own
-        parts.append((k, r, p, own))
-        outside.append(~own & ~elsewhere)
+        parts.append((k, r, p, building_region(p.xyz, [mission.buildings[k]], ground_clearance=0.0)))
+        outside.append(~building_region(p.xyz, mission.buildings, ground_clearance=0.0))
     # One point per voxel of what no building owns, over all flights in mission order.
-    voxel = PipelineConfig().voxel_size
-    keys = np.concatenate([np.floor(p.xyz[out] / voxel).astype(np.int64) for (_, _, p, _), out in zip(parts, outside)])
-    first = np.zeros(len(keys), bool)
-    if len(keys):
-        packed = (keys[:, 0] + (1 << 20)) << 42 | (keys[:, 1] + (1 << 20)) << 21 | (keys[:, 2] + (1 << 20))
-        first[np.unique(packed, return_index=True)[1]] = True
+    first = first_come(np.concatenate([p.xyz[out] for (_, _, p, _), out in zip(parts, outside)]), PipelineConfig().voxel_size)
     chunks, at = [], 0
     for (k, r, p, own), out in zip(parts, outside):
         keep = own.copy()

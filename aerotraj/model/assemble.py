@@ -159,6 +159,11 @@ class _VoxelCounts:
         return keep
 
 
+def first_come(xyz: np.ndarray, voxel: float, cap: int = 1) -> np.ndarray:
+    """Keep-mask of the first `cap` points, in order, of each voxel of edge `voxel`."""
+    return _VoxelCounts(cap).admit(xyz, voxel)
+
+
 def _transform(pts: np.ndarray, T: np.ndarray) -> np.ndarray:
     """pts @ R.T + t, the translation added in place (a third of the time of a new array)."""
     world = pts @ T[:3, :3].T
@@ -236,10 +241,11 @@ class ModelAssembler:
 
     def _thin(self, world: np.ndarray, s: _Session | None) -> np.ndarray:
         """Keep-mask of `world` under the cap, counted into session `s` (None: fresh counts)."""
-        voxels = _VoxelCounts(self.cap) if s is None else s.voxels
-        if s is not None and voxels is None:
-            voxels = s.voxels = _VoxelCounts(self.cap)
-        return voxels.admit(world, self.voxel_size)
+        if s is None:
+            return first_come(world, self.voxel_size, self.cap)
+        if s.voxels is None:
+            s.voxels = _VoxelCounts(self.cap)
+        return s.voxels.admit(world, self.voxel_size)
 
     def drop_session_after(self, session: int, t: float) -> int:
         """Remove a session's points from frames later than t (e.g. after its last good segment)."""

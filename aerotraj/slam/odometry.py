@@ -154,7 +154,6 @@ class Odometry:
         self._session = -1
         self._last_t = -np.inf
         self._gyro_bias = np.zeros(3)  # body frame, rad/s; the IMU is the same across sessions
-        self._far = np.zeros(0, bool)  # which of the frame's clean points are beyond `far_range`
         self._accel_bias = np.zeros(3)  # body frame, m/s²
         self.start_session(np.eye(4) if start_pose is None else start_pose)
 
@@ -247,7 +246,6 @@ class Odometry:
         if not finite.all():
             self.stats["nan_points_dropped"] += int((~finite).sum())
         keep = (r2 >= self.config.min_range**2) & (r2 <= self.config.max_range**2)
-        self._far = r2[keep] > self.config.far_range**2  # for _source_cloud
         return pts[keep]
 
     def _predict(self, frame: Frame, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -359,7 +357,7 @@ class Odometry:
         if self._source is None:
             c = self.config
             sg = self._sg
-            far = self._far
+            far = np.einsum("ij,ij->i", points, points) > c.far_range**2
             near_ds = sg.voxelgrid_sampling(points[~far], c.downsampling_resolution, num_threads=1).points()
             far_ds = sg.voxelgrid_sampling(points[far], c.far_downsampling_resolution, num_threads=1).points()
             cloud = sg.PointCloud(np.vstack([near_ds, far_ds]))
