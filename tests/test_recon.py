@@ -163,7 +163,9 @@ def test_simulated_campus_at_1hz_through_high_compression():
     from aerotraj.world.presets import scene_preset
 
     sc = scene_preset("campus")
-    res, plan = recon_flight(sc, every=10, profile="high", config=ReconConfig(position="true"))
+    # Placed by the pipeline's default, odometry from the pad (before the pad's gyro calibration:
+    # 0.6 m, the heading error turning the whole flight about the pad).
+    res, plan = recon_flight(sc, every=10, profile="high", config=ReconConfig())
     s = score(res, sc.buildings)
     assert s["found"] == f"{len(sc.buildings)}/{len(sc.buildings)}" and s["phantom"] == 0
     assert s["accuracy"] <= 0.5 and s["completeness"] <= 0.5, s
@@ -188,13 +190,15 @@ def test_simulated_gps_posed_gabled_at_1hz_pad_anchor_removes_part_of_the_bias()
 @pytest.mark.slow
 def test_simulated_mansard_shape_from_steep_sides():
     """The mansard's 68-degree sides are 2 m wide: they fail the normal test (their neighbourhoods
-    take in wall and top) and are kept as roof faces touching the top; the shape is mansard."""
+    take in wall and top) and are kept as roof faces touching the top; the shape is mansard and
+    the eave, read off the sides as a face, within 0.5 m (a low percentile of the boundary cells:
+    0.23 m here, 0.47 m at 5 Hz, 0.62 m with the cells of `_mansard_cells`)."""
     from aerotraj.world.presets import scene_preset
 
     sc = scene_preset("mansard")
     res, _ = recon_flight(sc, every=10, config=ReconConfig(position="true"))
     (m,) = score(res, sc.buildings)["per_building"]
-    assert m["roof_shape"] == "mansard" and abs(m["eave_error_m"]) <= 1.0 and abs(m["roof_height_error_m"]) <= 1.0, m
+    assert m["roof_shape"] == "mansard" and abs(m["eave_error_m"]) <= 0.5 and abs(m["roof_height_error_m"]) <= 0.5, m
     assert m["accuracy"] <= 1.5, m  # the sides facing along the flight line are barely seen
 
 
@@ -313,3 +317,95 @@ def test_demo_campus_recon_as_the_mission_streams_it():
     assert s["found"] == "3/3" and s["phantom"] == 0, s
     for m in s["per_building"]:
         assert m["accuracy"] <= 0.5 and m["completeness"] <= 0.5 and m["roof_shape"] == m["true_shape"] and abs(m["eave_error_m"]) <= 0.5, m
+
+
+def _mansard_cells(dx: float, dy: float, cell: float = 0.5):
+    """What the grid tally holds for the mansard preset's roof seen densely: per cell, the mean
+    height of the roof returns inside it (the outermost cells' returns stop at the wall), and the
+    boundary through the outermost cells' centres (the alpha shape's)."""
+    import shapely
+
+    from aerotraj.world.building import Building
+
+    b = Building("mansard", np.array([[-20, -15], [20, -15], [20, 15], [-20, 15]], float) + [dx, dy], 15.0, "mansard", 5.0)
+    g = np.arange(-22, 22, cell / 10) + cell / 20  # 10 x 10 returns per cell
+    X, Y = np.meshgrid(g, g)
+    x, y = X.ravel(), Y.ravel()
+    inside = shapely.contains_xy(b.polygon, x, y)
+    x, y = x[inside], y[inside]
+    keys, inv = np.unique(np.floor(np.column_stack([x, y]) / cell).astype(int), axis=0, return_inverse=True)
+    inv = inv.ravel()
+    height = np.bincount(inv, weights=b.roof_z(x, y)) / np.bincount(inv)
+    xy = (keys + 0.5) * cell
+    return b, xy, height, shapely.box(*xy.min(axis=0), *xy.max(axis=0))
+
+
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (0.2, 0.13), (0.37, 0.41)])
+def test_mansard_eave_from_narrow_steep_sides_wherever_the_grid_falls(offset):
+    """The 68-degree sides span 2.5 m of height per 0.5 m cell. Read as a low percentile of the
+    boundary cells, the eave came out 0.62 m high with the walls on cell edges (the presets; the
+    5 Hz recon flight read 0.47 m high, 0.23 m at 1 Hz); read as a face it is within centimetres."""
+    from aerotraj.recon.roof import estimate_roof
+
+    b, xy, height, poly = _mansard_cells(*offset)
+    est = estimate_roof(xy, height, poly)
+    assert est.shape == "mansard" and abs(est.eave - b.height) <= 0.1 and abs(est.roof_height - b.roof_height) <= 0.15, (est.eave, est.roof_height)
+
+
+def test_pad_gyro_bias_measured_at_rest_and_taken_out_of_the_gyro():
+    """On the pad (gravity only, the wind rocking roll and pitch) the mean turn rate about the
+    vertical is the gyro's bias; it is taken out of every later sample, the estimate stops at
+    lift-off (specific force departs from g) and the rocking's rates are left alone."""
+    from aerotraj.recon.pipeline import PadGyroBias
+
+    rng = np.random.default_rng(0)
+    bias = np.array([0.001, -0.002, 0.0025])
+    t = np.arange(0, 3, 0.005)
+    tilt = 0.02  # rad: the body stands tilted on the pad
+    up = np.array([0.0, math.sin(tilt), math.cos(tilt)])
+    force = np.tile(9.80665 * up, (len(t), 1)) + rng.normal(0, 0.028, (len(t), 3))
+    rock = np.column_stack([0.03 * np.sin(2 * t), 0.02 * np.cos(3 * t), np.zeros_like(t)])
+    rock -= np.outer(rock @ up, up)  # rocking about horizontal axes only
+    gyro = rock + bias + rng.normal(0, 0.0042, (len(t), 3))
+    lift = t >= 0.8
+    force[lift] *= 1.08  # thrust: the climb starts
+    gyro[lift, :] += np.array([0.0, 0.0, 0.05])  # and turns (must not enter the estimate)
+    imu = np.column_stack([t, force, gyro])
+    cal = PadGyroBias()
+    out = np.concatenate([cal.correct(imu[k : k + 40]) for k in range(0, len(t), 40)])  # frames of 0.2 s
+    assert cal.moving and 150 <= cal.samples <= 165
+    assert abs(cal.bias @ up - bias @ up) < 0.0006  # vs 0.0025 rad/s uncorrected
+    rest = ~lift
+    # Frames on the pad are corrected with the estimate so far; from lift-off on with the final one.
+    assert abs(np.mean(out[rest, 4:7] @ up)) < 0.0006 and np.allclose(out[lift, 4:7] - imu[lift, 4:7], -cal.bias)
+    assert np.allclose(out[:, :4], imu[:, :4])
+
+
+@pytest.mark.slow
+def test_odometry_heading_on_the_campus_transit_after_the_pad_calibration():
+    """The campus recon flight's first 60 s (take-off, climb, 120 m of transit) placed by the
+    pipeline's odometry: without the pad's gyro bias the heading turned 0.4 degrees in the first
+    3 s (flat ground does not fix it) and the position was 0.8 m off 120 m from the pad (1.5 m at
+    200 m: the campus boundary's 0.6 m); with it, within 0.25 m and 0.1 degrees."""
+    from scipy.spatial.transform import Rotation
+
+    from aerotraj.lidar import preset
+    from aerotraj.plan.recon import plan_recon
+    from aerotraj.recon.pipeline import ReconPipeline
+    from aerotraj.sim.flight import fly
+    from aerotraj.world.presets import scene_preset
+
+    sc = scene_preset("campus")
+    spec = preset("ouster-os1-64")
+    ground, top = float(sc.origin[2]), max(b.top for b in sc.buildings)
+    plan = plan_recon(sc.buildings, spec, nominal_roof_height=top - ground, origin=sc.origin, ground=ground)
+    flight = fly(sc, plan, spec, 0)
+    pipe = ReconPipeline(ReconConfig(), sc.frame)
+    worst, yaw = 0.0, 0.0
+    for k, frame in flight.strided(2, stop=600):
+        T = pipe.pose(frame)
+        worst = max(worst, float(np.linalg.norm(T[:2, 3] - frame.pose_true[:2, 3])))
+        yaw = max(yaw, abs(Rotation.from_matrix(T[:3, :3] @ frame.pose_true[:3, :3].T).as_rotvec()[2]))
+    assert pipe.gyro.moving and pipe.gyro.samples > 100
+    assert np.linalg.norm(frame.pose_true[:2, 3] - sc.origin[:2]) > 100
+    assert worst <= 0.25 and math.degrees(yaw) <= 0.1, (worst, math.degrees(yaw))

@@ -10,11 +10,15 @@ in simulation) in every mode:
 
 * "odometry" (default): LiDAR-inertial odometry (aerotraj.slam.odometry.Odometry) from the
   take-off pad over every streamed frame, transit included: a rigid trajectory anchored where the
-  collection flights' odometry is anchored too. Measured (`aerotraj bench recon`, 5 Hz stream):
-  boundary 0.19-0.39 m on the presets, 0.62 m on the campus, also at 1 Hz and through `high`
-  (true poses: 0.22; the rest is odometry drift over its 1 km flight, metres by the end)
-  (GPS: 0.48-0.90 and 1.08). `result()` reports the mean GPS-minus-odometry offset as a
-  check (a failed odometry shows as an offset far beyond the GPS error).
+  collection flights' odometry is anchored too, its gyro's vertical bias measured while the drone
+  stands on the pad (`PadGyroBias`). What the campus boundary's 0.6 m had been: not drift with
+  distance but a heading error of 0.4 deg taken in the first 3 s (the turn-on gyro bias, integrated
+  while the scan of flat ground cannot fix the heading), which turned the whole 1 km flight about
+  the pad (1.5 m off 200 m from it). Measured (`aerotraj bench recon`, 5 Hz stream): boundary
+  0.19-0.36 m on the presets (0.19-0.37 before), 0.23 m on the campus (0.61 before), 0.20 at 1 Hz
+  through `high` (0.66 before); true poses: 0.22; GPS: 0.66-0.90 and 1.08. `result()` reports
+  the mean GPS-minus-odometry offset as a check (a failed odometry shows as an offset far beyond
+  the GPS error).
 * "gps": the GPS fix, less the GPS bias seen on the take-off pad decayed with the bias's
   correlation time. The GPS error (aerotraj/sim/sensors.py) is a Gauss-Markov bias of metres with a
   120 s correlation time plus white noise; the bias moves every rooftop point of a pass together,
@@ -34,7 +38,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +72,8 @@ class ReconConfig:
     # aerotraj.slam.odometry.OdometryConfig overrides: at 1 Hz the drone moves 4 m between frames, so
     # the velocity must survive 1 s gaps and registrations may move the pose further from the prior.
     odometry: dict = field(default_factory=lambda: {"max_frame_gap": 2.5, "max_correction": 3.0})
+    # "odometry": the vertical gyro bias measured while the drone stands on the pad (see PadGyroBias).
+    pad_gyro_calibration: bool = True
 
     def __post_init__(self):
         require(0 < self.vote <= 1, "vote", self.vote, "must be in (0, 1]")
@@ -114,6 +120,62 @@ def sensor_pose(frame: Frame, origin: LocalFrame, position: str = "gps") -> np.n
     return T
 
 
+class PadGyroBias:
+    """The gyro's bias about the vertical, measured from the IMU samples before take-off, and taken
+    out of every frame's gyro samples before the odometry sees them.
+
+    Why: on the pad the LiDAR sees flat ground (a few hundred returns), which does not constrain
+    the heading, and the first registrations after lift-off are rejected while the view opens up;
+    for those ~3 s the odometry's heading follows the gyro, and its turn-on bias (0.002 rad/s
+    1-sigma in aerotraj.sim) turns it by tenths of a degree. The session map is then built in that
+    rotated frame, so the whole flight is rotated about the pad: measured on the campus recon
+    flight (seed 0), 0.40 deg of heading error after 2.8 s, constant from there on, i.e. 1.5 m of
+    position error 200 m from the pad (the "drift" of the recon boundary). Standing still, the true
+    turn rate is zero, so the mean rate about the vertical (specific force direction) is the bias
+    there (0.0042 rad/s per-sample noise: 0.0003 rad/s after 0.8 s at 200 Hz). Only that component:
+    roll and pitch rock with the wind on the pad and are observed anyway (gravity, ground plane).
+    Rest ends at the first sample whose specific-force norm (mean over `window` samples) departs
+    from its initial value by `max_accel_change` or whose vertical rate exceeds `max_rate`.
+    Written here because the odometry's bias estimate (aerotraj.slam.odometry) learns from
+    registrations only and has no input for a bias measured at rest."""
+
+    def __init__(self, max_accel_change: float = 0.1, max_rate: float = 0.02, window: int = 10, min_samples: int = 20, max_samples: int = 4000):
+        self.max_accel_change, self.max_rate, self.window = max_accel_change, max_rate, window
+        self.min_samples, self.max_samples = min_samples, max_samples
+        self._rest = np.zeros((0, 7))
+        self.moving = False
+        self.bias = np.zeros(3)  # body frame, rad/s
+
+    @property
+    def samples(self) -> int:
+        return len(self._rest)
+
+    def correct(self, imu: np.ndarray) -> np.ndarray:
+        """The frame's IMU rows (t, accel, gyro) with the bias taken out of the gyro (a copy)."""
+        imu = np.asarray(imu, float).reshape(-1, 7)
+        if not self.moving and len(imu):
+            rows = np.concatenate([self._rest, imu[np.isfinite(imu).all(axis=1)]])
+            norm = np.linalg.norm(rows[:, 1:4], axis=1)
+            k = min(self.window, len(rows))
+            smooth = np.convolve(norm, np.ones(k) / k, mode="valid")  # mean over samples [i, i + k)
+            up = rows[:k, 1:4].mean(axis=0)
+            up /= np.linalg.norm(up)
+            rate = rows[:, 4:7] @ up
+            away = np.flatnonzero((np.abs(smooth - norm[:k].mean()) > self.max_accel_change) | (np.abs(rate[: len(smooth)]) > self.max_rate))
+            end = min(int(away[0]) if len(away) else len(rows), self.max_samples)
+            self.moving = end < len(rows)  # (or rested long enough: the estimate is as good as it gets)
+            self._rest = rows[:end]
+            if len(self._rest) >= self.min_samples:
+                up = self._rest[:, 1:4].mean(axis=0)
+                up /= np.linalg.norm(up)
+                self.bias = float(np.mean(self._rest[:, 4:7] @ up)) * up
+        if not self.bias.any():
+            return imu
+        out = imu.copy()
+        out[:, 4:7] -= self.bias
+        return out
+
+
 class ReconPipeline:
     def __init__(self, config: ReconConfig | None = None, origin: LocalFrame = DEFAULT_ORIGIN):
         self.config = config or ReconConfig()
@@ -128,6 +190,7 @@ class ReconPipeline:
         self.odometry_frames = 0
         self._gps_offsets: list[np.ndarray] = []
         self._pad_bias: tuple[np.ndarray, float] | None = None
+        self.gyro = PadGyroBias() if self.config.pad_gyro_calibration else None
         self._fed = False
 
     def pose(self, frame: Frame) -> np.ndarray | None:
@@ -156,7 +219,7 @@ class ReconPipeline:
                 return None
             self.odometry = Odometry(OdometryConfig(**self.config.odometry), start_pose=frame.pose_true)
         t0 = time.process_time()
-        T = self.odometry.register_frame(frame)
+        T = self.odometry.register_frame(frame if self.gyro is None else replace(frame, imu=self.gyro.correct(frame.imu)))
         self.odometry_seconds += time.process_time() - t0
         self.odometry_frames += 1
         g = sensor_pose(frame, self.origin, "gps")
@@ -198,7 +261,7 @@ class ReconPipeline:
             h = np.isfinite(c.height)
             if h.sum() < 3:
                 continue
-            est = estimate_roof(c.xy[h], c.height[h] - offset, c.polygon, cfg.roof)
+            est = estimate_roof(c.xy[h], c.height[h] - offset, c.polygon, cfg.roof, self.tally.cell)
             # Walls all around, in heights above the frames' planes and in absolute heights too
             # (on terraced ground, frames' planes can sit at different levels).
             stands = near is None or np.median(c.z[h]) - base >= cfg.min_building_height

@@ -19,6 +19,18 @@ a low percentile along it); for flat roofs and as a fallback, a low percentile (
 heights of the cells along the boundary (eaves are the lowest roof edges). Roof height is the top
 minus the eave, the top being where the main planes stand above the footprint's centre (ridge or
 apex) for gabled, hipped and pyramidal roofs, else a high percentile of the cell heights.
+
+A mansard whose steep sides are too narrow for planes: its eave is read off the sides' cells as
+a face. A cell's height is the mean over its returns, i.e. the face's height at their mean
+position; inner cells lie wholly on the face (height = the face at the cell centre), but the
+outermost cells' returns stop at the wall, so their mean height is the face's height halfway
+between the wall and the cell's inner edge. Hence eave = 2 * (outer cells' height) - (the face's
+height at their inner edge, from a line fitted to the inner cells' height against distance from the
+boundary, scipy.stats.siegelslopes: robust to the cells of sides seen at grazing angles), taken
+per outer cell and read at a percentile under the median (RoofConfig.mansard_outer_percentile). Before,
+a low percentile of the outer cells read the face half a cell up the slope, plus a noise-dependent
+share: on the mansard preset's recon flight 0.47 m high at 5 Hz, 0.23 m at 1 Hz (68-degree sides:
+half a 0.5 m cell is 0.6 m of height).
 """
 
 from __future__ import annotations
@@ -41,6 +53,12 @@ class RoofConfig:
     pyramid_spread: float = 0.25  # faces' heights over the centre agree to this share of the roof height
     mansard_drop: float = 1.0  # m below the flat top: a mansard's steep sides
     mansard_eave_percentile: float = 5.0
+    mansard_side_band: float = 3.0  # m inside the boundary: the steep sides' cells (the preset's are 2 m wide)
+    mansard_side_cells: int = 5  # the sides' eave needs this many outer and inner cells
+    # Below the median: where the vote lost a side's outermost row, the boundary runs a row in and
+    # those outer cells read a row up the face (1.2 m on the preset), never lower. Measured on the
+    # mansard preset's flights: the 40th percentile is 0.1-0.3 m under the eave, the median 0.0-1.1 m over.
+    mansard_outer_percentile: float = 40.0
     mansard_edge_share: float = 0.25  # of the boundary band's cells that lie that low (measured: 0.4 on the mansard preset, whose one flight line sees the sides along it but barely the ends; 0 on flat roofs)
     seed: int = 0
 
@@ -113,7 +131,24 @@ def _eave_from_planes(sloped, xy: np.ndarray, dist: np.ndarray, polygon, cfg: Ro
     return min(out) if out else None
 
 
-def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig = RoofConfig()) -> RoofEstimate:
+def _steep_side_eave(height: np.ndarray, dist: np.ndarray, low: np.ndarray, cell: float, cfg: RoofConfig) -> float | None:
+    """Eave of narrow steep sides (the module docstring): per outer cell, twice its height minus the
+    face's height at its inner edge; a percentile below the median of those. None when the sides
+    hold too few cells for the line."""
+    from scipy.stats import siegelslopes
+
+    outer = low & (dist <= cell / 2)
+    inner = low & (dist > cell / 2) & (dist <= cfg.mansard_side_band)
+    if outer.sum() < cfg.mansard_side_cells or inner.sum() < cfg.mansard_side_cells or np.ptp(dist[inner]) < cell:
+        return None
+    slope, intercept = siegelslopes(height[inner], dist[inner])
+    if slope <= 0:  # not a face rising inwards
+        return None
+    return float(np.percentile(2 * height[outer] - (intercept + slope * cell / 2), cfg.mansard_outer_percentile))
+
+
+def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig = RoofConfig(), cell: float = 0.5) -> RoofEstimate:
+    """`xy`: the building's roof cell centres on a grid of `cell` metres; `height`: their heights."""
     import shapely
 
     xyz = np.column_stack([xy, height])
@@ -139,9 +174,9 @@ def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig =
             low = height < top_z - cfg.mansard_drop
             edge = dist <= cfg.edge_band
             if edge.sum() >= 3 and np.mean(low[edge]) >= cfg.mansard_edge_share and low.sum() >= 3:
-                # The eave: the lowest of the low boundary cells (a steep side rises fast, so the
-                # outermost cells, whose centres sit a little inside the wall, read somewhat high).
-                eave_m = float(np.percentile(height[low & edge], cfg.mansard_eave_percentile))
+                # Fallback when the sides are too thin for a line: the lowest of the low boundary cells.
+                eave_m = _steep_side_eave(height, dist, low, cell, cfg)
+                eave_m = float(np.percentile(height[low & edge], cfg.mansard_eave_percentile)) if eave_m is None else eave_m
                 return RoofEstimate("mansard", eave_m, float(np.median(top_z)) - eave_m, axis, plane_info)
         return RoofEstimate("flat", float(np.median(height)), 0.0, axis, plane_info)
 

@@ -21,6 +21,16 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   (stride 4) with and without it: office 0.042 / 0.048, hall 0.042 / 0.045, house 0.049 / 0.079 m
   accuracy; at 1 Hz on small-rect (experiments --quick) it costs 0.051 vs 0.039 m. It stays, but
   the odometry is sensitive at the centimetre level to such choices.
+* **Registration voxel** 0.6 m (was 0.5): position RMSE against the truth over the first 240 s of
+  eight flights (demo house seeds 202 and 7 and office through `high`; full-size small-rect and
+  plus, two seeds each, through `low`; every 4th frame; and the bench loop, 120 s at 10 Hz):
+  0.5 m 0.058 / 0.083 / 0.049 / 0.143 / 0.110 / 0.076 / 0.061 / 0.114, 0.6 m 0.053 / 0.076 /
+  0.048 / 0.103 / 0.105 / 0.073 / 0.054 / 0.096; 0.7 m was worse than 0.6 on all five flights it
+  flew, and so were 7 covariance neighbours and a 20 m far range. 0.6 m also cuts the points per
+  frame by ~15 %, the covariances' and the registration's cost with them. Registering each frame
+  from its true pose against a map built from true poses leaves 1.7 cm RMS per frame with a few
+  mm of bias (window recesses and trees seen from moving viewpoints): that is what accumulates
+  into the decimetres of drift on the plain 50 m walls of small-rect.
 * **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
   (through the body <- sensor mount), velocity from the previous estimate propagated with the
   gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
@@ -77,7 +87,7 @@ class OdometryConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    downsampling_resolution: float = Field(0.5, gt=0, description="voxel size of the scan used for registration (0.5: small buildings keep enough structure; 1.0 drifted 0.9 m around an 8 m house)")
+    downsampling_resolution: float = Field(0.6, gt=0, description="voxel size of the scan used for registration (0.6 beat 0.5 and 0.7 on 8 of 8 evaluation flights, see the module docstring; 1.0 drifted 0.9 m around an 8 m house)")
     far_range: float = Field(30.0, gt=0, description="returns farther than this are downsampled at `far_downsampling_resolution`")
     far_downsampling_resolution: float = Field(1.0, gt=0, description="far returns are sparse and weak; a coarser voxel there halves their share of the per-frame cost")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
