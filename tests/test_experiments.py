@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from aerotraj.errors import InputError
 from aerotraj.experiments import (
-    HEAD_S, Case, Row, Table, _verdict_baselines, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, render,
+    FULL_HEAD_S, HEAD_S, Case, Row, Table, _verdict_baselines, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, render,
     run_experiments, same_run, select)
 
 # A half-size pyramidal-roof house (10 x 10 x 5 m) flown at 10 m, every 8th frame streamed: a real
@@ -99,13 +99,15 @@ def test_equal_runs_share_one_case_across_tables():
     assert len(full) == 38
     quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
     assert len(quick) == 13
-    # --quick: KISS-ICP replays the first HEAD_S seconds, a full run the whole flight; density is left out, and says so.
-    kiss = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if r.case.method == "kiss-icp"]
-    assert kiss[0].replay_s == HEAD_S and all(c.replay_s is None for c in kiss[1:]) and len(kiss) == 7
-    gps = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if "GPS" in r.label]
-    assert gps[0].replay_s == HEAD_S and all(c.replay_s is None for c in gps[1:])
+    # The baselines replay the first HEAD_S seconds (--quick) or FULL_HEAD_S (full); density is left out of --quick, and says so.
+    full_tables = {t.name: t for t in plan_tables(False)}
+    kiss = [r.case for t in (tables, full_tables) for r in t["baselines"].rows if r.case.method == "kiss-icp"]
+    assert kiss[0].replay_s == HEAD_S and all(c.replay_s == FULL_HEAD_S for c in kiss[1:]) and len(kiss) == 7
+    gps = [r.case for t in (tables, full_tables) for r in t["baselines"].rows if "GPS" in r.label]
+    assert gps[0].replay_s == HEAD_S and all(c.replay_s == FULL_HEAD_S for c in gps[1:])
     assert all(r.case is None and r.note for r in tables["density"].rows) and "does not run" in tables["density"].note
     assert "first" in tables["baselines"].note and tables["baselines"].columns[2][0] == "slam_error_head_m"
+    assert f"first {FULL_HEAD_S:g} s" in full_tables["baselines"].note and full_tables["baselines"].columns[2][0] == "slam_error_5min_m"
 
 
 def test_quick_tables_say_what_they_leave_out():
@@ -113,7 +115,7 @@ def test_quick_tables_say_what_they_leave_out():
     density = md.split("## Target density")[1].split("## ")[0]
     assert "Note: --quick does not run this table" in density and "**Verdict:** not run in this mode (see the note)" in density
     assert "| 1 points/m² | — (0.180) | — (0.240) | — (31 % of 7.5's) | — (—) | not run in --quick |" in density
-    assert md.count(f"first {HEAD_S:g} s of the flight only (--quick)") == 2 and "10 m pass along the wall" in md
+    assert md.count(f"first {HEAD_S:g} s of the flight only") == 2 and "10 m pass along the wall" in md
     assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True]
 
 
