@@ -15,8 +15,9 @@ in simulation) in every mode:
   distance but a heading error of 0.4 deg taken in the first 3 s (the turn-on gyro bias, integrated
   while the scan of flat ground cannot fix the heading), which turned the whole 1 km flight about
   the pad (1.5 m off 200 m from it). Measured (`aerotraj bench recon`, 5 Hz stream): boundary
-  0.19-0.36 m on the presets (0.19-0.37 before), 0.23 m on the campus (0.61 before), 0.20 at 1 Hz
-  through `high` (0.66 before); true poses: 0.22; GPS: 0.66-0.90 and 1.08. `result()` reports
+  0.19-0.37 m on the presets (0.17-0.37 before), 0.26 m on the campus (0.61 before), 0.23 at 1 Hz
+  and 0.25 at 1 Hz through `high` (0.66 before); true poses: 0.18-0.41 and 0.22; GPS: 0.43-0.90
+  and 1.08. `result()` reports
   the mean GPS-minus-odometry offset as a check (a failed odometry shows as an offset far beyond
   the GPS error).
 * "gps": the GPS fix, less the GPS bias seen on the take-off pad decayed with the bias's

@@ -30,7 +30,8 @@ boundary, scipy.stats.siegelslopes: robust to the cells of sides seen at grazing
 per outer cell and read at a percentile under the median (RoofConfig.mansard_outer_percentile). Before,
 a low percentile of the outer cells read the face half a cell up the slope, plus a noise-dependent
 share: on the mansard preset's recon flight 0.47 m high at 5 Hz, 0.23 m at 1 Hz (68-degree sides:
-half a 0.5 m cell is 0.6 m of height).
+half a 0.5 m cell is 0.6 m of height); now -0.01 m at 5 Hz (`aerotraj bench recon`, true poses;
+0.34 m with odometry, which lost one side's outer row to the vote, 0.5-0.77 m before).
 """
 
 from __future__ import annotations
@@ -52,12 +53,12 @@ class RoofConfig:
     eave_percentile: float = 25.0  # of the band's heights: low (eaves are the low edges), not so low that noise rules
     pyramid_spread: float = 0.25  # faces' heights over the centre agree to this share of the roof height
     mansard_drop: float = 1.0  # m below the flat top: a mansard's steep sides
-    mansard_eave_percentile: float = 5.0
+    mansard_eave_percentile: float = 5.0  # of the low boundary cells, when the sides are too thin for a face line
     mansard_side_band: float = 3.0  # m inside the boundary: the steep sides' cells (the preset's are 2 m wide)
     mansard_side_cells: int = 5  # the sides' eave needs this many outer and inner cells
     # Below the median: where the vote lost a side's outermost row, the boundary runs a row in and
     # those outer cells read a row up the face (1.2 m on the preset), never lower. Measured on the
-    # mansard preset's flights: the 40th percentile is 0.1-0.3 m under the eave, the median 0.0-1.1 m over.
+    # mansard preset's flights' cells: the 40th percentile 0.1-0.3 m under the eave, the median 0.0-1.1 m over.
     mansard_outer_percentile: float = 40.0
     mansard_edge_share: float = 0.25  # of the boundary band's cells that lie that low (measured: 0.4 on the mansard preset, whose one flight line sees the sides along it but barely the ends; 0 on flat roofs)
     seed: int = 0
@@ -174,7 +175,7 @@ def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig =
             low = height < top_z - cfg.mansard_drop
             edge = dist <= cfg.edge_band
             if edge.sum() >= 3 and np.mean(low[edge]) >= cfg.mansard_edge_share and low.sum() >= 3:
-                # Fallback when the sides are too thin for a line: the lowest of the low boundary cells.
+                # The sides read as a face; when too thin for a line, the lowest of the low boundary cells.
                 eave_m = _steep_side_eave(height, dist, low, cell, cfg)
                 eave_m = float(np.percentile(height[low & edge], cfg.mansard_eave_percentile)) if eave_m is None else eave_m
                 return RoofEstimate("mansard", eave_m, float(np.median(top_z)) - eave_m, axis, plane_info)
