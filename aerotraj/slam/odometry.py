@@ -31,6 +31,13 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   from its true pose against a map built from true poses leaves 1.7 cm RMS per frame with a few
   mm of bias (window recesses and trees seen from moving viewpoints): that is what accumulates
   into the decimetres of drift on the plain 50 m walls of small-rect.
+* **Keyframes every 2 m** (was 1 m): each insertion freezes the frame's registration error into
+  the map's frontier, and the next frames register to it, so the drift along a wall-by-wall sides
+  tour is a walk with one step per keyframe. Full-size tall-rect, the first 660 s (the sides tour,
+  2.5 Hz): RMSE 0.208 m at 1 m, 0.123 m at 2 m, 0.158 m at 3 m; over the eight flights above
+  (0.6 m voxel) 2 m is better on five, the same on two, worse on two (office 0.054 vs 0.048,
+  small-rect seed 5 0.120 vs 0.105): mean 0.079 vs 0.091 m with tall-rect, 0.074 vs 0.076 without.
+  A larger map voxel (1.5 m: 0.178) and a 0.1 rad keyframe angle (0.150) did not help.
 * **Motion prior / initial guess**: rotation from integrating the frame's 200 Hz gyro samples
   (through the body <- sensor mount), velocity from the previous estimate propagated with the
   gravity-compensated accelerometer, optionally blended with the FlightPlan's commanded velocity.
@@ -98,7 +105,7 @@ class OdometryConfig(BaseModel):
     min_points: int = Field(200, ge=10, description="fewer registrable points than this: use the motion prior")
     map_voxel_resolution: float = Field(1.0, gt=0, description="voxel size of the session map's Gaussians (VGICP)")
     map_horizon: int = Field(100000, ge=1, description="map voxels not matched for this many insertions are dropped (small_gicp's LRU)")
-    keyframe_distance: float = Field(1.0, gt=0, description="a frame enters the map after this much motion")
+    keyframe_distance: float = Field(2.0, gt=0, description="a frame enters the map after this much motion (2 m: fewer insertions, each carrying its registration error, drift less; see the module docstring)")
     keyframe_angle: float = Field(0.05, gt=0)
     registration_information_scale: float = Field(0.02, gt=0, description="scale from small_gicp's H to information (1/m², 1/rad²)")
     prior_sigma_translation: float = Field(0.05, gt=0, description="1-sigma of the predicted translation over `prior_dt`")
