@@ -12,8 +12,8 @@ without recalibration is not flown again when its recalibrating twin detected no
 (`same_run`: recalibration acts only on a drift event, so it is the same run, frame for frame).
 
 `--quick` (about 15 minutes on two cores) flies 0.4x-size buildings, every 10th frame, small-rect
-only beyond the first table; the GPS-only and KISS-ICP baselines fly only the flight's first HEAD_S
-seconds (a full run: FULL_HEAD_S, the 5-minute collection flight `bench slam` flies) (unmodified KISS-ICP diverges at the first LiDAR-mount change and then takes seconds per
+only beyond the first table; in both modes the GPS-only and KISS-ICP baselines fly only the flight's
+first HEAD_S seconds (unmodified KISS-ICP diverges at the first LiDAR-mount change and then takes seconds per
 frame: 19 of the old quick run's 44 minutes; GPS-only's metre-off points make the metrics' nearest
 neighbour queries slow: 5 minutes); the density table is left out (at that size both densities plan the
 same flight) and the sweep cells fly 10 m passes. Each table's note says what it leaves out.
@@ -23,8 +23,7 @@ Frames are not cached across cases: ray casting is about 0.02 s of a mission's 0
 Quality is aerotraj.report's per-building crop and metrics (the numbers `aerotraj demo` reports).
 Flight time is the collection flight with its return and recalibration legs (no recon: the paper's
 tables add about 75-150 s of recon). SLAM error: position RMSE of the cloud's (or KISS-ICP's) sensor
-poses against the truth over the first collection flight, and over its first HEAD_S and FULL_HEAD_S
-seconds (the pieces the baselines fly).
+poses against the truth over the first collection flight, and over its first HEAD_S seconds.
 Libraries: pydantic (case JSON), rich (progress, in the command), KISS-ICP via aerotraj.slam.baselines.
 """
 
@@ -50,8 +49,7 @@ BUILDINGS = ("tall-rect", "large-rect", "pentagon", "small-rect", "gabled", "plu
 FULL_STRIDE = 4  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
 QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
 QUICK_SCALE = 0.4  # --quick flies the same shapes at 40 % size (small-rect: 20 x 20 x 8 m)
-HEAD_S = 60.0  # s: the piece of the flight --quick's baselines fly, and over which every run's SLAM error is also given
-FULL_HEAD_S = 300.0  # s: the piece a full run's baselines fly (KISS-ICP diverges at the first mount change, then takes seconds per frame)
+HEAD_S = 60.0  # s: the piece of the flight the baselines fly, and over which every run's SLAM error is also given
 QUICK_PASS_M = 10.0  # m of wall each --quick sweep cell flies (aerotraj.sweep's default: 20)
 
 
@@ -97,7 +95,7 @@ class Table:
 ACC, COMP, FLIGHT, RECAL, BW, SLAM = (("accuracy_m", "accuracy (m)"), ("completeness_m", "completeness (m)"),
                                       ("flight_time_s", "flight (s)"), ("recalibrations", "recalibrations"),
                                       ("uplink_mbps", "uplink at 10 Hz (Mbps)"), ("slam_error_m", "SLAM error (m)"))
-HEAD_KEYS = {HEAD_S: "slam_error_head_m", FULL_HEAD_S: "slam_error_5min_m"}  # result key of the SLAM error over each head
+SLAM_HEAD = ("slam_error_head_m", f"SLAM error, first {HEAD_S:g} s (m)")
 
 
 # ------------------------------------------------------------------------------------ the plan
@@ -131,10 +129,9 @@ def plan_tables(quick: bool) -> list[Table]:
     def mission(building: str, **cfg) -> Case:
         return Case(building=building, scale=scale, config=canonical(**cfg))
 
-    head = HEAD_S if quick else FULL_HEAD_S  # the baselines fly the flight's first `head` seconds only
-    head_key = HEAD_KEYS[head]
-    head_col = (head_key, f"SLAM error, first {head:g} s (m)")
-    head_note = f"first {head:g} s of the flight only"
+    # The baselines fly the first HEAD_S seconds only, also in a full run: there unmodified KISS-ICP
+    # took over 13 minutes for the first 300 s of one full-size building on this machine.
+    head = HEAD_S
 
     def kiss(building: str) -> Case:
         return Case(method="kiss-icp", building=building, scale=scale, config=canonical(recalibrate=False), replay_s=head)
@@ -152,17 +149,17 @@ def plan_tables(quick: bool) -> list[Table]:
               (FLIGHT, ACC, COMP, RECAL), [Row(f"{b} {w}", mission(b, recalibrate=(w == "w")), paper[b]["with" if w == "w" else "without"])
                                            for b in compared for w in ("w/o", "w")], _verdict_recalibration),
         Table("baselines", "AeroTraj vs GPS-only vs SLAM-only", "tab:e2e_reconstruction_quality_real (paper: one real 70x40x20 m building)",
-              (ACC, COMP, head_col, FLIGHT), [r for b in compared for r in (
+              (ACC, COMP, SLAM_HEAD, FLIGHT), [r for b in compared for r in (
                   Row(f"{b} AeroTraj", mission(b), real["AeroTraj"]),
-                  Row(f"{b} GPS-only", gps(b), real["GPS-only"], head_note),
+                  Row(f"{b} GPS-only", gps(b), real["GPS-only"], f"first {HEAD_S:g} s of the flight only"),
                   Row(f"{b} SLAM-only (unmodified KISS-ICP)", kiss(b), real["SLAM-only"],
-                      head_note),
+                      f"first {HEAD_S:g} s of the flight only"),
                   Row(f"{b} SLAM-only (our LIO, no recalibration)", mission(b, recalibrate=False)))],
-              partial(_verdict_baselines, baseline_keys=(head_key,)),
-              (f"the two baselines fly only the first {head:g} s of the flight (unmodified KISS-ICP slows to seconds per "
+              partial(_verdict_baselines, baseline_keys=("slam_error_head_m",)),
+              (f"the two baselines fly only the first {HEAD_S:g} s of the flight (unmodified KISS-ICP slows to seconds per "
                f"frame once it diverges; GPS-only's metre-off points make the nearest-neighbour metrics slow), so their models cover "
                f"part of the building and their completeness is not comparable: the verdict compares the SLAM error (position RMSE "
-               f"against the truth) of every row over those {head:g} s.")),
+               f"against the truth) of every row over those {HEAD_S:g} s.")),
         Table("planner", "AeroTraj-st (rectilinear trajectory) vs AeroTraj", "tab:trajectory_planning",
               (ACC, COMP, FLIGHT, RECAL), [r for b, st, at in (("large-rect", (0.21, 0.24, 1520), (0.09, 0.05, 1430)),
                                                                ("small-rect", (0.25, 0.14, 900), (0.12, 0.09, 864)))
@@ -266,8 +263,7 @@ def _pair_verdict(pairs, claim: str, a: str, b: str, same_reason: str = "identic
         return "not run yet"
     same = [n for n, x, y in pairs if all(abs(x[k] - y[k]) < 1e-4 for k in keys)]
     fails = [f"{n}: {a} {_figures(x, keys)} vs {b} {_figures(y, keys)}" for n, x, y in pairs if n not in same and not _better(x, y, keys)]
-    what = " and ".join({"accuracy_m": "accuracy", "completeness_m": "completeness",
-                         **{key: f"SLAM error over the first {h:g} s" for h, key in HEAD_KEYS.items()}}.get(k, k)
+    what = " and ".join({"accuracy_m": "accuracy", "completeness_m": "completeness", "slam_error_head_m": f"SLAM error over the first {HEAD_S:g} s"}.get(k, k)
                         for k in keys)
     text = f"{claim} on {len(pairs) - len(same) - len(fails)} of {len(pairs)} buildings ({what})"
     if same:
@@ -368,9 +364,9 @@ def _uplink(frames: int, nbytes: int, rate_hz: float) -> float:
 
 def _slam_errors(t: np.ndarray, errors: np.ndarray, whole: bool) -> dict:
     """Position RMSE against the truth over the run (only when it covered the whole flight) and over
-    its first HEAD_S and FULL_HEAD_S seconds (the pieces the baselines fly; a shorter run: all it flew)."""
+    its first HEAD_S seconds (the piece --quick's baselines fly)."""
     rmse = lambda e: round(float(np.sqrt(np.mean(np.square(e)))), 3) if len(e) else None  # noqa: E731
-    return {"slam_error_m": rmse(errors) if whole else None, **{key: rmse(errors[t <= h + 1e-6]) for h, key in HEAD_KEYS.items()}}
+    return {"slam_error_m": rmse(errors) if whole else None, "slam_error_head_m": rmse(errors[t <= HEAD_S + 1e-6])}
 
 
 def _run_mission(case: Case, work: Path, progress) -> dict:

@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from aerotraj.errors import InputError
 from aerotraj.experiments import (
-    FULL_HEAD_S, HEAD_S, Case, Row, Table, _verdict_baselines, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, render,
+    HEAD_S, Case, Row, Table, _verdict_baselines, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, render,
     run_experiments, same_run, select)
 
 # A half-size pyramidal-roof house (10 x 10 x 5 m) flown at 10 m, every 8th frame streamed: a real
@@ -99,15 +99,13 @@ def test_equal_runs_share_one_case_across_tables():
     assert len(full) == 38
     quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
     assert len(quick) == 13
-    # The baselines replay the first HEAD_S seconds (--quick) or FULL_HEAD_S (full); density is left out of --quick, and says so.
-    full_tables = {t.name: t for t in plan_tables(False)}
-    kiss = [r.case for t in (tables, full_tables) for r in t["baselines"].rows if r.case.method == "kiss-icp"]
-    assert kiss[0].replay_s == HEAD_S and all(c.replay_s == FULL_HEAD_S for c in kiss[1:]) and len(kiss) == 7
-    gps = [r.case for t in (tables, full_tables) for r in t["baselines"].rows if "GPS" in r.label]
-    assert gps[0].replay_s == HEAD_S and all(c.replay_s == FULL_HEAD_S for c in gps[1:])
+    # The baselines replay the first HEAD_S seconds in both modes; density is left out of --quick, and says so.
+    kiss = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if r.case.method == "kiss-icp"]
+    assert all(c.replay_s == HEAD_S for c in kiss) and len(kiss) == 7
+    gps = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if "GPS" in r.label]
+    assert all(c.replay_s == HEAD_S for c in gps) and len(gps) == 7
     assert all(r.case is None and r.note for r in tables["density"].rows) and "does not run" in tables["density"].note
     assert "first" in tables["baselines"].note and tables["baselines"].columns[2][0] == "slam_error_head_m"
-    assert f"first {FULL_HEAD_S:g} s" in full_tables["baselines"].note and full_tables["baselines"].columns[2][0] == "slam_error_5min_m"
 
 
 def test_quick_tables_say_what_they_leave_out():
