@@ -161,9 +161,10 @@ def _wait(predicate, timeout: float, what: str):
 
 @pytest.mark.slow
 def test_interrupted_sweep_keeps_finished_cells_and_the_rerun_completes_only_the_rest(tmp_path):
-    # 6 m passes: with 2 m ones (7-10 frames) the two cells after the first finished within the
-    # 0.2 s poll (seen once, under load, after the odometry got faster): nothing was left to stop.
-    args = ["sweep", "--speeds", "3,2.5,2", "--distances", "20", "--orientations", "0", "--pass-length", "6", "--workers", "1", "--out", str(tmp_path)]
+    # 20 m passes (70-100 frames a cell): the first cell also pays the worker's numba compilation,
+    # and once the odometry got faster, 2 m and 6 m cells after it finished within the poll and
+    # the interrupt's delivery, so nothing was left to stop.
+    args = ["sweep", "--speeds", "3,2.5,2", "--distances", "20", "--orientations", "0", "--pass-length", "20", "--workers", "1", "--out", str(tmp_path)]
     proc = subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     try:
         _wait(lambda: len(list((tmp_path / "cells").glob("*.json"))) >= 1 if (tmp_path / "cells").exists() else False, 600, "the first cell")
@@ -173,7 +174,7 @@ def test_interrupted_sweep_keeps_finished_cells_and_the_rerun_completes_only_the
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    cells = grid("ouster-os1-64", [3.0, 2.5, 2.0], [20.0], [0.0], pass_length=6.0)
+    cells = grid("ouster-os1-64", [3.0, 2.5, 2.0], [20.0], [0.0], pass_length=20.0)
     done = load_done(tmp_path, cells)
     assert 1 <= len(done) < 3, "interrupt came after the first cell and before the last"
     assert not list((tmp_path / "cells").glob(".*.tmp")), "no partial files left"
