@@ -131,13 +131,11 @@ def plan_tables(quick: bool) -> list[Table]:
 
     # The baselines fly the first HEAD_S seconds only, also in a full run: there unmodified KISS-ICP
     # took over 13 minutes for the first 300 s of one full-size building on this machine.
-    head = HEAD_S
-
     def kiss(building: str) -> Case:
-        return Case(method="kiss-icp", building=building, scale=scale, config=canonical(recalibrate=False), replay_s=head)
+        return Case(method="kiss-icp", building=building, scale=scale, config=canonical(recalibrate=False), replay_s=HEAD_S)
 
     def gps(building: str) -> Case:
-        return Case(building=building, scale=scale, config=canonical(positioning="gps", recalibrate=False), replay_s=head)
+        return Case(building=building, scale=scale, config=canonical(positioning="gps", recalibrate=False), replay_s=HEAD_S)
 
     paper = _paper_buildings()
     real = {"AeroTraj": {"accuracy_m": 0.13, "completeness_m": 0.09}, "GPS-only": {"accuracy_m": 1.60, "completeness_m": 0.53},
