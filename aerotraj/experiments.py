@@ -50,6 +50,8 @@ FULL_STRIDE = 4  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
 QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
 QUICK_SCALE = 0.4  # --quick flies the same shapes at 40 % size (small-rect: 20 x 20 x 8 m)
 HEAD_S = 60.0  # s: the piece of the flight the baselines fly, and over which every run's SLAM error is also given
+HEAD_ROW = f"AeroTraj, first {HEAD_S:g} s"
+SEEN_RADIUS = 0.3  # m: a run of part of the flight is judged on the truth within this of what its frames saw
 QUICK_PASS_M = 10.0  # m of wall each --quick sweep cell flies (aerotraj.sweep's default: 20)
 
 
@@ -137,6 +139,9 @@ def plan_tables(quick: bool) -> list[Table]:
     def gps(building: str) -> Case:
         return Case(building=building, scale=scale, config=canonical(positioning="gps", recalibrate=False), replay_s=HEAD_S)
 
+    def head(building: str) -> Case:  # AeroTraj on the piece the baselines fly, judged like them
+        return Case(building=building, scale=scale, config=canonical(), replay_s=HEAD_S)
+
     paper = _paper_buildings()
     real = {"AeroTraj": {"accuracy_m": 0.13, "completeness_m": 0.09}, "GPS-only": {"accuracy_m": 1.60, "completeness_m": 0.53},
             "SLAM-only": {"accuracy_m": 2.30, "completeness_m": 1.30}}  # tab:e2e_reconstruction_quality_real (Cartographer)
@@ -149,15 +154,16 @@ def plan_tables(quick: bool) -> list[Table]:
         Table("baselines", "AeroTraj vs GPS-only vs SLAM-only", "tab:e2e_reconstruction_quality_real (paper: one real 70x40x20 m building)",
               (ACC, COMP, SLAM_HEAD, FLIGHT), [r for b in compared for r in (
                   Row(f"{b} AeroTraj", mission(b), real["AeroTraj"]),
+                  Row(f"{b} {HEAD_ROW}", head(b), {}, f"first {HEAD_S:g} s of the flight only"),
                   Row(f"{b} GPS-only", gps(b), real["GPS-only"], f"first {HEAD_S:g} s of the flight only"),
                   Row(f"{b} SLAM-only (unmodified KISS-ICP)", kiss(b), real["SLAM-only"],
                       f"first {HEAD_S:g} s of the flight only"),
                   Row(f"{b} SLAM-only (our LIO, no recalibration)", mission(b, recalibrate=False)))],
-              partial(_verdict_baselines, baseline_keys=("slam_error_head_m",)),
+              _verdict_baselines,
               (f"the two baselines fly only the first {HEAD_S:g} s of the flight (unmodified KISS-ICP slows to seconds per "
-               f"frame once it diverges; GPS-only's metre-off points make the nearest-neighbour metrics slow), so their models cover "
-               f"part of the building and their completeness is not comparable: the verdict compares the SLAM error (position RMSE "
-               f"against the truth) of every row over those {HEAD_S:g} s.")),
+               f"frame once it diverges), and so does the '{HEAD_ROW}' row they are compared with. A run of part of the flight "
+               f"is judged on the part of the building it saw: its completeness is over the ground-truth points within "
+               f"{SEEN_RADIUS:g} m of the returns its frames took from their true poses (aerotraj.experiments.seen_truth).")),
         Table("planner", "AeroTraj-st (rectilinear trajectory) vs AeroTraj", "tab:trajectory_planning",
               (ACC, COMP, FLIGHT, RECAL), [r for b, st, at in (("large-rect", (0.21, 0.24, 1520), (0.09, 0.05, 1430)),
                                                                ("small-rect", (0.25, 0.14, 900), (0.12, 0.09, 864)))
@@ -274,13 +280,15 @@ def _verdict_recalibration(res):
                          "no drift exceeded the threshold, so no recalibration flew and w = w/o")
 
 
-def _verdict_baselines(res, baseline_keys=QA):
-    """AeroTraj against each baseline; against GPS-only and KISS-ICP on `baseline_keys` (--quick: the
-    SLAM error over the piece they flew)."""
-    parts = [_pair_verdict(_pairs(res, "AeroTraj", other, keys), "AeroTraj better", "AeroTraj", other,
+def _verdict_baselines(res):
+    """AeroTraj against each baseline: against GPS-only and KISS-ICP over the piece they flew (its
+    accuracy, completeness of what it saw and SLAM error), against our LIO without recalibration
+    over the whole flight."""
+    head_keys = (*QA, "slam_error_head_m")
+    parts = [_pair_verdict(_pairs(res, ours, other, keys), "AeroTraj better", ours, other,
                            "no recalibration flew, so the two are the same flight" if "our LIO" in other else "identical results", keys)
-             for other, keys in (("GPS-only", baseline_keys), ("SLAM-only (unmodified KISS-ICP)", baseline_keys),
-                                 ("SLAM-only (our LIO, no recalibration)", QA))]
+             for ours, other, keys in ((HEAD_ROW, "GPS-only", head_keys), (HEAD_ROW, "SLAM-only (unmodified KISS-ICP)", head_keys),
+                                       ("AeroTraj", "SLAM-only (our LIO, no recalibration)", QA))]
     return " | ".join(f"vs {o}: {p}" for o, p in zip(("GPS-only", "KISS-ICP", "our LIO w/o recalibration"), parts))
 
 
@@ -367,7 +375,39 @@ def _slam_errors(t: np.ndarray, errors: np.ndarray, whole: bool) -> dict:
     return {"slam_error_m": rmse(errors) if whole else None, "slam_error_head_m": rmse(errors[t <= HEAD_S + 1e-6])}
 
 
+def seen_truth(truth: np.ndarray, frames, max_range: float, radius: float = SEEN_RADIUS) -> np.ndarray:
+    """The ground-truth points within `radius` of the returns (up to `max_range`, as the model keeps
+    them) that `frames` took from their true poses: the part of the building a run of part of the
+    flight can be judged on. Completeness over the whole building would count what it never flew
+    past, and its nearest-neighbour queries from far-away truth are what made such runs slow."""
+    from scipy.spatial import cKDTree
+
+    from aerotraj.model.assemble import first_come
+
+    cell = radius / 2  # one return per cell is enough to mark its neighbourhood as seen
+    seen = []
+    for f in frames:
+        pts = f.points[np.einsum("ij,ij->i", f.points, f.points) <= max_range**2]
+        world = pts @ f.pose_true[:3, :3].T + f.pose_true[:3, 3]
+        seen.append(world[first_come(world, cell)])
+    if not seen or not sum(map(len, seen)):
+        return truth[:0]
+    seen = np.vstack(seen)
+    d, _ = cKDTree(seen[first_come(seen, cell)]).query(truth, k=1, distance_upper_bound=radius, workers=1)
+    return truth[np.isfinite(d)]
+
+
+def _evaluate_part(crop, frames, max_range: float) -> dict:
+    from aerotraj.report import _evaluate
+
+    if crop is None:
+        return _evaluate(None)
+    building, model, truth = crop
+    return _evaluate((building, model, seen_truth(truth, frames, max_range)))
+
+
 def _run_mission(case: Case, work: Path, progress) -> dict:
+    from aerotraj.cloud.pipeline import PipelineConfig
     from aerotraj.mission import Mission, MissionConfig
     from aerotraj.report import TRUTH_SPACING, _crop, _evaluate
     from aerotraj.sim.flight import SimConfig, fly
@@ -387,7 +427,11 @@ def _run_mission(case: Case, work: Path, progress) -> dict:
     mission = Recorded(scene, config, work, progress)
     mission.run()
     r = mission.results[0]
-    q = _evaluate(_crop(mission, r, scene.truth_points(TRUTH_SPACING)))
+    crop = _crop(mission, r, scene.truth_points(TRUTH_SPACING))
+    if case.replay_s is None:
+        q = _evaluate(crop)
+    else:
+        q = _evaluate_part(crop, (f for _, f in flights[0].strided(config.frame_stride)), PipelineConfig().model_max_range)
     # The first collection flight (no recon: it starts the mission clock at 0): its frames' cloud poses against the truth.
     first = next(s for s in mission.segments if s.kind == "collection")
     traj = np.load(r.summary["trajectory"])
@@ -424,8 +468,11 @@ def _run_kiss(case: Case, work: Path, progress) -> dict:
     pipe = PipelineConfig(density=cfg.density)
     assembler = ModelAssembler(target_density=cfg.density, voxel_size=pipe.voxel_size)
     n = len(flight) if case.replay_s is None else min(len(flight), int(np.floor(case.replay_s * spec.rate_hz + 1e-9)) + 1)
-    odometry, t, errors = None, [], []
+    odometry, t, errors, flown = None, [], [], []
+    whole = n == len(flight)
     for k, frame in flight.strided(cfg.frame_stride, stop=n):
+        if not whole:  # a part is judged on what it saw (seen_truth); a whole flight's frames would not fit
+            flown.append(frame)
         if odometry is None:
             # The take-off pose, as the cloud pipeline uses; one thread: TBB's parallel sums would make reruns differ.
             odometry = KissIcpOdometry(start_pose=frame.pose_true, num_threads=1)
@@ -439,8 +486,8 @@ def _run_kiss(case: Case, work: Path, progress) -> dict:
     model = assembler.model()
     np.save(work / "model_xyz.npy", model.xyz)
     result = BuildingResult(building.name, building.name, summary={"points": len(model), "model_xyz": str(work / "model_xyz.npy")})
-    q = _evaluate(_crop(SimpleNamespace(scene=scene), result, scene.truth_points(TRUTH_SPACING)))
-    whole = n == len(flight)
+    crop = _crop(SimpleNamespace(scene=scene), result, scene.truth_points(TRUTH_SPACING))
+    q = _evaluate(crop) if whole else _evaluate_part(crop, flown, pipe.model_max_range)
     return {"accuracy_m": q["accuracy_m"], "completeness_m": q["completeness_m"],
             "flight_time_s": round(plan.duration if whole else float(flight.frame_times[n - 1]), 1), "recalibrations": 0,
             **_slam_errors(np.array(t), np.array(errors), whole), "replayed_s": round(float(flight.frame_times[n - 1]), 1),

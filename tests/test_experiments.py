@@ -3,13 +3,14 @@ resumability of saved cases, --only selection, the verdicts and bad input."""
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from aerotraj.errors import InputError
 from aerotraj.experiments import (
-    HEAD_S, Case, Row, Table, _verdict_baselines, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, render,
-    run_experiments, same_run, select)
+    HEAD_ROW, HEAD_S, SEEN_RADIUS, Case, Row, Table, _verdict_baselines, _verdict_buildings, _verdict_recalibration, _verdict_speed, plan_tables, render,
+    run_experiments, same_run, seen_truth, select)
 
 # A half-size pyramidal-roof house (10 x 10 x 5 m) flown at 10 m, every 8th frame streamed: a real
 # mission of about 240 s flight and 350 frames (every 16th frame is too sparse for the odometry).
@@ -96,14 +97,16 @@ def test_equal_runs_share_one_case_across_tables():
     keys = {k for v in aerotraj.values() for k in v}
     assert len(keys) == 1, aerotraj
     full = {r.case.key for t in plan_tables(False) for r in t.rows if r.case}
-    assert len(full) == 38
+    assert len(full) == 44  # 6 buildings each add AeroTraj's first HEAD_S seconds, which the baselines are compared with
     quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
-    assert len(quick) == 13
+    assert len(quick) == 14
     # The baselines replay the first HEAD_S seconds in both modes; density is left out of --quick, and says so.
     kiss = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if r.case.method == "kiss-icp"]
     assert all(c.replay_s == HEAD_S for c in kiss) and len(kiss) == 7
     gps = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if "GPS" in r.label]
     assert all(c.replay_s == HEAD_S for c in gps) and len(gps) == 7
+    heads = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if r.label.endswith(HEAD_ROW)]
+    assert all(c.replay_s == HEAD_S and c.method == "mission" and "positioning" not in c.config for c in heads) and len(heads) == 7
     assert all(r.case is None and r.note for r in tables["density"].rows) and "does not run" in tables["density"].note
     assert "first" in tables["baselines"].note and tables["baselines"].columns[2][0] == "slam_error_head_m"
 
@@ -113,7 +116,7 @@ def test_quick_tables_say_what_they_leave_out():
     density = md.split("## Target density")[1].split("## ")[0]
     assert "Note: --quick does not run this table" in density and "**Verdict:** not run in this mode (see the note)" in density
     assert "| 1 points/m² | — (0.180) | — (0.240) | — (31 % of 7.5's) | — (—) | not run in --quick |" in density
-    assert md.count(f"first {HEAD_S:g} s of the flight only") == 2 and "10 m pass along the wall" in md
+    assert md.count(f"first {HEAD_S:g} s of the flight only") == 3 and "10 m pass along the wall" in md  # the baselines and ours on their piece
     assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True]
 
 
@@ -132,13 +135,32 @@ def test_a_run_without_recalibration_is_the_recalibrating_run_only_when_nothing_
     assert "same run as the recalibrating one" in md and "no drift exceeded the threshold" in md
 
 
-def test_quick_baseline_verdict_compares_kiss_on_the_replayed_piece():
-    res = {"b AeroTraj": {"accuracy_m": 0.04, "completeness_m": 0.03, "slam_error_head_m": 0.05},
-           "b SLAM-only (unmodified KISS-ICP)": {"accuracy_m": 0.03, "completeness_m": 2.0, "slam_error_head_m": 0.09}}
-    quick = {t.name: t for t in plan_tables(True)}["baselines"].verdict(res)
-    assert f"vs KISS-ICP: holds: AeroTraj better on 1 of 1 buildings (SLAM error over the first {HEAD_S:g} s)" in quick and "vs GPS-only: not run yet" in quick
-    full = _verdict_baselines(res)
-    assert "vs KISS-ICP: does NOT hold" in full and "0.030/2.000 m" in full
+def test_baseline_verdict_compares_the_baselines_with_aerotraj_on_the_same_piece():
+    head = {"accuracy_m": 0.04, "completeness_m": 0.03, "slam_error_head_m": 0.05}
+    res = {"b AeroTraj": {"accuracy_m": 0.06, "completeness_m": 0.05}, f"b {HEAD_ROW}": head,
+           "b SLAM-only (unmodified KISS-ICP)": {"accuracy_m": 0.05, "completeness_m": 0.2, "slam_error_head_m": 0.09}}
+    for quick in (True, False):
+        v = {t.name: t for t in plan_tables(quick)}["baselines"].verdict(res)
+        assert "vs KISS-ICP: holds: AeroTraj better on 1 of 1 buildings" in v and "vs GPS-only: not run yet" in v
+    # Better on the whole flight than KISS-ICP on its piece does not count: the piece is what is compared.
+    worse = _verdict_baselines({**res, f"b {HEAD_ROW}": {**head, "completeness_m": 0.3}})
+    assert "vs KISS-ICP: does NOT hold" in worse and "0.040/0.300/0.050 m" in worse
+
+
+def test_a_piece_of_a_flight_is_judged_on_what_it_saw():
+    from aerotraj.frame import Frame
+
+    # Truth on a 10 x 10 m wall (x = 0), 0.1 m apart; one frame 5 m in front of it sees y, z in [0, 2].
+    y, z = np.meshgrid(np.arange(0, 10, 0.1), np.arange(0, 10, 0.1))
+    truth = np.column_stack([np.zeros(y.size), y.ravel(), z.ravel()])
+    ys, zs = np.meshgrid(np.arange(0, 2, 0.05), np.arange(0, 2, 0.05))
+    pose = np.eye(4)
+    pose[:3, 3] = (-5.0, 0.0, 0.0)
+    frame = Frame(seq=0, t=0.0, points=np.column_stack([np.full(ys.size, 5.0), ys.ravel(), zs.ravel()]), pose_true=pose)
+    seen = seen_truth(truth, [frame], max_range=100.0)
+    assert len(seen) and seen[:, 1].max() < 2.0 + SEEN_RADIUS and seen[:, 2].max() < 2.0 + SEEN_RADIUS
+    assert {(round(a, 1), round(b, 1)) for a, b in seen[:, 1:]} >= {(a, b) for a in np.arange(0, 2, 0.1).round(1) for b in np.arange(0, 2, 0.1).round(1)}
+    assert len(seen_truth(truth, [frame], max_range=4.0)) == 0  # the model keeps returns up to its range only: so does the judge
 
 
 def test_verdicts_say_plainly_when_the_papers_order_does_not_hold():
