@@ -15,12 +15,22 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   climb (the only keyframe was taken on the ground; inliers fell to 6 %, the IMU prior carried the
   pose for 2 s and left a 0.4 m offset for the whole side tour: 0.59 m max error, model accuracy
   0.20 m); with the session map the side tour's max error is 0.14 m and accuracy 0.06 m. Returns
-  beyond `far_range` (30 m) are downsampled at 1 m instead of 0.5 m: far returns are sparse, so
+  beyond `far_range` (30 m) are downsampled more coarsely (1 m when this was measured, 1.25 m
+  now, see below) than the 0.5 m then used near: far returns are sparse, so
   there each 0.5 m voxel held about one point, and the kNN covariances and the registration cost
   per voxel (bench loop, one core: 43 -> 32 ms per frame, drift 0.14 -> 0.21 % of the distance). The demo
   (stride 4) with and without it: office 0.042 / 0.048, hall 0.042 / 0.045, house 0.049 / 0.079 m
   accuracy; at 1 Hz on small-rect (experiments --quick) it costs 0.051 vs 0.039 m. It stays, but
   the odometry is sensitive at the centimetre level to such choices.
+* **Far voxel** 1.25 m (was 1.0): position RMSE over the eight evaluation flights named under
+  *Registration voxel* and the
+  full-size tall-rect sides tour (660 s, 2.5 Hz, `low`) was lower on all nine: 0.041 -> 0.035,
+  0.054 -> 0.042, 0.091 -> 0.088, 0.066 -> 0.061, 0.068 -> 0.063, 0.120 -> 0.116, 0.055 -> 0.045,
+  0.095 -> 0.063 (bench loop), tall-rect 0.123 -> 0.108 m. It cuts the registration cloud by ~12 %
+  and the bench loop's time per frame by 14 % (300 s at 10 Hz, two runs side by side on this
+  machine: 41.8 -> 36.1 ms; drift 0.053 -> 0.055 %). 1.5 m was faster still (-40 %) but worse on
+  five of the eight flights and on tall-rect (0.145); 7-8 covariance neighbours and a 40 m far
+  range were worse on tall-rect (0.170, 0.174).
 * **Registration voxel** 0.6 m (was 0.5): position RMSE against the truth over the first 240 s of
   eight flights (demo house seeds 202 and 7 and office through `high`; full-size small-rect and
   plus, two seeds each, through `low`; every 4th frame; and the bench loop, 120 s at 10 Hz):
@@ -96,7 +106,7 @@ class OdometryConfig(BaseModel):
 
     downsampling_resolution: float = Field(0.6, gt=0, description="voxel size of the scan used for registration (0.6 beat 0.5 and 0.7 on 8 of 8 evaluation flights, see the module docstring; 1.0 drifted 0.9 m around an 8 m house)")
     far_range: float = Field(30.0, gt=0, description="returns farther than this are downsampled at `far_downsampling_resolution`")
-    far_downsampling_resolution: float = Field(1.0, gt=0, description="far returns are sparse and weak; a coarser voxel there halves their share of the per-frame cost")
+    far_downsampling_resolution: float = Field(1.25, gt=0, description="far returns are sparse and weak; a coarser voxel there cuts their share of the per-frame cost (1.25 beat 1.0 on 9 of 9 evaluation flights, see the module docstring)")
     num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(20, ge=1)
