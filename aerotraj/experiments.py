@@ -20,7 +20,9 @@ same flight) and the sweep cells fly 10 m passes. Each table's note says what it
 Frames are not cached across cases: ray casting is about 0.02 s of a mission's 0.1 s per frame
 (the cloud's odometry is the rest), and one flight's frames would take about 400 MB in DIR.
 
-Quality is aerotraj.report's per-building crop and metrics (the numbers `aerotraj demo` reports).
+Quality is aerotraj.report's per-building crop and metrics (the numbers `aerotraj demo` reports);
+a run of part of the flight (the baselines, and the AeroTraj run of the same piece they are compared
+with) is judged on the part of the building it saw (`seen_truth`).
 Flight time is the collection flight with its return and recalibration legs (no recon: the paper's
 tables add about 75-150 s of recon). SLAM error: position RMSE of the cloud's (or KISS-ICP's) sensor
 poses against the truth over the first collection flight, and over its first HEAD_S seconds.
