@@ -40,6 +40,8 @@ import json
 import math
 import os
 import re
+import signal
+import threading
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -295,11 +297,19 @@ def run_sweep(cells: list[SweepCell], out: Path, workers: int = 1, address: str 
                 ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False)
             else:
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+        # Ctrl-C is taken by our handler and acted on between short waits: left to the default
+        # handler, it reached the driver only after further cells had finished (under load, the
+        # whole sweep), as if ignored.
+        interrupted = threading.Event()
+        on_main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set()) if on_main else None
         try:
             task = ray.remote(num_cpus=1, max_retries=3)(_remote_evaluate)
             pending = {task.remote(c.model_dump_json()): c for c in todo}
             while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
+                if interrupted.is_set():
+                    raise KeyboardInterrupt
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
                 for ref in ready:
                     cell = pending.pop(ref)
                     r = ray.get(ref)
@@ -308,6 +318,8 @@ def run_sweep(cells: list[SweepCell], out: Path, workers: int = 1, address: str 
                     if progress:
                         progress(len(results), total, r)
         finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
             if started:
                 ray.shutdown()
     return [results[c.key] for c in cells]
