@@ -143,6 +143,8 @@ def plan_tables(quick: bool) -> list[Table]:
     def head(building: str) -> Case:  # AeroTraj on the piece the baselines fly, judged like them
         return Case(building=building, scale=scale, config=canonical(), replay_s=HEAD_S)
 
+    head_note = f"first {HEAD_S:g} s of the flight only"
+
     paper = _paper_buildings()
     real = {"AeroTraj": {"accuracy_m": 0.13, "completeness_m": 0.09}, "GPS-only": {"accuracy_m": 1.60, "completeness_m": 0.53},
             "SLAM-only": {"accuracy_m": 2.30, "completeness_m": 1.30}}  # tab:e2e_reconstruction_quality_real (Cartographer)
@@ -155,10 +157,9 @@ def plan_tables(quick: bool) -> list[Table]:
         Table("baselines", "AeroTraj vs GPS-only vs SLAM-only", "tab:e2e_reconstruction_quality_real (paper: one real 70x40x20 m building)",
               (ACC, COMP, SLAM_HEAD, FLIGHT), [r for b in compared for r in (
                   Row(f"{b} AeroTraj", mission(b), real["AeroTraj"]),
-                  Row(f"{b} {HEAD_ROW}", head(b), {}, f"first {HEAD_S:g} s of the flight only"),
-                  Row(f"{b} GPS-only", gps(b), real["GPS-only"], f"first {HEAD_S:g} s of the flight only"),
-                  Row(f"{b} SLAM-only (unmodified KISS-ICP)", kiss(b), real["SLAM-only"],
-                      f"first {HEAD_S:g} s of the flight only"),
+                  Row(f"{b} {HEAD_ROW}", head(b), {}, head_note),
+                  Row(f"{b} GPS-only", gps(b), real["GPS-only"], head_note),
+                  Row(f"{b} SLAM-only (unmodified KISS-ICP)", kiss(b), real["SLAM-only"], head_note),
                   Row(f"{b} SLAM-only (our LIO, no recalibration)", mission(b, recalibrate=False)))],
               _verdict_baselines,
               (f"the two baselines fly only the first {HEAD_S:g} s of the flight (unmodified KISS-ICP slows to seconds per "
@@ -371,7 +372,7 @@ def _uplink(frames: int, nbytes: int, rate_hz: float) -> float:
 
 def _slam_errors(t: np.ndarray, errors: np.ndarray, whole: bool) -> dict:
     """Position RMSE against the truth over the run (only when it covered the whole flight) and over
-    its first HEAD_S seconds (the piece --quick's baselines fly)."""
+    its first HEAD_S seconds (the piece the baselines fly)."""
     rmse = lambda e: round(float(np.sqrt(np.mean(np.square(e)))), 3) if len(e) else None  # noqa: E731
     return {"slam_error_m": rmse(errors) if whole else None, "slam_error_head_m": rmse(errors[t <= HEAD_S + 1e-6])}
 

@@ -101,11 +101,12 @@ def test_equal_runs_share_one_case_across_tables():
     quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
     assert len(quick) == 14
     # The baselines replay the first HEAD_S seconds in both modes; density is left out of --quick, and says so.
-    kiss = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if r.case.method == "kiss-icp"]
+    both = (tables, {t.name: t for t in plan_tables(False)})
+    kiss = [r.case for t in both for r in t["baselines"].rows if r.case.method == "kiss-icp"]
     assert all(c.replay_s == HEAD_S for c in kiss) and len(kiss) == 7
-    gps = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if "GPS" in r.label]
+    gps = [r.case for t in both for r in t["baselines"].rows if "GPS" in r.label]
     assert all(c.replay_s == HEAD_S for c in gps) and len(gps) == 7
-    heads = [r.case for t in (tables, {t.name: t for t in plan_tables(False)}) for r in t["baselines"].rows if r.label.endswith(HEAD_ROW)]
+    heads = [r.case for t in both for r in t["baselines"].rows if r.label.endswith(HEAD_ROW)]
     assert all(c.replay_s == HEAD_S and c.method == "mission" and "positioning" not in c.config for c in heads) and len(heads) == 7
     assert all(r.case is None and r.note for r in tables["density"].rows) and "does not run" in tables["density"].note
     assert "first" in tables["baselines"].note and tables["baselines"].columns[2][0] == "slam_error_head_m"
