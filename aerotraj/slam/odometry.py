@@ -31,6 +31,15 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   machine: 41.8 -> 36.1 ms; drift 0.053 -> 0.055 %). 1.5 m was faster still (-40 %) but worse on
   five of the eight flights and on tall-rect (0.145); 7-8 covariance neighbours and a 40 m far
   range were worse on tall-rect (0.170, 0.174).
+* **Convergence** at steps under 3 mm and 0.005 rad (small_gicp's defaults: 1 mm and 0.1 deg): the
+  IMU prediction starts each registration within millimetres, so the last Levenberg-Marquardt
+  iterations (each a linearisation and an error pass over the scan) moved the pose by less than the
+  scan can resolve. Bench loop (300 s at 10 Hz, two runs side by side): 39.3 -> 33.8 ms per frame,
+  registration 21.6 -> 16.2 ms; RMSE 0.141 -> 0.139 m, drift 0.055 -> 0.054 %. On the eight flights
+  below and tall-rect: 0.035 -> 0.054, 0.042 -> 0.045, 0.088 -> 0.081, 0.061 -> 0.060,
+  0.063 -> 0.034, 0.116 -> 0.116, 0.045 -> 0.046, 0.063 -> 0.064, tall-rect 0.108 -> 0.098 m
+  (mean of the eight 0.064 -> 0.063): no worse over the nine, as chaotic per flight as any change
+  here. 5 mm / 0.5 deg was faster still (-22 %) but tall-rect went to 0.137 m.
 * **Registration voxel** 0.6 m (was 0.5): position RMSE against the truth over the first 240 s of
   eight flights (demo house seeds 202 and 7 and office through `high`; full-size small-rect and
   plus, two seeds each, through `low`; every 4th frame; and the bench loop, 120 s at 10 Hz):
@@ -110,6 +119,8 @@ class OdometryConfig(BaseModel):
     num_neighbors: int = Field(10, ge=5, description="neighbours for the GICP covariances")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(20, ge=1)
+    convergence_translation: float = Field(0.003, gt=0, description="registration stops when a step moves less than this (m) and turns less than `convergence_rotation` (0.003 m / 0.005 rad: 17 % less time per frame than small_gicp's 0.001 m / 0.1 deg, see the module docstring)")
+    convergence_rotation: float = Field(0.005, gt=0, description="rad; see `convergence_translation`")
     min_range: float = Field(1.0, ge=0, description="returns closer than this are the drone itself")
     max_range: float = Field(100.0, gt=0)
     min_points: int = Field(200, ge=10, description="fewer registrable points than this: use the motion prior")
@@ -234,18 +245,19 @@ class Odometry:
             dt_motion = 0.0
         else:
             dt_motion = dt
-        points = self._clean_points(frame)
+        near, far = self._clean_points(frame)
+        usable = len(near) + len(far)
         self._source = None
         mount_R = np.asarray(frame.mount, float)[:3, :3] if np.isfinite(frame.mount).all() else np.eye(3)
         if self._fresh_session:
             predicted, velocity = self._pose, self._velocity
         else:
             predicted, velocity = self._predict(frame, dt_motion, mount_R)
-        pose = self._correct(points, predicted, dt_motion) if len(points) >= self.config.min_points else None
+        pose = self._correct(near, far, predicted, dt_motion) if usable >= self.config.min_points else None
         if pose is None:
-            if len(points) < self.config.min_points:
+            if usable < self.config.min_points:
                 self.stats["prior_only"] += 1
-                log.info("frame %s: %d usable points; pose from the motion prior", frame.seq, len(points))
+                log.info("frame %s: %d usable points; pose from the motion prior", frame.seq, usable)
             pose = predicted
         else:
             self.stats["registered"] += 1
@@ -257,8 +269,8 @@ class Odometry:
             velocity = self._update_velocity_and_accel_bias(predicted, pose, velocity, mount_R, dt_motion)
         self._pose, self._velocity, self._last_t = pose, velocity, t
         if self._fresh_session or self._is_keyframe(pose):
-            if len(points) >= self.config.min_points:
-                self._add_keyframe(points, pose)
+            if usable >= self.config.min_points:
+                self._add_keyframe(near, far, pose)
         self._fresh_session = False
         self._t.append(t)
         self._poses.append(pose.copy())
@@ -266,14 +278,17 @@ class Odometry:
         return pose.copy()
 
     # ---- pieces ------------------------------------------------------------------------------
-    def _clean_points(self, frame: Frame) -> np.ndarray:
+    def _clean_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's usable returns, split at `far_range` into (near, far)."""
+        c = self.config
         pts = np.asarray(frame.points, dtype=np.float64).reshape(-1, 3)
         r2 = np.einsum("ij,ij->i", pts, pts)  # NaN or inf in any coordinate makes it non-finite
         finite = np.isfinite(r2)
         if not finite.all():
             self.stats["nan_points_dropped"] += int((~finite).sum())
-        keep = (r2 >= self.config.min_range**2) & (r2 <= self.config.max_range**2)
-        return pts[keep]
+        near = (r2 >= c.min_range**2) & (r2 <= c.far_range**2)
+        far = (r2 > c.far_range**2) & (r2 <= c.max_range**2)
+        return pts[near], pts[far]
 
     def _predict(self, frame: Frame, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pose and velocity at the frame's time from the IMU (and the plan's commanded velocity)."""
@@ -340,12 +355,12 @@ class Odometry:
         n = np.linalg.norm(b - a)
         return (b - a) / n * self.plan.tour_of_leg(frame.leg).speed if n > 0 else np.zeros(3)
 
-    def _correct(self, points: np.ndarray, predicted: np.ndarray, dt: float) -> np.ndarray | None:
+    def _correct(self, near: np.ndarray, far: np.ndarray, predicted: np.ndarray, dt: float) -> np.ndarray | None:
         """Register the scan to the local map from the prediction; fuse with the prior. None: no usable result."""
         if self._target is None:
             return None
         c = self.config
-        source = self._source_cloud(points)
+        source = self._source_cloud(near, far)
         if source.size() < c.min_points:
             return None
         result = self._sg.align(
@@ -355,6 +370,8 @@ class Odometry:
             max_correspondence_distance=c.max_correspondence_distance,
             num_threads=1,
             max_iterations=c.max_iterations,
+            rotation_epsilon=c.convergence_rotation,
+            translation_epsilon=c.convergence_translation,
         )
         T_reg = np.asarray(result.T_target_source)
         H = np.asarray(result.H)
@@ -377,26 +394,25 @@ class Odometry:
         d = _difference(self._last_keyframe_pose, pose)
         return bool(np.linalg.norm(d[3:]) >= self.config.keyframe_distance or np.linalg.norm(d[:3]) >= self.config.keyframe_angle)
 
-    def _source_cloud(self, points: np.ndarray):
+    def _source_cloud(self, near: np.ndarray, far: np.ndarray):
         """The frame's downsampled cloud with covariances; computed once per frame, reused by the map.
         small_gicp's preprocess_points with two voxel sizes: near and far returns are downsampled
         apart, then the covariances come from the merged cloud's neighbours."""
         if self._source is None:
             c = self.config
             sg = self._sg
-            far = np.einsum("ij,ij->i", points, points) > c.far_range**2
-            near_ds = sg.voxelgrid_sampling(points[~far], c.downsampling_resolution, num_threads=1).points()
-            far_ds = sg.voxelgrid_sampling(points[far], c.far_downsampling_resolution, num_threads=1).points()
+            near_ds = sg.voxelgrid_sampling(near, c.downsampling_resolution, num_threads=1).points()
+            far_ds = sg.voxelgrid_sampling(far, c.far_downsampling_resolution, num_threads=1).points()
             cloud = sg.PointCloud(np.vstack([near_ds, far_ds]))
             sg.estimate_covariances(cloud, sg.KdTree(cloud, num_threads=1), num_neighbors=c.num_neighbors, num_threads=1)
             self._source = cloud
         return self._source
 
-    def _add_keyframe(self, points: np.ndarray, pose: np.ndarray) -> None:
+    def _add_keyframe(self, near: np.ndarray, far: np.ndarray, pose: np.ndarray) -> None:
         if self._target is None:
             self._target = self._sg.GaussianVoxelMap(self.config.map_voxel_resolution)
             self._target.set_lru(horizon=self.config.map_horizon, clear_cycle=10)
-        self._target.insert(self._source_cloud(points), pose)
+        self._target.insert(self._source_cloud(near, far), pose)
         self._last_keyframe_pose = pose.copy()
 
     def summary(self) -> dict:
