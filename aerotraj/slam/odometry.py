@@ -40,6 +40,14 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   0.063 -> 0.034, 0.116 -> 0.116, 0.045 -> 0.046, 0.063 -> 0.064, tall-rect 0.108 -> 0.098 m
   (mean of the eight 0.064 -> 0.063): no worse over the nine, as chaotic per flight as any change
   here. 5 mm / 0.5 deg was faster still (-22 %) but tall-rect went to 0.137 m.
+* **Far geometry stays in the map.** On tall-rect the error grows most when the next wall comes
+  into view at a corner (the translation Hessian's weakest eigenvalue jumps tenfold, the error by
+  2-3 cm in two frames): the drone registers to that wall as the map holds it, inserted from 30-60 m
+  away, where a keyframe's rotation error is multiplied by the range. Inserting only the returns
+  within 40 m or 60 m (map 40 % smaller, ~25 % less time per frame) was still worse: tall-rect 0.138
+  / 0.102 m vs 0.098, office 0.132 / 0.083 vs 0.045, plus2 0.119 / 0.044 vs 0.046. The far view of a
+  wall constrains more than it misplaces. Registration information scale 0.01 / 0.05 (vs 0.02):
+  tall-rect 0.148 / 0.106 m, mean of the eight 0.056 / 0.063 vs 0.063: noise, kept.
 * **Registration voxel** 0.6 m (was 0.5): position RMSE against the truth over the first 240 s of
   eight flights (demo house seeds 202 and 7 and office through `high`; full-size small-rect and
   plus, two seeds each, through `low`; every 4th frame; and the bench loop, 120 s at 10 Hz):
