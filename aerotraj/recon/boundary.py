@@ -20,6 +20,19 @@ shape is not grown by default: a cell straddling the roof edge is called roof by
 and from recon altitude the ground just beyond a wall is mostly hidden behind it, so the centres
 of the outermost roof cells already lie on the edge (measured: growing by half a cell put the
 boundary 0.3 m outside on simulated flights). Then it is simplified.
+
+Regularization: a wall not exactly along a grid axis (a building at an angle, or odometry's heading
+off by a fraction of a degree) comes out as a staircase of one-cell jogs (the demo's L-shaped office: 31 vertices for 6 corners), and every jog is a side the collection
+planner unfolds and flies (its plan was 710 m instead of 621 m). `regularize` makes the outline
+what a footprint is: the staircase is simplified at one cell (the jogs' height), each edge becomes
+the line fitted through the boundary it replaces, edges within 15 degrees of the building's
+dominant direction (or its perpendicular) are snapped to it where most of the outline is square
+to it (not on a pentagon), short edges between long ones are cut corners and go, and corners are
+where neighbouring lines meet. The office: 6 corners, boundary error 0.384 -> 0.373 m. Roof
+heights and the eave are still read against the outermost cells' outline, which they were tuned
+on (the hall's eave moved 0.46 -> 0.52 m against the regularized one). No library
+does this (shapely has Douglas-Peucker only; footprint regularization lives in research code). An
+outline it cannot clean without moving it by more than two cells is kept as it was.
 """
 
 from __future__ import annotations
@@ -104,7 +117,8 @@ class RoofCluster:
     height: np.ndarray
     z: np.ndarray
     votes: np.ndarray
-    polygon: object  # shapely Polygon
+    polygon: object  # shapely Polygon through the outermost cells: what heights are read against
+    footprint: object  # the same regularized (see regularize): what the planner flies around
 
 
 def roof_cells(tally: GridTally, min_seen: int, vote: float) -> tuple[np.ndarray, np.ndarray]:
@@ -143,6 +157,124 @@ def alpha_shape(xy: np.ndarray, alpha_edge: float, grow: float, simplify: float,
     return shapely.geometry.polygon.orient(best, 1.0)
 
 
+def _wrap(angle: float, period: float) -> float:
+    """angle - nearest multiple of period, in [-period/2, period/2)."""
+    return (angle + period / 2) % period - period / 2
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _fit(ring: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Line through the ring's vertices a..b (cyclic): centre, unit direction from a towards b
+    (the length-weighted principal axis of the segments) and the chord's length."""
+    sub = ring[np.arange(a, a + (b - a) % len(ring) + 1) % len(ring)]
+    seg = np.diff(sub, axis=0)
+    w = np.linalg.norm(seg, axis=1)
+    centre = ((sub[1:] + sub[:-1]) / 2 * w[:, None]).sum(0) / w.sum()
+    # Covariance of uniformly weighted points along the polyline (its segments' midpoints).
+    rel = (sub[1:] + sub[:-1]) / 2 - centre
+    cov = (rel * w[:, None]).T @ rel + (seg * w[:, None]).T @ seg / 12
+    direction = np.linalg.eigh(cov)[1][:, -1]
+    chord = sub[-1] - sub[0]
+    return centre, direction if np.dot(direction, chord) >= 0 else -direction, float(np.linalg.norm(chord))
+
+
+def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float) -> np.ndarray | None:
+    """Corner points of a regularized closed ring (N, 2; not repeated at the end), or None."""
+    import shapely
+
+    simple = np.asarray(shapely.LinearRing(ring).simplify(1.05 * cell).coords)[:-1]
+    if len(simple) < 3:
+        return None
+    where = {tuple(p): k for k, p in enumerate(ring)}
+    idx = [where[tuple(p)] for p in simple]  # Douglas-Peucker keeps original vertices
+    # A line: [first vertex, last vertex, centre, unit direction, chord length, snapped].
+    lines = [[a, b, *_fit(ring, a, b), False] for a, b in zip(idx, idx[1:] + idx[:1])]
+    ang = np.array([np.arctan2(ln[3][1], ln[3][0]) for ln in lines])
+    w = np.array([ln[4] for ln in lines])
+    # The dominant direction, modulo 90 degrees: the length-weighted circular mean of 4 x angle.
+    # Walls snap to it only where most of the outline is square to it (not on a pentagon).
+    theta = np.arctan2((w * np.sin(4 * ang)).sum(), (w * np.cos(4 * ang)).sum()) / 4
+    limit = np.radians(snap_deg)
+    square = np.array([abs(_wrap(a - theta, np.pi / 2)) < limit for a in ang])
+    snapping = w[square].sum() >= 0.6 * w.sum()
+
+    def snap(line) -> None:
+        a = np.arctan2(line[3][1], line[3][0])
+        off = _wrap(a - theta, np.pi / 2)
+        if snapping and abs(off) < limit:
+            line[3], line[5] = np.array([np.cos(a - off), np.sin(a - off)]), True
+
+    def short(line) -> bool:
+        # On a square outline a slanted edge is a cut corner unless it is long. A step's
+        # connecting wall (first vertex = last) is never one.
+        return line[0] != line[1] and line[4] < (8 if snapping and not line[5] else 5) * cell
+
+    for line in lines:
+        snap(line)
+    changed, budget = True, 4 * len(lines)  # each pass removes a line or inserts a step's wall
+    while changed and len(lines) >= 3 and budget > 0:
+        changed, budget = False, budget - 1
+        n = len(lines)
+        for k in range(n):
+            cur, nxt = lines[k], lines[(k + 1) % n]
+            # Short edges between two long ones are a cut corner or a jog in a wall: the long
+            # neighbours meet (or merge, below).
+            if not short(cur) and short(nxt):
+                run = 1
+                while run < n - 2 and short(lines[(k + 1 + run) % n]):
+                    run += 1
+                drop = {(k + 1 + j) % n for j in range(run)}
+                lines = [ln for j, ln in enumerate(lines) if j not in drop]
+                changed = True
+                break
+            # Consecutive edges in one direction: one wall, or a step in it.
+            if _cross(cur[3], nxt[3]) ** 2 < np.sin(np.radians(10)) ** 2 and np.dot(cur[3], nxt[3]) > 0:
+                normal = np.array([-cur[3][1], cur[3][0]])
+                if cur[5] and nxt[5] and abs(np.dot(nxt[2] - cur[2], normal)) >= cell:  # a step
+                    joint = (ring[cur[1]] + ring[nxt[0]]) / 2  # where one ends and the other begins
+                    lines.insert(k + 1, [cur[1], cur[1], joint, normal, 0.0, True])
+                else:
+                    merged = [cur[0], nxt[1], *_fit(ring, cur[0], nxt[1]), False]
+                    snap(merged)
+                    lines[k] = merged
+                    del lines[(k + 1) % n]
+                changed = True
+                break
+    if len(lines) < 3:
+        return None
+    corners = []
+    for prev, cur in zip(lines[-1:] + lines[:-1], lines):
+        (c0, d0), (c1, d1) = prev[2:4], cur[2:4]
+        det = _cross(d0, d1)
+        if abs(det) < np.sin(np.radians(10)):  # nearly parallel: no corner worth the name
+            corners.append((c0 + c1) / 2)
+            continue
+        corners.append(c0 + _cross(c1 - c0, d1) / det * d0)
+    return np.array(corners)
+
+
+def regularize(poly, cell: float, snap_deg: float = 15.0):
+    """A footprint polygon with straight walls and square corners where the outline has them
+    (see the module docstring); `poly` itself where that would move it by more than two cells."""
+    import shapely
+
+    if poly is None:
+        return None
+    rings = [np.asarray(r.coords)[:-1] for r in [poly.exterior, *poly.interiors]]
+    out = [_regularize_ring(r, cell, snap_deg) for r in rings]
+    if any(o is None or len(o) < 3 for o in out):
+        return poly
+    new = shapely.Polygon(out[0], out[1:])
+    if not new.is_valid or new.is_empty:
+        return poly
+    if shapely.hausdorff_distance(new.boundary, poly.boundary) > 2 * cell or abs(new.area - poly.area) > 0.05 * poly.area:
+        return poly
+    return shapely.geometry.polygon.orient(new, 1.0)
+
+
 def cluster_roofs(keys: np.ndarray, rows: np.ndarray, cell: float, alpha_edge: float, min_area: float, min_hole: float = 0.0,
                   grow: float = 0.0) -> list[RoofCluster]:
     """Split roof cells into buildings and give each its boundary polygon."""
@@ -173,7 +305,7 @@ def cluster_roofs(keys: np.ndarray, rows: np.ndarray, cell: float, alpha_edge: f
         poly = alpha_shape(centres[sel], alpha_edge, grow, cell * 0.5, min_hole)
         if poly is None or poly.area < min_area:
             continue
-        out.append(RoofCluster(centres[sel], mean_h[sel], mean_z[sel], votes[sel], poly))
+        out.append(RoofCluster(centres[sel], mean_h[sel], mean_z[sel], votes[sel], poly, regularize(poly, cell)))
     return out
 
 
