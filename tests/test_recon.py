@@ -317,10 +317,8 @@ def test_demo_campus_recon_as_the_mission_streams_it():
     result = pipe.result()
     s = score(result, sc.buildings)
     assert s["found"] == "3/3" and s["phantom"] == 0, s
-    # The hall's eave reads 0.44-0.52 m high from run to run of the same frames (the roof-plane
-    # fits are not repeatable across runs; see the issue notes), hence 0.6 m.
     for m in s["per_building"]:
-        assert m["accuracy"] <= 0.5 and m["completeness"] <= 0.5 and m["roof_shape"] == m["true_shape"] and abs(m["eave_error_m"]) <= 0.6, m
+        assert m["accuracy"] <= 0.5 and m["completeness"] <= 0.5 and m["roof_shape"] == m["true_shape"] and abs(m["eave_error_m"]) <= 0.5, m
     for truth in sc.buildings:
         found = max(result.buildings, key=lambda b: b.polygon.intersection(truth.polygon).area)
         assert len(found.footprint) == len(truth.footprint), (truth.name, found.polygon.wkt)
@@ -478,3 +476,24 @@ def test_regularize_keeps_an_outline_it_cannot_straighten_and_keeps_holes_and_st
     stepped = affinity.rotate(shapely.box(0, 0, 30, 20).union(shapely.box(10, 19, 30, 21.5)), 20.0)
     clean = regularize(alpha_shape(_cell_centres_inside(stepped), 1.6, 0.0, 0.25), 0.5)
     assert len(clean.exterior.coords) - 1 == 6 and shapely.hausdorff_distance(clean.boundary, stepped.boundary) < 0.75
+
+
+def test_ransac_plane_is_repeatable_and_finds_the_plane_among_outliers():
+    """Open3D's segment_plane gave different planes for the same seed from call to call (and the
+    demo hall's eave moved 0.44-0.52 m from run to run); ours: the same plane for the same seed,
+    the true plane among 30 % outliers, its inliers, and an early stop that still finds it."""
+    from aerotraj.recon.surfaces import segment_plane
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-10, 10, (3500, 2))
+    on = np.c_[xy, 0.3 * xy[:, 0] - 0.1 * xy[:, 1] + 2.0 + rng.normal(0, 0.03, len(xy))]
+    pts = np.r_[on, rng.uniform(-10, 10, (1500, 3))]
+    truth = np.array([0.3, -0.1, -1.0, 2.0]) / np.linalg.norm([0.3, -0.1, -1.0])
+    runs = [segment_plane(pts, 0.1, 200, np.random.default_rng(7)) for _ in range(3)]
+    for model, inliers in runs:
+        assert np.array_equal(model, runs[0][0]) and np.array_equal(inliers, runs[0][1])
+    model, inliers = runs[0]
+    assert min(np.abs(model - truth).max(), np.abs(model + truth).max()) < 0.01, model
+    assert np.isin(np.arange(3500), inliers).mean() > 0.99 and (inliers >= 3500).sum() < 0.05 * 1500
+    early, early_inliers = segment_plane(pts, 0.1, 200, np.random.default_rng(7), confidence=0.999)
+    assert len(early_inliers) >= 0.98 * len(inliers)

@@ -1,9 +1,9 @@
 """Per building: eave height, roof shape (OSM `roof:shape`), ridge direction and roof height.
 
 Input is one building's stitched roof cells: centre (x, y) and mean height above the ground of the
-frames that saw it. Planes are found with Open3D's RANSAC (segment_plane), one after another; the
-shape follows from how many distinct downslope directions the sloped planes face and how many
-slopes each direction has:
+frames that saw it. Planes are found by RANSAC (aerotraj.recon.surfaces.segment_plane, repeatable
+where Open3D's is not), one after another; the shape follows from how many distinct downslope
+directions the sloped planes face and how many slopes each direction has:
 
   no sloped plane                       flat
   one direction                         skillion
@@ -79,16 +79,14 @@ class RoofEstimate:
 def _planes(xyz: np.ndarray, cfg: RoofConfig) -> list[tuple[np.ndarray, np.ndarray]]:
     """Sequential RANSAC: (plane (a, b, c, d) with unit upward normal, inlier mask) per plane
     holding enough cells."""
-    import open3d as o3d
+    from aerotraj.recon.surfaces import segment_plane
 
-    o3d.utility.random.seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
     n = len(xyz)
     left = np.arange(n)
     out = []
     while len(left) >= max(3, cfg.min_plane_share * n):
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[left]))
-        model, inl = pc.segment_plane(cfg.plane_threshold, 3, 300)
-        inl = np.asarray(inl, int)
+        model, inl = segment_plane(xyz[left], cfg.plane_threshold, 300, rng)
         if len(inl) < cfg.min_plane_share * n:
             break
         m = np.asarray(model, float)
