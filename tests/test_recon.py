@@ -322,6 +322,10 @@ def test_demo_campus_recon_as_the_mission_streams_it():
     for truth in sc.buildings:
         found = max(result.buildings, key=lambda b: b.polygon.intersection(truth.polygon).area)
         assert len(found.footprint) == len(truth.footprint), (truth.name, found.polygon.wkt)
+        # Regularized: the office's outline 0.375 -> 0.296 m from the truth, the others within 4 cm.
+        cells = max(result.clusters, key=lambda c: c.polygon.intersection(truth.polygon).area)
+        clean, stair = (boundary_scores([p], [truth.polygon])["accuracy"] for p in (cells.footprint, cells.polygon))
+        assert clean <= stair + 0.05 and (truth.name != "office" or clean < stair - 0.05), (truth.name, clean, stair)
 
 
 def _mansard_cells(dx: float, dy: float, cell: float = 0.5):
@@ -448,7 +452,9 @@ def test_staircase_outline_regularized_to_the_footprints_corners(angle):
         assert len(clean.exterior.coords) - 1 == corners, (angle, truth, clean.wkt)
         assert clean.is_valid and abs(clean.area - staircase.area) < 0.03 * staircase.area
         assert len(staircase.exterior.coords) - 1 > corners or angle == 0.0
-        assert boundary_scores([clean], [truth])["accuracy"] <= boundary_scores([staircase], [truth])["accuracy"] + 0.01
+        # Here the cells straddle the edge evenly; on flights the outline jogs inwards where the
+        # vote lost a row, and the wall goes to the outer tips (see the demo campus test).
+        assert boundary_scores([clean], [truth])["accuracy"] <= boundary_scores([staircase], [truth])["accuracy"] + 0.05
         assert shapely.hausdorff_distance(clean.boundary, truth.boundary) < 0.75
 
 

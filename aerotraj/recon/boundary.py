@@ -22,17 +22,21 @@ of the outermost roof cells already lie on the edge (measured: growing by half a
 boundary 0.3 m outside on simulated flights). Then it is simplified.
 
 Regularization: a wall not exactly along a grid axis (a building at an angle, or odometry's heading
-off by a fraction of a degree) comes out as a staircase of one-cell jogs (the demo's L-shaped office: 31 vertices for 6 corners), and every jog is a side the collection
-planner unfolds and flies (its plan was 710 m instead of 621 m). `regularize` makes the outline
-what a footprint is: the staircase is simplified at one cell (the jogs' height), each edge becomes
-the line fitted through the boundary it replaces, edges within 15 degrees of the building's
-dominant direction (or its perpendicular) are snapped to it where most of the outline is square
-to it (not on a pentagon), short edges between long ones are cut corners and go, and corners are
-where neighbouring lines meet. The office: 6 corners, boundary error 0.384 -> 0.373 m. Roof
-heights and the eave are still read against the outermost cells' outline, which they were tuned
-on (the hall's eave moved 0.46 -> 0.52 m against the regularized one). No library
-does this (shapely has Douglas-Peucker only; footprint regularization lives in research code). An
-outline it cannot clean without moving it by more than two cells is kept as it was.
+off by a fraction of a degree) comes out as a staircase of one-cell jogs (the demo's L-shaped
+office: 31 vertices for 6 corners), and every jog is a side the collection planner unfolds and
+flies (its plan was 710 m instead of 621 m). `regularize` makes the outline what a footprint is:
+the staircase is simplified at one cell (the jogs' height), each edge becomes the line fitted
+through the boundary it replaces, edges within 15 degrees of the building's dominant direction (or
+its perpendicular) are snapped to it where most of the outline is square to it (not on a
+pentagon), short edges between long ones are cut corners and go, and corners are where
+neighbouring lines meet. On flights the outline also jogs inwards where the vote lost a row of
+edge cells, so each wall is moved out to the 75th percentile of its outline's vertices (the outer
+tips): on the bench's recon flights of five presets (odometry and true poses) the median boundary
+error went 0.308 -> 0.210 m (median fit: 0.367; 90th percentile: 0.230), the demo office's
+0.384 -> 0.195 m. Roof heights and the eave are still read against the cells' own outline, which
+they were tuned on. No library does this (shapely has Douglas-Peucker only; footprint
+regularization lives in research code). An outline it cannot clean without moving it by more than
+two cells is kept as it was.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ import numpy as np
 SEEN, ROOF, ROOF_H, ROOF_HN, GROUND_N, GROUND_Z, ALL_H, ROOF_Z = range(8)
 _NCOL = 8
 _OFF = 1 << 30  # cell indices within +-2^30; keys stay positive int64
+OUTER_PERCENTILE = 75.0  # of a wall's outline vertices, outwards: where regularize puts the wall
 
 
 def cell_keys(xy: np.ndarray, cell: float) -> np.ndarray:
@@ -185,6 +190,7 @@ def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float) -> np.ndarr
     """Corner points of a regularized closed ring (N, 2; not repeated at the end), or None."""
     import shapely
 
+    size = len(ring)
     simple = np.asarray(shapely.LinearRing(ring).simplify(1.05 * cell).coords)[:-1]
     if len(simple) < 3:
         return None
@@ -245,6 +251,14 @@ def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float) -> np.ndarr
                 break
     if len(lines) < 3:
         return None
+    for line in lines:
+        if line[0] != line[1]:  # a step's connecting wall has no vertices of its own
+            # The outermost roof cells lie on the wall; where the vote lost a row, the outline
+            # jogs inwards. So the wall is the line through the outer tips: moved out to a high
+            # percentile of its vertices (outside = right of the ring: CCW outside, CW holes).
+            sub = ring[np.arange(line[0], line[0] + (line[1] - line[0]) % size + 1) % size]
+            out = np.array([line[3][1], -line[3][0]])
+            line[2] = line[2] + out * np.percentile((sub - line[2]) @ out, OUTER_PERCENTILE)
     corners = []
     for prev, cur in zip(lines[-1:] + lines[:-1], lines):
         (c0, d0), (c1, d1) = prev[2:4], cur[2:4]
