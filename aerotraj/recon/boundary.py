@@ -33,8 +33,10 @@ neighbouring lines meet. On flights the outline also jogs inwards where the vote
 edge cells, so each wall is moved out to the 75th percentile of its outline's vertices (the outer
 tips): on the bench's recon flights of five presets (odometry and true poses) the median boundary
 error went 0.308 -> 0.210 m (median fit: 0.367; 90th percentile: 0.230), the demo office's
-0.384 -> 0.195 m. Roof heights and the eave are still read against the cells' own outline, which
-they were tuned on. No library does this (shapely has Douglas-Peucker only; footprint
+0.384 -> 0.195 m. That is for flat roofs: a pitched roof's outline does not run inside (its
+regularized walls, moved out, were 0.04-0.05 m worse on the gabled, pyramidal and gambrel
+flights), so recon keeps the convex hull of its cells. Roof heights and the eave are still read
+against the cells' own outline, which they were tuned on. No library does this (shapely has Douglas-Peucker only; footprint
 regularization lives in research code). An outline it cannot clean without moving it by more than
 two cells is kept as it was.
 """

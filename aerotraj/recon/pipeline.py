@@ -268,7 +268,10 @@ class ReconPipeline:
             stands = near is None or np.median(c.z[h]) - base >= cfg.min_building_height
             if est.eave < cfg.min_building_height or not stands or drop_around(self.tally, c.polygon, est.eave + offset) < cfg.min_drop_share:
                 continue
-            poly = c.footprint if est.shape == "flat" else c.footprint.convex_hull
+            # Pitched roofs: the cells' convex hull. Their outline does not run inside the walls the
+            # way a flat roof's does (the regularized walls, moved out, came 0.04-0.05 m further
+            # from the truth on the bench's gabled, pyramidal and gambrel flights).
+            poly = c.footprint if est.shape == "flat" else c.polygon.convex_hull
             fp = np.asarray(poly.exterior.coords)[:-1]
             holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors) if est.shape == "flat" else ()
             ridge = est.ridge_direction
