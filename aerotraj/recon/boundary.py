@@ -36,9 +36,10 @@ error went 0.308 -> 0.210 m (median fit: 0.367; 90th percentile: 0.230), the dem
 0.384 -> 0.195 m. That is for flat roofs: a pitched roof's outline does not run inside (its
 regularized walls, moved out, were 0.04-0.05 m worse on the gabled, pyramidal and gambrel
 flights), so recon keeps the convex hull of its cells. Roof heights and the eave are still read
-against the cells' own outline, which they were tuned on. No library does this (shapely has Douglas-Peucker only; footprint
-regularization lives in research code). An outline it cannot clean without moving it by more than
-two cells is kept as it was.
+against the cells' own outline, which they were tuned on; only the output footprint is
+regularized. No library does this (shapely has Douglas-Peucker only; footprint regularization
+lives in research code). An outline it cannot clean without moving it by more than two cells is
+kept as it was.
 """
 
 from __future__ import annotations
@@ -124,8 +125,7 @@ class RoofCluster:
     height: np.ndarray
     z: np.ndarray
     votes: np.ndarray
-    polygon: object  # shapely Polygon through the outermost cells: what heights are read against
-    footprint: object  # the same regularized (see regularize): what the planner flies around
+    polygon: object  # shapely Polygon through the outermost cells (regularize makes a footprint of it)
 
 
 def roof_cells(tally: GridTally, min_seen: int, vote: float) -> tuple[np.ndarray, np.ndarray]:
@@ -173,10 +173,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> float:
     return float(a[0] * b[1] - a[1] * b[0])
 
 
+def _span(ring: np.ndarray, a: int, b: int) -> np.ndarray:
+    """The ring's vertices a..b, going round (cyclic)."""
+    return ring[np.arange(a, a + (b - a) % len(ring) + 1) % len(ring)]
+
+
 def _fit(ring: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Line through the ring's vertices a..b (cyclic): centre, unit direction from a towards b
     (the length-weighted principal axis of the segments) and the chord's length."""
-    sub = ring[np.arange(a, a + (b - a) % len(ring) + 1) % len(ring)]
+    sub = _span(ring, a, b)
     seg = np.diff(sub, axis=0)
     w = np.linalg.norm(seg, axis=1)
     centre = ((sub[1:] + sub[:-1]) / 2 * w[:, None]).sum(0) / w.sum()
@@ -192,7 +197,6 @@ def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float) -> np.ndarr
     """Corner points of a regularized closed ring (N, 2; not repeated at the end), or None."""
     import shapely
 
-    size = len(ring)
     simple = np.asarray(shapely.LinearRing(ring).simplify(1.05 * cell).coords)[:-1]
     if len(simple) < 3:
         return None
@@ -258,9 +262,8 @@ def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float) -> np.ndarr
             # The outermost roof cells lie on the wall; where the vote lost a row, the outline
             # jogs inwards. So the wall is the line through the outer tips: moved out to a high
             # percentile of its vertices (outside = right of the ring: CCW outside, CW holes).
-            sub = ring[np.arange(line[0], line[0] + (line[1] - line[0]) % size + 1) % size]
             out = np.array([line[3][1], -line[3][0]])
-            line[2] = line[2] + out * np.percentile((sub - line[2]) @ out, OUTER_PERCENTILE)
+            line[2] = line[2] + out * np.percentile((_span(ring, line[0], line[1]) - line[2]) @ out, OUTER_PERCENTILE)
     corners = []
     for prev, cur in zip(lines[-1:] + lines[:-1], lines):
         (c0, d0), (c1, d1) = prev[2:4], cur[2:4]
@@ -277,8 +280,6 @@ def regularize(poly, cell: float, snap_deg: float = 15.0):
     (see the module docstring); `poly` itself where that would move it by more than two cells."""
     import shapely
 
-    if poly is None:
-        return None
     rings = [np.asarray(r.coords)[:-1] for r in [poly.exterior, *poly.interiors]]
     out = [_regularize_ring(r, cell, snap_deg) for r in rings]
     if any(o is None or len(o) < 3 for o in out):
@@ -321,7 +322,7 @@ def cluster_roofs(keys: np.ndarray, rows: np.ndarray, cell: float, alpha_edge: f
         poly = alpha_shape(centres[sel], alpha_edge, grow, cell * 0.5, min_hole)
         if poly is None or poly.area < min_area:
             continue
-        out.append(RoofCluster(centres[sel], mean_h[sel], mean_z[sel], votes[sel], poly, regularize(poly, cell)))
+        out.append(RoofCluster(centres[sel], mean_h[sel], mean_z[sel], votes[sel], poly))
     return out
 
 

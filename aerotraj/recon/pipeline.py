@@ -47,7 +47,7 @@ import numpy as np
 from aerotraj.errors import require
 from aerotraj.frame import Frame
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
-from aerotraj.recon.boundary import GridTally, RoofCluster, cluster_roofs, drop_around, ground_height_near, roof_cells
+from aerotraj.recon.boundary import GridTally, RoofCluster, cluster_roofs, drop_around, ground_height_near, regularize, roof_cells
 from aerotraj.recon.roof import RoofConfig, RoofEstimate, estimate_roof
 from aerotraj.recon.surfaces import FrameSurfaces, SurfaceConfig, extract_surfaces
 
@@ -271,7 +271,7 @@ class ReconPipeline:
             # Pitched roofs: the cells' convex hull. Their outline does not run inside the walls the
             # way a flat roof's does (the regularized walls, moved out, came 0.04-0.05 m further
             # from the truth on the bench's gabled, pyramidal and gambrel flights).
-            poly = c.footprint if est.shape == "flat" else c.polygon.convex_hull
+            poly = regularize(c.polygon, self.tally.cell) if est.shape == "flat" else c.polygon.convex_hull
             fp = np.asarray(poly.exterior.coords)[:-1]
             holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors) if est.shape == "flat" else ()
             ridge = est.ridge_direction

@@ -275,7 +275,7 @@ def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg:
             break
         model, inl = segment_plane(pts[left], cfg.ground_threshold, cfg.ransac_iterations, rng, cfg.ransac_confidence)
         plane = _unit_up(model)
-        inl = left[np.asarray(inl, int)]
+        inl = left[inl]
         h = _height_above(plane, pts) if plane[2] > 1e-6 else np.zeros(n)
         if math.acos(min(1.0, plane[2])) <= cfg.ground_max_tilt and np.mean(h < -cfg.min_height) < 0.05 and np.dot(plane[:3], sensor_position) + plane[3] > 0:
             ground_plane = plane
@@ -306,7 +306,6 @@ def extract_surfaces(world_points: np.ndarray, sensor_position: np.ndarray, cfg:
         if len(left) < min_pts:
             break
         model, inl = segment_plane(pts[cand[left]], cfg.plane_threshold, cfg.ransac_iterations, rng, cfg.ransac_confidence)
-        inl = np.asarray(inl, int)
         if len(inl) < min_pts:
             break
         plane = _unit_up(model)
