@@ -194,7 +194,7 @@ def test_drift_detected_offline(tmp_path):
     assert "1 excessive" in _words(res.output)
     s = json.loads((tmp_path / "run" / "process.json").read_text())
     (event,) = [e for e in s["events"] if e["event"] == "excessive_drift"]
-    assert event["rmse"] > 6.0 and event["points_dropped"] > 0 and s["max_segment_rmse_m"] > 6.0
+    assert event["rmse"] > 6.0 and event["frames_dropped"] > 0 and s["max_segment_rmse_m"] > 6.0
     chunks = list(RrdReader(tmp_path / "v.rrd").stream())
     colours = [row for c in chunks if c.entity_path == "/world/drift_segments"
                for row in c.to_record_batch().column("LineStrips3D:colors").to_pylist() if row]

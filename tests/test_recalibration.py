@@ -62,9 +62,7 @@ def test_injected_drift_calls_the_drone_back_and_a_new_session_starts_at_the_ori
     assert DRIFT_FROM < t_fire < DRIFT_FROM + 30  # 0.5 m/s: past rho = 6 m within half a minute
     assert onset < t_fire
     drift = [e for e in pipe.events if e["event"] == "excessive_drift"]
-    assert len(drift) == 1 and drift[0]["points_dropped"] > 0
-    model = pipe.assembler.model()
-    assert len(model) > 10_000 and model.gps_time.max() <= onset  # frames after the onset are out
+    assert len(drift) == 1 and drift[0]["frames_dropped"] > 0
     # Frames from before the fault are centimetres from the truth. (Algorithm 1's onset, the start of
     # the first segment over rho, comes later than the fault: the alignment spreads the error.)
     truth = fl.trajectory()
@@ -86,10 +84,13 @@ def test_injected_drift_calls_the_drone_back_and_a_new_session_starts_at_the_ori
     assert len(session_1) == len(later)
     err_b = [np.linalg.norm(p[:3, 3] - truth_b.positions[np.searchsorted(truth_b.t, t - t_b - 1e-6)]) for t, p in session_1]
     assert err_b[0] < 0.15 and max(err_b) < 0.25
+    summary = pipe.finish()  # the model is assembled from the refined poses at the end
+    assert summary["sessions"] == 2 and summary["odometry"]["sessions"] == 2
+    assert [r["session"] for r in summary["refine"]] == [0, 1]
     model = pipe.assembler.model()
     assert set(np.unique(model.session)) == {0, 1}
-    summary = pipe.finish()
-    assert summary["sessions"] == 2 and summary["odometry"]["sessions"] == 2
+    first = model.session == 0
+    assert first.sum() > 10_000 and model.gps_time[first].max() <= onset  # session 0's frames after the onset are out
 
 
 def test_a_clean_flight_does_not_fire(flight_a, tmp_path):

@@ -3,11 +3,14 @@
 `ReconstructionPipeline` (model collection): decode -> LiDAR-inertial odometry -> drift detection
 against GPS (Algorithm 1) -> recalibration command -> model assembly; `finish` writes the model
 (LAZ with the mission's CRS, PLY), the SLAM trajectory and the drift history to the session
-folder. Positioning can also be `gps` (the paper's GPS-only baseline) or `fused`: the odometry,
-gravity, GPS (with its bias) and the origin loop closures in an iSAM2 pose graph
-(aerotraj.slam.posegraph). Fused mode keeps each frame in its sensor frame (model.FrameStore,
-a spill file) and assembles the model at `finish` from the smoothed poses: a loop closure at the
-origin corrects a whole session after the fact, which poses fixed at arrival could not follow.
+folder. With `slam` positioning (the default) each session's poses are refined at `finish` by a
+keyframe pose graph with loop edges between the views of the same walls (aerotraj.slam.refine);
+drift detection runs on the online poses, as the drone needs it. Positioning can also be `gps`
+(the paper's GPS-only baseline) or `fused`: the odometry, gravity, GPS (with its bias) and the
+origin loop closures in an iSAM2 pose graph (aerotraj.slam.posegraph). Refined and fused modes
+keep each frame in its sensor frame (model.FrameStore, a spill file) and assemble the model at
+`finish` from the final poses: a loop corrects poses after the fact, which poses fixed at
+arrival could not follow.
 Bad input (non-finite or backward times and seqs, NaN points, a bad mount, GPS outages and jumps)
 is skipped and counted (`skipped`, events, log warnings); no NaN reaches the model.
 
@@ -34,6 +37,7 @@ from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.slam.drift import DriftConfig
 from aerotraj.slam.odometry import OdometryConfig
 from aerotraj.slam.posegraph import PoseGraphConfig
+from aerotraj.slam.refine import RefineConfig
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +46,9 @@ class DriftInjection(BaseModel):
     """An odometry fault for tests and benchmarks: from `start_t` on, the odometry's output pose of
     the listed SLAM sessions is turned by `yaw_rate` (rad/s, about where it was at `start_t`) and
     moved by `velocity` (m/s), growing with time, as a drifting odometry's would be. The odometry
-    itself runs unchanged; everything downstream (drift detection, pose graph, model) sees it."""
+    itself runs unchanged; everything downstream (drift detection, pose graph, model) sees it. The
+    refinement re-estimates the odometry's own keyframes, so its correction leaves the injected
+    error in."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -64,6 +70,7 @@ class PipelineConfig(BaseModel):
     write_model: bool = True
     epsg: int | None = None  # model CRS; default: the origin's UTM zone
     posegraph: PoseGraphConfig = Field(default_factory=PoseGraphConfig)
+    refine: RefineConfig = Field(default_factory=RefineConfig)
     closure_radius_m: float = Field(10.0, gt=0, description="fused: a session's last frame this close to the take-off point is relocalised as a loop closure")
     inject_drift: DriftInjection | None = Field(None, description="tests and benchmarks: a growing odometry error")
     rerun: str | None = None  # live view (aerotraj.viz.view_target): "spawn", a viewer URL or FILE.rrd ({session} = session folder)
@@ -121,7 +128,9 @@ class ReconstructionPipeline:
             from aerotraj.slam.posegraph import PoseGraph
 
             self.graph = PoseGraph(self.config.posegraph)
-        self.store = FrameStore(self.dir / "frames.spill") if fused else None
+        self._refining = self.config.positioning == "slam" and self.config.refine.enabled
+        self._keyframes: dict[int, list] = {}  # refining: session -> its odometry keyframes
+        self.store = FrameStore(self.dir / "frames.spill") if fused or self._refining else None
         self._dropped_after: dict[int, float] = {}  # fused: session -> drift onset (frames after it stay out)
         self._anchor: np.ndarray | None = None  # the next session's known start pose
         self._session_end: tuple[int, Frame] | None = None  # (graph index, frame) of the session's latest frame
@@ -169,6 +178,7 @@ class ReconstructionPipeline:
         if self.odometry is None:
             self.odometry = Odometry(self.config.odometry, start_pose=start)
         else:
+            self._keep_keyframes()
             self.odometry.start_session(start)
         self.slam_session, self.detector, self.drifted_from = index, self._new_detector(), None
 
@@ -311,7 +321,7 @@ class ReconstructionPipeline:
             near = np.einsum("ij,ij->i", frame.points, frame.points) <= self.config.model_max_range**2
             intensity = None if frame.intensity is None else frame.intensity[near]
             if self.store is not None:
-                self.store.add(len(self.graph) - 1, frame.points[near], index, t, intensity)
+                self.store.add(len(self.poses) - 1, frame.points[near], index, t, intensity)
             else:
                 self.assembler.add(frame.points[near], pose, session=index, t=t, intensity=intensity)
         out.update(self._check_drift(frame, pose))
@@ -338,33 +348,59 @@ class ReconstructionPipeline:
         self.drifted_from = onset
         if self.store is not None:
             self._dropped_after[self.slam_session] = onset
-            dropped = sum(1 for _, s, ft, _, _ in self.store._index if s == self.slam_session and ft > onset)
         else:
-            dropped = self.assembler.drop_session_after(self.slam_session, onset)
+            self.assembler.drop_session_after(self.slam_session, onset)
+        dropped = sum(1 for ft, s, _ in self.poses if s == self.slam_session and ft > onset)
         self.events.append({"t": frame.t, "event": "excessive_drift", "session": self.slam_session, "onset_t": onset, "rmse": worst,
-                            ("frames_dropped" if self.store is not None else "points_dropped"): dropped})
+                            "frames_dropped": dropped})
         result = {"drift": {"max_segment_rmse": worst, "excessive": True}}
         if self.config.recalibrate:
             result["command"] = {"cmd": "return_to_origin", "reason": f"segment RMSE {worst:.2f} m > {self.config.drift.rho_m:g} m", "last_good_t": onset}
         return result
 
-    def _assemble_fused(self) -> None:
-        """Close the last session at the origin, then place every kept frame by its smoothed pose."""
-        self._close_at_origin()
-        smoothed = self.graph.poses()
+    def _keep_keyframes(self) -> None:
+        if self._refining and self.odometry is not None:
+            self._keyframes[self.slam_session] = self.odometry.keyframes
+
+    def _final_poses(self) -> list[dict]:
+        """Fused: close the last session at the origin and take the smoothed poses. Refining: each
+        session's poses moved by its refined keyframes. Returns what the refinement did, per session."""
+        if self.graph is not None:
+            self._close_at_origin()
+            self.poses = [(float(t), int(s), P) for t, s, P in zip(self.graph.times, self.graph.sessions, self.graph.poses())]
+            return []
+        from aerotraj.slam.refine import correct_poses, refine_keyframes
+
+        self._keep_keyframes()
+        t = np.array([p[0] for p in self.poses])
+        sessions = np.array([p[1] for p in self.poses])
+        poses = np.array([p[2] for p in self.poses]).reshape(-1, 4, 4)
+        done = []
+        for session, keyframes in self._keyframes.items():
+            result = refine_keyframes(keyframes, self.config.refine)
+            mine = sessions == session
+            before = np.array([k.pose for k in keyframes]).reshape(-1, 4, 4)
+            poses[mine] = correct_poses(t[mine], poses[mine], [k.t for k in keyframes], before, result.poses)
+            done.append({"session": session, **result.summary()})
+        self.poses = [(float(a), int(b), P) for a, b, P in zip(t, sessions, poses)]
+        return done
+
+    def _assemble_stored(self) -> None:
+        """Place every kept frame by its final pose."""
         for key, session, t, points, intensity in self.store.frames():
             if t > self._dropped_after.get(session, np.inf):
                 continue
-            self.assembler.add(points, smoothed[key], session=session, t=t, intensity=intensity)
-        self.poses = [(float(t), int(s), P) for t, s, P in zip(self.graph.times, self.graph.sessions, smoothed)]
+            self.assembler.add(points, self.poses[key][2], session=session, t=t, intensity=intensity)
         self.store.close()
 
     def finish(self) -> dict:
         from aerotraj.model.io import write_laz, write_ply
 
+        refined = []
         if self.store is not None:
             odometry = self.odometry.trajectory if self.odometry else None
-            self._assemble_fused()
+            refined = self._final_poses()
+            self._assemble_stored()
             if odometry is not None and len(odometry):
                 np.save(self.dir / "odometry_trajectory.npy", np.column_stack([odometry.t, odometry.poses[:, :3, :].reshape(-1, 12)]))
         model = self.assembler.model()
@@ -372,6 +408,8 @@ class ReconstructionPipeline:
             self.view.finish_pipeline(model)
         summary = {"points": len(model), "events": self.events, "sessions": self.slam_session + 1, "skipped": self.skipped,
                    "odometry": self.odometry.summary() if self.odometry else {}}
+        if self._refining:
+            summary["refine"] = refined
         if self.graph is not None:
             summary["posegraph"] = {k: v for k, v in self.graph.summary().items() if k != "config"}
         if self.config.write_model and len(model):

@@ -89,6 +89,8 @@ frame-to-frame GICP drifts by ~16 % (issue 5). What this module adds:
   with the registration as the measurement.
 * **Sessions**: `start_session(pose)` drops the map and restarts from a known pose (the origin at
   recalibration); the trajectory keeps every session, `session_ids` says which pose is whose.
+  `keyframes` are the current session's insertions (time, pose, downsampled cloud as float32),
+  what aerotraj.slam.refine builds its pose graph from when the session ends.
 * **Bad input** never reaches the estimate: frames with a non-finite or non-increasing time are
   skipped (logged, counted in `stats`, not in the trajectory), NaN/inf points are dropped, a frame
   with too few points or a registration that fails its checks falls back to the motion prior. The
@@ -110,6 +112,7 @@ from scipy.spatial.transform import Rotation
 
 from aerotraj.errors import InputError
 from aerotraj.frame import Frame
+from aerotraj.slam.refine import Keyframe
 from aerotraj.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -213,6 +216,7 @@ class Odometry:
         self._pose = pose.copy()
         self._velocity = np.zeros(3) if velocity is None else np.asarray(velocity, float).reshape(3)
         self._last_keyframe_pose: np.ndarray | None = None
+        self._keyframes: list[Keyframe] = []
         self._target = None
         self._source = None  # this frame's registration cloud (with covariances), reused for the map
         self._fresh_session = True
@@ -230,6 +234,11 @@ class Odometry:
         if not self._t:
             return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
         return Trajectory(np.array(self._t), np.array(self._poses))
+
+    @property
+    def keyframes(self) -> list[Keyframe]:
+        """The current session's keyframes, in the order they entered the map."""
+        return list(self._keyframes)
 
     @property
     def session_ids(self) -> np.ndarray:
@@ -278,7 +287,7 @@ class Odometry:
         self._pose, self._velocity, self._last_t = pose, velocity, t
         if self._fresh_session or self._is_keyframe(pose):
             if usable >= self.config.min_points:
-                self._add_keyframe(near, far, pose)
+                self._add_keyframe(near, far, pose, t)
         self._fresh_session = False
         self._t.append(t)
         self._poses.append(pose.copy())
@@ -416,12 +425,14 @@ class Odometry:
             self._source = cloud
         return self._source
 
-    def _add_keyframe(self, near: np.ndarray, far: np.ndarray, pose: np.ndarray) -> None:
+    def _add_keyframe(self, near: np.ndarray, far: np.ndarray, pose: np.ndarray, t: float) -> None:
         if self._target is None:
             self._target = self._sg.GaussianVoxelMap(self.config.map_voxel_resolution)
             self._target.set_lru(horizon=self.config.map_horizon, clear_cycle=10)
-        self._target.insert(self._source_cloud(near, far), pose)
+        cloud = self._source_cloud(near, far)
+        self._target.insert(cloud, pose)
         self._last_keyframe_pose = pose.copy()
+        self._keyframes.append(Keyframe(t, pose.copy(), np.asarray(cloud.points())[:, :3].astype(np.float32)))
 
     def summary(self) -> dict:
         return {"config": json.loads(self.config.model_dump_json()), "sessions": self._session + 1, **self.stats}

@@ -1,0 +1,197 @@
+"""Session refinement: a keyframe pose graph with scan-to-submap loop edges, solved when the session ends.
+
+Why: the odometry (aerotraj.slam.odometry) is a filter. Each frame registers to the map of what
+came before it, so an error made at a corner, or over a flat roof where the scan does not fix the
+horizontal position, stays in the map and in every pose after it, until the drone sees its start
+again. The error is then snapped out in a few frames, and everything flown before is left where
+it was. On the full-size evaluation flights that is 0.10-0.27 m RMSE per session, and it is the
+whole gap to the 0.08 / 0.05 m accuracy goal: the same frames at their true poses give 0.027 m.
+
+The sides tour sees every wall again, a strip or a wall later, and the roof tour sees the roof
+and the ground it saw on the way in. Here those views become constraints between keyframes, in
+both directions of time, so what the drone saw later corrects what it flew before:
+
+* **Nodes**: the odometry's keyframes (one every 2 m or 0.05 rad), at their online poses. The
+  first is held at the session's known start (the take-off pad or the relocalised origin).
+* **Odometry edges**: the relative pose between consecutive keyframes, tight
+  (`odometry_sigma_*`): the filter's step from one keyframe to the next is good to about a
+  centimetre. Its error is in what the step is anchored to, not in the step itself. Looser edges
+  (0.05 m / 0.005 rad) let the loops bend the sides tour: 0.107 m RMSE there vs 0.038 m.
+* **Loop edges**: each keyframe is registered (small_gicp VGICP) against the submap of up to
+  `loop_candidates` earlier keyframes, each at least `loop_min_gap_s` away in time and
+  `loop_radius` in space, spread in time. A submap is that keyframe with its
+  `submap_keyframes` neighbours on each side. The edge is the registered relative pose, with
+  information `information_scale` times the registration's Hessian, so a flat roof constrains
+  only height and tilt. A Cauchy kernel keeps a wrong match from pulling the graph. A
+  registration that matches too little, or moves too far, is not an edge.
+* **Iterations**: the loops are registered again from the optimised poses (`iterations` times).
+  The first pass matches from poses that are a few decimetres off.
+* **Every frame** then gets the correction of its two neighbouring keyframes,
+  interpolated in time (`correct_poses`).
+
+Measured on the full-size evaluation flights (frames cached from the mission's streams, odometry
+as in the cloud; pose RMSE and model accuracy / completeness in m): tall-rect 0.176 -> 0.085,
+0.078 / 0.066 -> 0.044 / 0.036; pentagon 0.155 -> 0.051, 0.104 / 0.091 -> 0.048 / 0.037. The
+sweep on tall-rect, loop radius / candidates / submap / iterations: 20 / 3 / 2 / 1 gave
+0.069 / 0.058, 40 / 5 / 2 / 1 0.053 / 0.044, 40 / 5 / 5 / 3 0.047 / 0.038, 60 / 8 / 5 / 3 0.044 /
+0.036 (the default). Information scale 0.005 (vs 0.02): 0.073 / 0.062. Cost: about 8 ms per loop
+registration, five per keyframe on these flights, per iteration.
+
+Written here because no library has it: small_gicp registers and gtsam optimises (Levenberg-
+Marquardt over Pose3 BetweenFactors). What is left is the keyframe bookkeeping and choosing the
+loops, which is the LiDAR-SLAM back end (as in LIO-SAM or hdl_graph_slam) for a drone that
+circles one building.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation, Slerp
+
+from aerotraj.errors import require
+
+log = logging.getLogger(__name__)
+
+
+class RefineConfig(BaseModel):
+    """Keyframe pose graph settings; metres, radians, seconds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="refine each SLAM session's poses when it ends (slam positioning)")
+    loop_min_gap_s: float = Field(20.0, gt=0, description="a loop joins keyframes at least this far apart in time (nearer ones are the odometry's own map)")
+    loop_radius: float = Field(60.0, gt=0, description="and at most this far apart in space: the scan reaches 60 m, so keyframes this far apart see the same building")
+    loop_candidates: int = Field(8, ge=1, description="loop edges per keyframe, at most; the candidates are spread at least `loop_min_gap_s` apart in time")
+    submap_keyframes: int = Field(5, ge=0, description="a loop's target is the candidate keyframe with this many neighbours on each side")
+    map_voxel_resolution: float = Field(1.0, gt=0, description="voxel of the submaps' Gaussians (VGICP), as the odometry's map")
+    max_correspondence_distance: float = Field(1.0, gt=0)
+    num_neighbors: int = Field(10, ge=5, description="neighbours for the keyframe clouds' covariances, as the odometry's")
+    information_scale: float = Field(0.02, gt=0, description="scale from small_gicp's Hessian to a loop edge's information, as the odometry's")
+    min_inlier_fraction: float = Field(0.3, gt=0, le=1, description="a loop registration matching less of the keyframe is not an edge")
+    max_correction: float = Field(1.0, gt=0, description="a loop registration moving the keyframe further than this (m) is not an edge")
+    odometry_sigma_translation: float = Field(0.02, gt=0, description="sigma of the step between consecutive keyframes (m)")
+    odometry_sigma_rotation: float = Field(0.002, gt=0, description="rad")
+    cauchy_k: float = Field(1.0, gt=0, description="Cauchy kernel width on loop edges, in sigmas")
+    iterations: int = Field(3, ge=1, description="loop registrations and optimisations, each from the poses the last one found")
+
+
+@dataclass
+class Keyframe:
+    """A keyframe as the odometry inserted it: time, world <- sensor pose, registration cloud (sensor frame)."""
+
+    t: float
+    pose: np.ndarray  # (4, 4)
+    points: np.ndarray  # (n, 3) float32, the downsampled cloud the odometry registered
+
+
+@dataclass
+class RefineResult:
+    poses: np.ndarray  # (n, 4, 4) refined keyframe poses
+    loops: int  # loop edges in the last iteration
+    tried: int  # loop registrations in the last iteration
+    seconds: float
+
+    def summary(self) -> dict:
+        return {"keyframes": len(self.poses), "loop_edges": self.loops, "loop_registrations": self.tried, "seconds": round(self.seconds, 2)}
+
+
+def _clouds(keyframes: list[Keyframe], config: RefineConfig):
+    import small_gicp as sg
+
+    clouds = []
+    for k in keyframes:
+        c = sg.PointCloud(np.asarray(k.points, np.float64))
+        sg.estimate_covariances(c, sg.KdTree(c, num_threads=1), num_neighbors=config.num_neighbors, num_threads=1)
+        clouds.append(c)
+    return clouds
+
+
+def _loop_targets(times: np.ndarray, positions: np.ndarray, i: int, config: RefineConfig) -> list[int]:
+    """Earlier keyframes keyframe `i` is registered against: nearest first, spread in time."""
+    d = np.linalg.norm(positions[:i] - positions[i], axis=1)
+    ok = np.flatnonzero((times[i] - times[:i] > config.loop_min_gap_s) & (d < config.loop_radius))
+    picks: list[int] = []
+    for j in ok[np.argsort(d[ok], kind="stable")]:
+        if all(abs(times[j] - times[p]) > config.loop_min_gap_s for p in picks):
+            picks.append(int(j))
+            if len(picks) == config.loop_candidates:
+                break
+    return picks
+
+
+def _optimise(poses: np.ndarray, times: np.ndarray, clouds, config: RefineConfig) -> tuple[np.ndarray, int, int]:
+    import gtsam
+    import small_gicp as sg
+
+    n = len(poses)
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for k in range(n):
+        initial.insert(k, gtsam.Pose3(poses[k]))
+    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+    step = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.odometry_sigma_rotation] * 3 + [config.odometry_sigma_translation] * 3))
+    for k in range(n - 1):
+        graph.add(gtsam.BetweenFactorPose3(k, k + 1, gtsam.Pose3(np.linalg.inv(poses[k]) @ poses[k + 1]), step))
+    kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(config.cauchy_k)
+    submaps: dict[int, object] = {}
+    loops = tried = 0
+    for i in range(n):
+        for j in _loop_targets(times, poses[:, :3, 3], i, config):
+            if j not in submaps:
+                submaps[j] = sg.GaussianVoxelMap(config.map_voxel_resolution)
+                for m in range(max(0, j - config.submap_keyframes), min(n, j + config.submap_keyframes + 1)):
+                    submaps[j].insert(clouds[m], poses[m])
+            tried += 1
+            r = sg.align(submaps[j], clouds[i], init_T_target_source=poses[i], max_correspondence_distance=config.max_correspondence_distance,
+                         num_threads=1, max_iterations=20)
+            T, H = np.asarray(r.T_target_source), np.asarray(r.H)
+            if (not (np.isfinite(T).all() and np.isfinite(H).all()) or r.num_inliers < config.min_inlier_fraction * clouds[i].size()
+                    or np.linalg.norm(T[:3, 3] - poses[i][:3, 3]) > config.max_correction):
+                continue
+            # small_gicp's H is over T exp(delta), delta = [rotation, translation]: gtsam's Pose3 tangent.
+            information = config.information_scale * 0.5 * (H + H.T) + 1e-6 * np.eye(6)
+            noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Information(information))
+            graph.add(gtsam.BetweenFactorPose3(j, i, gtsam.Pose3(np.linalg.inv(poses[j]) @ T), noise))
+            loops += 1
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
+    return np.array([result.atPose3(k).matrix() for k in range(n)]), loops, tried
+
+
+def refine_keyframes(keyframes: list[Keyframe], config: RefineConfig | None = None) -> RefineResult:
+    """The keyframes' poses re-estimated with loop edges between them; the first one stays put."""
+    config = config or RefineConfig()
+    t0 = time.perf_counter()
+    poses = np.array([k.pose for k in keyframes], dtype=float).reshape(-1, 4, 4)
+    times = np.array([k.t for k in keyframes], dtype=float)
+    require(bool(np.all(np.diff(times) > 0)), "keyframes", "times", "must increase")
+    if len(keyframes) < 2:
+        return RefineResult(poses, 0, 0, time.perf_counter() - t0)
+    clouds = _clouds(keyframes, config)
+    loops = tried = 0
+    for it in range(config.iterations):
+        poses, loops, tried = _optimise(poses, times, clouds, config)
+        log.info("refine: iteration %d of %d, %d keyframes, %d of %d loop registrations kept", it + 1, config.iterations, len(poses), loops, tried)
+    return RefineResult(poses, loops, tried, time.perf_counter() - t0)
+
+
+def correct_poses(times: np.ndarray, poses: np.ndarray, key_times: np.ndarray, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Move each pose by its neighbouring keyframes' correction (world frame, after @ before^-1),
+    interpolated in time (rotation by slerp); poses before the first keyframe or after the last
+    take that keyframe's correction."""
+    times, poses = np.asarray(times, float), np.asarray(poses, float).reshape(-1, 4, 4)
+    key_times = np.asarray(key_times, float)
+    if not len(key_times) or not len(times):
+        return poses.copy()
+    C = np.einsum("nij,njk->nik", after, np.linalg.inv(before))
+    clipped = np.clip(times, key_times[0], key_times[-1])
+    correction = np.tile(np.eye(4), (len(times), 1, 1))
+    if len(key_times) == 1:
+        correction[:] = C[0]
+    else:
+        correction[:, :3, :3] = Slerp(key_times, Rotation.from_matrix(C[:, :3, :3]))(clipped).as_matrix()
+        correction[:, :3, 3] = np.column_stack([np.interp(clipped, key_times, C[:, a, 3]) for a in range(3)])
+    return np.einsum("nij,njk->nik", correction, poses)

@@ -1,0 +1,114 @@
+"""Session refinement (aerotraj.slam.refine): loop edges between keyframes undo a drift; poses follow.
+
+The keyframes are simulated OS1-64 scans, 2 m apart, from 70 s of the stand-in loop around
+small-rect (a wall, a corner, the next wall), at their true poses. Drift is then laid on the
+poses, as the odometry's error grows: a yaw and a shift growing with the distance flown.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from aerotraj.errors import InputError
+from aerotraj.slam.refine import Keyframe, RefineConfig, correct_poses, refine_keyframes
+
+
+@pytest.fixture(scope="module")
+def keyframes():
+    import small_gicp as sg
+
+    from aerotraj.lidar import preset
+    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.slam.bench_odometry import loop_plan
+    from aerotraj.world.presets import scene_preset
+
+    world = scene_preset("small-rect")
+    flight = fly(world, loop_plan(world, lead_in=6.0), preset("ouster-os1-64"), seed=3, config=SimConfig(duration=70.0, nthreads=1))
+    out, last = [], None
+    for _, f in flight.strided(5):
+        p = f.pose_true[:3, 3]
+        if last is None or np.linalg.norm(p - last) >= 2.0:
+            r = np.linalg.norm(f.points, axis=1)
+            cloud = sg.voxelgrid_sampling(f.points[(r > 1.0) & (r < 100.0)], 0.6).points()[:, :3]
+            out.append(Keyframe(f.t, f.pose_true.copy(), cloud.astype(np.float32)))
+            last = p
+    return out
+
+
+def _drifted(keyframes, yaw_per_m=2e-4, shift_per_m=(0.005, 0.0025, 0.001)):
+    poses = np.array([k.pose for k in keyframes])
+    flown = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1))])
+    start = poses[0, :3, 3]
+    out = []
+    for k, s in zip(keyframes, flown):
+        D = np.eye(4)
+        D[:3, :3] = Rotation.from_rotvec([0.0, 0.0, yaw_per_m * s]).as_matrix()
+        D[:3, 3] = start - D[:3, :3] @ start + np.asarray(shift_per_m) * s
+        out.append(Keyframe(k.t, D @ k.pose, k.points))
+    return out
+
+
+def _rmse(poses, keyframes) -> float:
+    truth = np.array([k.pose for k in keyframes])
+    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
+
+
+def test_loops_undo_a_growing_drift(keyframes):
+    assert len(keyframes) >= 25  # 70 s at 1 m/s, one every 2 m
+    drifted = _drifted(keyframes)
+    before = _rmse(np.array([k.pose for k in drifted]), keyframes)
+    result = refine_keyframes(drifted, RefineConfig())
+    after = _rmse(result.poses, keyframes)
+    assert before > 0.15  # the drift is real: decimetres by the end
+    assert after < 0.05 and after < before / 4, (before, after)
+    assert result.loops >= len(keyframes)  # every keyframe after the first 20 s has loops
+    np.testing.assert_allclose(result.poses[0], drifted[0].pose, atol=1e-3)  # the known start stays
+    # Orientation too: the drifted yaw (0.012 rad at the end) comes out within a few mrad.
+    R = np.einsum("nji,njk->nik", np.array([k.pose for k in keyframes])[:, :3, :3], result.poses[:, :3, :3])
+    assert np.abs(Rotation.from_matrix(R).as_rotvec()).max() < 0.004
+
+
+def test_true_poses_stay_put(keyframes):
+    result = refine_keyframes(keyframes, RefineConfig(iterations=1))
+    assert _rmse(result.poses, keyframes) < 0.02
+
+
+def test_no_loops_within_the_gap(keyframes):
+    """Keyframes nearer in time than the gap are the odometry's own map: no edges, nothing moves."""
+    config = RefineConfig(loop_min_gap_s=1e3, iterations=1)
+    drifted = _drifted(keyframes)
+    result = refine_keyframes(drifted, config)
+    assert result.loops == result.tried == 0
+    np.testing.assert_allclose(result.poses, np.array([k.pose for k in drifted]), atol=1e-6)
+
+
+def test_keyframe_times_must_increase(keyframes):
+    with pytest.raises(InputError, match="keyframes"):
+        refine_keyframes([keyframes[1], keyframes[0]])
+
+
+def test_frames_follow_their_keyframes():
+    """Between keyframes the correction is interpolated in time; outside, the nearest one holds."""
+    before = np.tile(np.eye(4), (2, 1, 1))
+    after = before.copy()
+    after[1, :3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.2]).as_matrix()
+    after[1, :3, 3] = [1.0, 0.0, 0.0]
+    frames = np.tile(np.eye(4), (4, 1, 1))
+    frames[:, :3, 3] = [[5.0, 0.0, 0.0]] * 4
+    out = correct_poses([-1.0, 0.0, 5.0, 20.0], frames, [0.0, 10.0], before, after)
+    np.testing.assert_allclose(out[0], frames[0])  # before the first keyframe: its correction (none)
+    np.testing.assert_allclose(out[1], frames[1])
+    half = Rotation.from_rotvec([0.0, 0.0, 0.1]).as_matrix()
+    np.testing.assert_allclose(out[2, :3, :3], half, atol=1e-12)
+    np.testing.assert_allclose(out[2, :3, 3], half @ [5.0, 0.0, 0.0] + [0.5, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out[3], after[1] @ frames[3], atol=1e-12)  # after the last: its correction
+    np.testing.assert_allclose(correct_poses([1.0], frames[:1], [], before[:0], after[:0]), frames[:1])
+
+
+def test_config_round_trips_through_json():
+    c = RefineConfig(loop_radius=40.0, iterations=2)
+    assert RefineConfig.model_validate_json(c.model_dump_json()) == c
+    with pytest.raises(ValueError, match="loop_radius"):
+        RefineConfig(loop_radius=-1.0)
