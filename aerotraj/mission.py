@@ -42,6 +42,7 @@ class MissionConfig(BaseModel):
     recon: bool = True  # False: plan on the scene's true buildings
     recalibrate: bool = True
     positioning: Literal["slam", "gps", "fused"] = "slam"
+    refine: bool = Field(True, description="slam positioning: the cloud refines each SLAM session's poses when it ends (keyframe pose graph with loop edges, aerotraj.slam.refine) before assembling the model")
     max_recalibrations: int = Field(3, ge=0)
     max_cloud_lag_frames: int = Field(2, ge=1)
     lte: bool = False
@@ -181,6 +182,8 @@ class Mission:
              "positioning": self.config.positioning}
         if self.config.drift_rho_m is not None:
             m["drift"] = {"rho_m": self.config.drift_rho_m}
+        if not self.config.refine:
+            m["refine"] = {"enabled": False}
         return m
 
     def _service_settings(self) -> dict:
@@ -263,7 +266,10 @@ class Mission:
                 plan = plan_remaining(run, remaining, cfg)
                 if plan is not None:
                     result.plans.append(plan)
+            # The cloud refines each SLAM session and assembles the model now: a minute at full size.
+            self.progress(f"refine + model {building.name}", 0, 1)
             result.summary = client.finish(self.seq - 1, timeout=1800)
+            self.progress(f"refine + model {building.name}", 1, 1)
         finally:
             client.close()
         if "error" in result.summary:

@@ -386,8 +386,9 @@ def test_service_session_logs_to_rerun(running, frames, tmp_path):
     chunks = list(RrdReader(path).stream())
     assert {"/world/drone", "/world/drone/lidar", "/world/gps", "/world/model", "/drift/segment_rmse"} <= {c.entity_path for c in chunks}
     moves = [row for c in chunks if c.entity_path == "/world/drone" for row in c.to_record_batch().column("Transform3D:translation").to_pylist()]
-    traj = np.load(summary["trajectory"])
-    np.testing.assert_allclose(np.array(moves).reshape(-1, 3), traj[:, 2:].reshape(-1, 3, 4)[:, :, 3])
+    # The view shows the poses as they arrived: the odometry's, before the session's refinement.
+    online = np.load(Path(summary["trajectory"]).with_name("odometry_trajectory.npy"))
+    np.testing.assert_allclose(np.array(moves).reshape(-1, 3), online[:, 1:].reshape(-1, 3, 4)[:, :, 3])
 
 
 def test_a_drone_cannot_choose_where_the_server_writes_its_view(running, frames, tmp_path):

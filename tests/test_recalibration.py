@@ -102,3 +102,16 @@ def test_a_clean_flight_does_not_fire(flight_a, tmp_path):
     worst = max(d["max_segment_rmse"] for d in pipe.drift_history)
     assert 0 < worst < pipe.config.drift.rho_m  # checks ran, with segments to judge
 
+
+
+def test_refinement_can_be_turned_off(flight_a, tmp_path):
+    """Without refinement the model grows as frames arrive, from the online poses, and no frames are kept."""
+    scene, fl, messages = flight_a
+    pipe = ReconstructionPipeline(tmp_path, _config(scene, refine={"enabled": False}))
+    for m in messages[:40]:
+        pipe.process(m)
+    assert len(pipe.assembler.model()) > 10_000
+    online = [p.copy() for _, _, p in pipe.poses]
+    summary = pipe.finish()
+    assert "refine" not in summary and not (tmp_path / "frames.spill").exists()
+    np.testing.assert_array_equal(np.array([p for _, _, p in pipe.poses]), np.array(online))

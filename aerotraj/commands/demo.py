@@ -23,6 +23,7 @@ def register(app: typer.Typer) -> None:
         stride: int = typer.Option(4, "--stride", help="stream every k-th LiDAR frame (compute budget; 1 = all)"),
         recon: bool = typer.Option(True, "--recon/--no-recon", help="discover the buildings with a recon flight (else use the scene's)"),
         recalibrate: bool = typer.Option(True, "--recalibrate/--no-recalibrate"),
+        refine: bool = typer.Option(True, "--refine/--no-refine", help="refine each SLAM session's poses at its end (loop edges between keyframes)"),
         lte: bool = typer.Option(False, "--lte", help="emulate an LTE uplink (3.8 Mbps, 50 ms)"),
         seed: int = typer.Option(0, "--seed"),
         workers: int = typer.Option(1, "--workers", min=1, help="buildings reconstructed at once (Ray tasks); one drone still flies them in turn"),
@@ -44,7 +45,7 @@ def register(app: typer.Typer) -> None:
         from aerotraj.viz import check_target, per_session
 
         config = MissionConfig(lidar=lidar, density=density, distance=distance, speed=speed, profile=profile,
-                               frame_stride=stride, recon=recon, recalibrate=recalibrate, lte=lte, seed=seed, workers=workers,
+                               frame_stride=stride, recon=recon, recalibrate=recalibrate, refine=refine, lte=lte, seed=seed, workers=workers,
                                rerun=None if rerun is None else per_session(check_target(rerun)))
         console = Console()
         console.print(f"[bold]aerotraj demo[/]: {the_scene.name}, {len(the_scene.buildings)} buildings, {lidar}, "

@@ -5,7 +5,9 @@ from its walls (`aerotraj.sim.flight.standin_plan`: take-off, the loop, 1 m/s) w
 spin axis is vertical (the sides tour's mount), 200 Hz IMU and GPS with its bias. Three estimators
 fly it frame by frame: `aerotraj.slam.odometry.Odometry` (ours), unmodified KISS-ICP and GPS-only
 (`aerotraj.slam.baselines`). Figures: ms/frame on one core (goal <= 33 ms, the paper's per-frame
-reconstruction time) and drift in % of distance flown (goal <= 1 %).
+reconstruction time) and drift in % of distance flown (goal <= 1 %). `aerotraj_lio_refined` is
+ours after the session's keyframe pose graph (aerotraj.slam.refine), as the cloud assembles the
+model: its figures, and the refinement's keyframes, loop edges and seconds.
 """
 
 from __future__ import annotations
@@ -112,6 +114,7 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     from aerotraj.sim.flight import SimConfig, fly
     from aerotraj.slam.baselines import GpsOdometry, KissIcpOdometry
     from aerotraj.slam.odometry import Odometry, OdometryConfig
+    from aerotraj.slam.refine import correct_poses, refine_keyframes
     from aerotraj.world.presets import scene_preset
 
     world = scene_preset("small-rect")
@@ -129,6 +132,11 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     # Ours on KISS-ICP's stretch, from the trajectory it already has.
     n = results["kiss_icp_unmodified"]["frames"]
     results[f"aerotraj_lio_first_{kiss_duration:g}s"] = drift_figures(estimators["aerotraj_lio"].trajectory.select(slice(0, n)), truth)
+    odometry = estimators["aerotraj_lio"]
+    keyframes, online = odometry.keyframes, odometry.trajectory
+    refined = refine_keyframes(keyframes)
+    poses = correct_poses(online.t, online.poses, [k.t for k in keyframes], np.array([k.pose for k in keyframes]), refined.poses)
+    results["aerotraj_lio_refined"] = {**drift_figures(Trajectory(online.t, poses), truth), "refine": refined.summary()}
     ours = results["aerotraj_lio"]
     return {
         "flight": {
