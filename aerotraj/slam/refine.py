@@ -4,7 +4,7 @@ Why: the odometry (aerotraj.slam.odometry) is a filter. Each frame registers to 
 came before it, so an error made at a corner, or over a flat roof where the scan does not fix the
 horizontal position, stays in the map and in every pose after it, until the drone sees its start
 again. The error is then snapped out in a few frames, and everything flown before is left where
-it was. On the full-size evaluation flights that is 0.10-0.27 m RMSE per session, and it is the
+it was. On the full-size evaluation flights that is 0.06-0.27 m RMSE per session, and it is the
 whole gap to the 0.08 / 0.05 m accuracy goal: the same frames at their true poses give 0.027 m.
 
 The sides tour sees every wall again, a strip or a wall later, and the roof tour sees the roof
@@ -29,13 +29,19 @@ both directions of time, so what the drone saw later corrects what it flew befor
 * **Every frame** then gets the correction of its two neighbouring keyframes,
   interpolated in time (`correct_poses`).
 
-Measured on the full-size evaluation flights (frames cached from the mission's streams, odometry
-as in the cloud; pose RMSE and model accuracy / completeness in m): tall-rect 0.176 -> 0.085,
-0.078 / 0.066 -> 0.044 / 0.036; pentagon 0.155 -> 0.051, 0.104 / 0.091 -> 0.048 / 0.037. The
-sweep on tall-rect, loop radius / candidates / submap / iterations: 20 / 3 / 2 / 1 gave
-0.069 / 0.058, 40 / 5 / 2 / 1 0.053 / 0.044, 40 / 5 / 5 / 3 0.047 / 0.038, 60 / 8 / 5 / 3 0.044 /
-0.036 (the default). Information scale 0.005 (vs 0.02): 0.073 / 0.062. Cost: about 8 ms per loop
-registration, five per keyframe on these flights, per iteration.
+Measured: `aerotraj experiments --only buildings` (the six full-size presets, 1 m/s, 20 m, OS1-64,
+every 4th frame, GPS noise), model accuracy / completeness in m, without -> with refinement:
+tall-rect 0.079 / 0.067 -> 0.043 / 0.036, large-rect 0.074 / 0.067 -> 0.044 / 0.037, pentagon
+0.104 / 0.091 -> 0.048 / 0.037, small-rect 0.056 / 0.048 -> 0.043 / 0.038, gabled 0.058 / 0.046 ->
+0.045 / 0.031, plus 0.082 / 0.060 -> 0.063 / 0.042. Every building is now within the 0.08 / 0.05 m
+goal; before, two were. Position RMSE of the first collection flight went from 0.07-0.19 m to
+0.05-0.10 m. The settings come from a sweep on tall-rect's cached frames (loop radius / candidates /
+submap / iterations -> accuracy / completeness): 20 / 3 / 2 / 1 gave 0.069 / 0.058, 40 / 5 / 2 / 1
+0.053 / 0.044, 40 / 5 / 5 / 3 0.047 / 0.038, and 60 / 8 / 5 / 3 0.044 / 0.036 (the default). An
+information scale of 0.005 (vs 0.02) gave 0.073 / 0.062. What is left is mostly the roof tour of
+the tall buildings: over a flat roof, 20 m below, the scan fixes only height and tilt. Tall-rect's
+roof session is at 0.13 m RMSE after refinement, its sides tour at 0.04 m. Cost: about 8 ms per
+loop registration, about five per keyframe on these flights, per iteration.
 
 Written here because no library has it: small_gicp registers and gtsam optimises (Levenberg-
 Marquardt over Pose3 BetweenFactors). What is left is the keyframe bookkeeping and choosing the
