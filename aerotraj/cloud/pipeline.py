@@ -131,7 +131,7 @@ class ReconstructionPipeline:
         self._refining = self.config.positioning == "slam" and self.config.refine.enabled
         self._keyframes: dict[int, list] = {}  # refining: session -> its odometry keyframes
         self.store = FrameStore(self.dir / "frames.spill") if fused or self._refining else None
-        self._dropped_after: dict[int, float] = {}  # fused: session -> drift onset (frames after it stay out)
+        self._dropped_after: dict[int, float] = {}  # stored frames: session -> drift onset (frames after it stay out)
         self._anchor: np.ndarray | None = None  # the next session's known start pose
         self._session_end: tuple[int, Frame] | None = None  # (graph index, frame) of the session's latest frame
         self._drift_pivot: dict[int, np.ndarray] = {}
