@@ -37,7 +37,8 @@ tall-rect 0.079 / 0.067 -> 0.043 / 0.036, large-rect 0.074 / 0.067 -> 0.044 / 0.
 goal; before, two were. Position RMSE of the first collection flight went from 0.07-0.19 m to
 0.05-0.10 m. The settings come from a sweep on tall-rect's cached frames (loop radius / candidates /
 submap / iterations -> accuracy / completeness): 20 / 3 / 2 / 1 gave 0.069 / 0.058, 40 / 5 / 2 / 1
-0.053 / 0.044, 40 / 5 / 5 / 3 0.047 / 0.038, and 60 / 8 / 5 / 3 0.044 / 0.036 (the default). An
+0.053 / 0.044, 40 / 5 / 5 / 3 0.047 / 0.038, and 60 / 8 / 5 / 3 0.044 / 0.036 (the default).
+With 2 or 5 iterations it gave 0.048 / 0.040 and 0.048 / 0.037: the loops settle in three. An
 information scale of 0.005 (vs 0.02) gave 0.073 / 0.062. What is left is mostly the roof tour of
 the tall buildings: over a flat roof, 20 m below, the scan fixes only height and tilt. Tall-rect's
 roof session is at 0.13 m RMSE after refinement, its sides tour at 0.04 m. Cost: about 8 ms per
