@@ -97,9 +97,9 @@ def test_equal_runs_share_one_case_across_tables():
     keys = {k for v in aerotraj.values() for k in v}
     assert len(keys) == 1, aerotraj
     full = {r.case.key for t in plan_tables(False) for r in t.rows if r.case}
-    assert len(full) == 44  # 6 buildings each add AeroTraj's first HEAD_S seconds, which the baselines are compared with
+    assert len(full) == 50  # 6 buildings each add AeroTraj's first HEAD_S seconds, which the baselines are compared with, and an unrefined run
     quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
-    assert len(quick) == 14
+    assert len(quick) == 15
     # The baselines replay the first HEAD_S seconds in both modes; density is left out of --quick, and says so.
     both = (tables, {t.name: t for t in plan_tables(False)})
     kiss = [r.case for t in both for r in t["baselines"].rows if r.case.method == "kiss-icp"]
