@@ -16,7 +16,8 @@ both directions of time, so what the drone saw later corrects what it flew befor
 * **Odometry edges**: the relative pose between consecutive keyframes, tight
   (`odometry_sigma_*`): the filter's step from one keyframe to the next is good to about a
   centimetre. Its error is in what the step is anchored to, not in the step itself. Looser edges
-  (0.05 m / 0.005 rad) let the loops bend the sides tour: 0.107 m RMSE there vs 0.038 m.
+  (0.05 m / 0.005 rad) let the loops bend the sides tour: on tall-rect, with a 40 m loop radius and
+  5 candidates, 0.107 m RMSE there, against 0.043 m with these.
 * **Loop edges**: each keyframe is registered (small_gicp VGICP) against the submap of up to
   `loop_candidates` earlier keyframes, each at least `loop_min_gap_s` away in time and
   `loop_radius` in space, spread in time. A submap is that keyframe with its
