@@ -52,6 +52,7 @@ QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still 
 QUICK_SCALE = 0.4  # --quick flies the same shapes at 40 % size (small-rect: 20 x 20 x 8 m)
 HEAD_S = 60.0  # s: the piece of the flight the baselines fly, and over which every run's SLAM error is also given
 HEAD_ROW = f"AeroTraj, first {HEAD_S:g} s"
+NO_RECAL_ROW = "SLAM-only (our LIO, no recalibration)"
 UNREFINED_ROW = "SLAM-only (our LIO, no refinement, no recalibration)"  # the odometry's online poses alone
 SEEN_RADIUS = 0.3  # m: a run of part of the flight is judged on the truth within this of what its frames saw
 QUICK_PASS_M = 10.0  # m of wall each --quick sweep cell flies (aerotraj.sweep's default: 20)
@@ -161,7 +162,7 @@ def plan_tables(quick: bool) -> list[Table]:
                   Row(f"{b} {HEAD_ROW}", head(b), {}, head_note),
                   Row(f"{b} GPS-only", gps(b), real["GPS-only"], head_note),
                   Row(f"{b} SLAM-only (unmodified KISS-ICP)", kiss(b), real["SLAM-only"], head_note),
-                  Row(f"{b} SLAM-only (our LIO, no recalibration)", mission(b, recalibrate=False)),
+                  Row(f"{b} {NO_RECAL_ROW}", mission(b, recalibrate=False)),
                   Row(f"{b} {UNREFINED_ROW}", mission(b, recalibrate=False, refine=False)))],
               _verdict_baselines,
               (f"the two baselines fly only the first {HEAD_S:g} s of the flight (unmodified KISS-ICP slows to seconds per "
@@ -290,9 +291,9 @@ def _verdict_baselines(res):
     (and without refinement) over the whole flight."""
     head_keys = (*QA, "slam_error_head_m")
     parts = [_pair_verdict(_pairs(res, ours, other, keys), "AeroTraj better", ours, other,
-                           "no recalibration flew, so the two are the same flight" if "our LIO" in other else "identical results", keys)
+                           "no recalibration flew, so the two are the same flight" if other == NO_RECAL_ROW else "identical results", keys)
              for ours, other, keys in ((HEAD_ROW, "GPS-only", head_keys), (HEAD_ROW, "SLAM-only (unmodified KISS-ICP)", head_keys),
-                                       ("AeroTraj", "SLAM-only (our LIO, no recalibration)", QA), ("AeroTraj", UNREFINED_ROW, QA))]
+                                       ("AeroTraj", NO_RECAL_ROW, QA), ("AeroTraj", UNREFINED_ROW, QA))]
     return " | ".join(f"vs {o}: {p}" for o, p in zip(("GPS-only", "KISS-ICP", "our LIO w/o recalibration", "our LIO w/o refinement or recalibration"), parts))
 
 

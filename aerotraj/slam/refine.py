@@ -109,6 +109,9 @@ class RefineResult:
 
 
 def _clouds(keyframes: list[Keyframe], config: RefineConfig):
+    """The keyframes' registration clouds with covariances, computed again here: the odometry keeps
+    only float32 points (a 4x4 float64 covariance per point would be 11x their memory over a
+    flight's hundreds of keyframes), and this is once per session, a few ms per keyframe."""
     import small_gicp as sg
 
     clouds = []
