@@ -2,8 +2,11 @@
 
 Every source (the simulator, an MCAP recording, a ROS bag) yields Frames; every consumer
 (compression, the cloud service, SLAM, recon, model assembly) takes them.
-Frames are instantaneous: all points of a sweep share the frame's pose (no motion distortion);
-at the paper's 1 m/s and 10 Hz the drone moves 10 cm during a sweep.
+A sweep is not instantaneous: a spinning LiDAR fires its columns over 100 ms, while the drone
+moves 10 cm at 1 m/s and turns with every gust. `point_time` says when each point was measured,
+relative to the frame's stamp `t`; each point is in the sensor frame as it was at that time (as
+drivers publish them). Deskewing (aerotraj.slam.deskew) moves every point into the sensor frame at
+`t` and clears `point_time`: a frame without it is one whose points all hold at `t`.
 """
 
 from __future__ import annotations
@@ -57,6 +60,10 @@ class TakeOff:
         return cls(tuple(v[:3]), *v[3:8])
 
 
+# Per-point arrays besides `points`: whatever selects points selects these with them.
+PER_POINT = ("ring", "column", "intensity", "point_time")
+
+
 def empty_imu() -> np.ndarray:
     return np.zeros((0, len(IMU_COLUMNS)))
 
@@ -68,7 +75,8 @@ class Frame:
     `ring`/`column` give each point's beam and azimuth index when the source is organised (the
     simulator, Ouster); they let codecs rebuild the range image. `pose_true` (world ENU <- sensor)
     exists only when simulated and never leaves the drone side (the simulator, the evaluator).
-    `mount` (body <- sensor) is fixed within a sub-tour.
+    `mount` (body <- sensor) is fixed within a sub-tour. `imu` holds the samples published since
+    the previous frame up to this sweep's last point, so the sweep's own motion is in it.
     """
 
     seq: int
@@ -84,9 +92,19 @@ class Frame:
     sensor: str = ""
     leg: int = -1
     take_off: TakeOff | None = None  # on a flight's first frame, taken on the pad
+    point_time: np.ndarray | None = None  # (N,) float64 s relative to t; None: all points at t
 
     def __post_init__(self):
         self.points = np.asarray(self.points, dtype=np.float32).reshape(-1, 3)
+        if self.point_time is not None:
+            self.point_time = np.asarray(self.point_time, dtype=np.float64).reshape(-1)
+
+    def subset(self, keep: np.ndarray) -> None:
+        """Keep only the points selected by `keep` (a mask or indices), every per-point array in step."""
+        self.points = self.points[keep]
+        for name in PER_POINT:
+            if getattr(self, name) is not None:
+                setattr(self, name, np.asarray(getattr(self, name))[keep])
 
     def __len__(self) -> int:
         return len(self.points)

@@ -4,6 +4,11 @@
 azimuth a is measured in the x-y plane from x, elevation e from that plane towards +z; a ray is
 (cos e cos a, cos e sin a, sin e). The plane e = 0 is the *scan plane*.
 
+Timing: a sweep is fired column by column over one revolution (`sweep_duration`, 1 / rate_hz), all
+beams of a column at once (Ouster; a Velodyne's 16 firings of a column lie within 55 us, taken as
+one time here). `column_times` gives each column's time relative to the sweep's stamp; each point
+is measured in the sensor frame as it was at its own column's time (what a driver publishes).
+
 Density (paper, "Point Density-imposed Constraints")
 -----------------------------------------------------
 **Density is the number of points per square metre that a single frame puts on a planar surface.**
@@ -69,6 +74,8 @@ class LidarSpec:
     range_resolution: float = 0.001
     dropout: float = 0.0
     vertical_center: float = 0.0
+    column_order: str = "ccw"  # firing order: "ccw" column 0 first, azimuth rising; "cw" azimuth falling
+    stamp: str = "start"  # a sweep's time stamp: its first column's firing time ("start") or its last's ("end")
 
     def __post_init__(self):
         require(self.beams >= 2, "beams", self.beams, "at least 2 beams")
@@ -79,6 +86,8 @@ class LidarSpec:
         require(self.range_noise >= 0, "range_noise", self.range_noise, "must be >= 0")
         require(self.range_resolution > 0, "range_resolution", self.range_resolution, "must be > 0")
         require(0 <= self.dropout < 1, "dropout", self.dropout, "must be in [0, 1)")
+        require(self.column_order in ("ccw", "cw"), "column_order", self.column_order, "'ccw' or 'cw'")
+        require(self.stamp in ("start", "end"), "stamp", self.stamp, "'start' or 'end'")
 
     @property
     def beam_spacing(self) -> float:
@@ -91,6 +100,22 @@ class LidarSpec:
     @property
     def points_per_frame(self) -> int:
         return self.beams * self.horizontal_samples
+
+    @property
+    def sweep_duration(self) -> float:
+        """Seconds from a sweep's first column to the next sweep's first: one revolution."""
+        return 1.0 / self.rate_hz
+
+    def column_times(self) -> np.ndarray:
+        """Each column's firing time (s) relative to the sweep's stamp, on whole nanoseconds as a
+        driver publishes them (Ouster's column timestamps): columns fire one every
+        sweep_duration / columns in `column_order`; with `stamp` "end" every time is <= 0."""
+        n = self.horizontal_samples
+        order = np.arange(n) if self.column_order == "ccw" else (n - np.arange(n)) % n
+        ns = np.round(order * (1e9 * self.sweep_duration / n))
+        if self.stamp == "end":
+            ns -= ns.max()
+        return ns / 1e9
 
     def beam_elevations(self) -> np.ndarray:
         """Elevation of each beam, lowest first (beam index = ring)."""
@@ -122,7 +147,7 @@ _PRESETS: dict[str, LidarSpec] = {
     "ouster-os1-64": LidarSpec("ouster-os1-64", 64, 45 * _DEG, 1024, 10.0, 120.0, 0.3, 0.015, 0.001, 0.01),
     "ouster-os1-128": LidarSpec("ouster-os1-128", 128, 45 * _DEG, 1024, 10.0, 120.0, 0.3, 0.015, 0.001, 0.01),
     "ouster-os1-32": LidarSpec("ouster-os1-32", 32, 45 * _DEG, 1024, 10.0, 120.0, 0.3, 0.015, 0.001, 0.01),
-    "velodyne-vlp16": LidarSpec("velodyne-vlp16", 16, 30 * _DEG, 1800, 10.0, 100.0, 0.5, 0.015, 0.002, 0.01),
+    "velodyne-vlp16": LidarSpec("velodyne-vlp16", 16, 30 * _DEG, 1800, 10.0, 100.0, 0.5, 0.015, 0.002, 0.01, column_order="cw"),
 }
 # Ouster lidar modes (columns x Hz); the name "ouster-os1-64@2048x10" selects one.
 _OUSTER_MODES = {"512x10", "512x20", "1024x10", "1024x20", "2048x10"}

@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -42,6 +43,7 @@ class SimConfig(BaseModel):
     imu: ImuConfig = Field(default_factory=ImuConfig)
     take_off: TakeOffConfig = Field(default_factory=TakeOffConfig)
     duration: float | None = Field(None, gt=0, description="s, stop the flight early")
+    sweep: Literal["rolling", "instant"] = Field("rolling", description="rolling: each column cast from the pose at its own firing time, as the real sensor (aerotraj.sim.raycast); instant: the whole sweep from one pose, for comparison only")
     nthreads: int = Field(1, ge=0, description="ray-casting threads (0 = all cores)")
 
     def save(self, path) -> Path:
@@ -114,11 +116,13 @@ class Flight:
         t = float(self.frame_times[k])
         i = int(self.motion.index(t))
         pose = self.motion.pose_sensor(i)
-        scan = self.raycaster.scan(pose, self.spec, _rng(self.seed, _LIDAR, k))
-        # IMU samples in (previous frame, this frame]; the latest GPS fix at or before t.
+        column_poses = self.motion.sensor_poses_at(t + self.spec.column_times()) if self.config.sweep == "rolling" else None
+        scan = self.raycaster.scan(pose, self.spec, _rng(self.seed, _LIDAR, k), column_poses)
+        # IMU samples published after the previous frame's last point up to this sweep's last
+        # point; the latest GPS fix at or before t.
         previous = k - 1 if previous is None else previous
-        lo = np.searchsorted(self.imu[:, 0], self.frame_times[previous], side="right") if previous >= 0 else 0
-        imu = self.imu[lo : np.searchsorted(self.imu[:, 0], t, side="right")]
+        lo = np.searchsorted(self.imu[:, 0], self.sweep_end(previous), side="right") if previous >= 0 else 0
+        imu = self.imu[lo : np.searchsorted(self.imu[:, 0], self.sweep_end(k), side="right")]
         j = int(np.searchsorted(self._gps_t, t, side="right")) - 1
         frame = Frame(
             seq=k,
@@ -134,8 +138,14 @@ class Flight:
             sensor=self.spec.name,
             leg=int(self.motion.leg[i]),
             take_off=self.take_off if k == 0 else None,
+            point_time=scan.time,
         )
         return frame, scan
+
+    def sweep_end(self, k: int) -> float:
+        """Time of frame k's last point (its stamp for an instantaneous sweep)."""
+        t = float(self.frame_times[k])
+        return t + float(self.spec.column_times().max()) if self.config.sweep == "rolling" else t
 
     def strided(self, stride: int = 1, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, Frame]]:
         """(k, frame) for every `stride`-th frame from `start`, each with the IMU samples since the

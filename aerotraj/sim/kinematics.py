@@ -104,6 +104,19 @@ class Motion:
     def pose_sensor(self, i: int) -> np.ndarray:
         return self.pose_body(i) @ self.mount(i)
 
+    def sensor_poses_at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World <- sensor at arbitrary times, (rotations (n, 3, 3), positions (n, 3)): position
+        linear and attitude slerped between the grid samples around each time (the grid is fine
+        enough that gusts and turns are smooth across one step), the mount of the sub-tour in force."""
+        x = np.clip(np.asarray(times, float) * self.rate, 0, len(self.t) - 1)
+        i = np.minimum(np.floor(x + 1e-9).astype(int), len(self.t) - 2) if len(self.t) > 1 else np.zeros(len(x), int)
+        j = np.minimum(i + 1, len(self.t) - 1)
+        frac = np.clip(x - i, 0.0, 1.0)
+        position = self.position[i] + frac[:, None] * (self.position[j] - self.position[i])
+        step = Rotation.from_matrix(np.einsum("nji,njk->nik", self.rotation[i], self.rotation[j])).as_rotvec()
+        body = self.rotation[i] @ Rotation.from_rotvec(step * frac[:, None]).as_matrix()
+        return body @ self.mounts[self.tour[np.where(frac < 0.5, i, j)]], position
+
 
 def _stops(plan: FlightPlan, corner_deg: float) -> list[int]:
     wp = plan.waypoints

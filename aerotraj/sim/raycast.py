@@ -1,7 +1,10 @@
 """Spinning-LiDAR sweeps by ray casting a `SceneMesh` with Open3D's RaycastingScene (Embree).
 
-`Raycaster` builds the BVH once; `scan` casts one sweep (all beams x all azimuths from one pose,
-no motion distortion, as `Frame` assumes) and applies the sensor's error model:
+`Raycaster` builds the BVH once; `scan` casts one sweep and applies the sensor's error model.
+A sweep is rolling by default, as the real sensor fires it: each column is cast from the sensor's
+pose at that column's firing time (`column_poses`), and each point is reported in the sensor frame
+as it was then, with its time (`Scan.time`, from LidarSpec.column_times). Without column poses all
+columns are cast from one pose (an instantaneous sweep, kept for comparison only). Error model:
 
 * range noise: Gaussian, sigma = spec.range_noise, then quantised to spec.range_resolution;
 * dropouts: each return is lost with probability spec.dropout (plus every ray that hits nothing);
@@ -45,6 +48,7 @@ class Scan:
     column: np.ndarray  # (N,) uint16
     intensity: np.ndarray  # (N,) float32
     label: np.ndarray  # (N,) uint8, SceneMesh label of the triangle each point came from
+    time: np.ndarray | None = None  # (N,) float64 s relative to the sweep's stamp (rolling sweeps)
 
 
 class Raycaster:
@@ -69,17 +73,25 @@ class Raycaster:
             d = self._dirs[spec] = spec.ray_directions().reshape(-1, 3).astype(np.float32)
         return d
 
-    def cast(self, pose_world_from_sensor: np.ndarray, spec: LidarSpec) -> Hits:
+    def cast(self, pose_world_from_sensor: np.ndarray, spec: LidarSpec, column_poses=None) -> Hits:
+        """Cast one sweep from `pose_world_from_sensor`, or each column c from `column_poses`
+        (rotations (columns, 3, 3), positions (columns, 3), world <- sensor at its firing time)."""
         import open3d as o3d
 
-        R = np.asarray(pose_world_from_sensor[:3, :3], np.float32)
         rays = np.empty((spec.points_per_frame, 6), np.float32)
-        rays[:, :3] = np.asarray(pose_world_from_sensor[:3, 3], np.float32)
-        np.matmul(self.directions(spec), R.T, out=rays[:, 3:])
+        if column_poses is None:
+            R = np.asarray(pose_world_from_sensor[:3, :3], np.float32)
+            rays[:, :3] = np.asarray(pose_world_from_sensor[:3, 3], np.float32)
+            np.matmul(self.directions(spec), R.T, out=rays[:, 3:])
+        else:
+            R, p = (np.asarray(a, np.float32) for a in column_poses)
+            d = self.directions(spec).reshape(spec.beams, spec.horizontal_samples, 3)
+            rays[:, 3:] = np.einsum("cij,bcj->bci", R, d).reshape(-1, 3)
+            rays[:, :3] = np.broadcast_to(p[None], (spec.beams, *p.shape)).reshape(-1, 3)
         out = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         return Hits(out["t_hit"].numpy(), out["primitive_ids"].numpy(), out["primitive_normals"].numpy(), rays[:, 3:])
 
-    def process(self, hits: Hits, spec: LidarSpec, rng: np.random.Generator) -> Scan:
+    def process(self, hits: Hits, spec: LidarSpec, rng: np.random.Generator, rolling: bool = False) -> Scan:
         """Apply the error model of the module docstring to raw hits (random draws for hits only)."""
         idx = np.flatnonzero(np.isfinite(hits.t_hit))
         r = hits.t_hit[idx] + rng.standard_normal(len(idx), dtype=np.float32) * np.float32(spec.range_noise)
@@ -98,7 +110,9 @@ class Raycaster:
             column=column.astype(np.uint16),
             intensity=(255.0 * self._reflectivity[label] * cos_inc).astype(np.float32),
             label=label,
+            time=spec.column_times()[column] if rolling else None,
         )
 
-    def scan(self, pose_world_from_sensor: np.ndarray, spec: LidarSpec, rng: np.random.Generator) -> Scan:
-        return self.process(self.cast(pose_world_from_sensor, spec), spec, rng)
+    def scan(self, pose_world_from_sensor: np.ndarray, spec: LidarSpec, rng: np.random.Generator, column_poses=None) -> Scan:
+        hits = self.cast(pose_world_from_sensor, spec, column_poses)
+        return self.process(hits, spec, rng, rolling=column_poses is not None)
