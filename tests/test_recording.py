@@ -48,7 +48,7 @@ def test_round_trip_gives_identical_frames(recorded):
     assert sum(not f.gps.valid for f in back) == 5  # frames at t = 1.0 .. 1.4 see the outage
     for a, b in zip(original, back):
         assert (a.seq, a.t, a.leg, a.sensor) == (b.seq, b.t, b.leg, b.sensor)
-        for name in ("points", "ring", "column", "intensity", "imu", "pose_true", "mount"):
+        for name in ("points", "ring", "column", "intensity", "point_time", "imu", "pose_true", "mount"):
             x, y = getattr(a, name), getattr(b, name)
             assert x.dtype == y.dtype and np.array_equal(x, y), name
         assert _same_gps(a.gps, b.gps)
@@ -88,8 +88,11 @@ def test_file_is_plain_ros2_mcap(recorded):
                 p = msg.pose.position
                 np.testing.assert_allclose([p.x, p.y, p.z], first.pose_true[:3, 3])
             else:
-                assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "ring", "column"]
-                assert [f.datatype for f in msg.fields] == [7, 7, 7, 7, 4, 4]  # FLOAT32 x4, UINT16 x2
+                # The time field is the Ouster driver's: t, uint32 ns after the stamp.
+                assert [f.name for f in msg.fields] == ["x", "y", "z", "intensity", "ring", "column", "t"]
+                assert [f.datatype for f in msg.fields] == [7, 7, 7, 7, 4, 4, 6]  # FLOAT32 x4, UINT16 x2, UINT32
+                t = np.dtype({"names": ["t"], "formats": ["<u4"], "offsets": [msg.fields[6].offset], "itemsize": msg.point_step})
+                np.testing.assert_array_equal(np.frombuffer(bytes(msg.data), dtype=t)["t"], np.rint(first.point_time * 1e9))
                 xyz = np.dtype({"names": ["x", "y", "z"], "formats": ["<f4"] * 3, "offsets": [0, 4, 8], "itemsize": msg.point_step})
                 rec = np.frombuffer(bytes(msg.data), dtype=xyz)
                 np.testing.assert_array_equal(np.column_stack([rec["x"], rec["y"], rec["z"]]), first.points)
@@ -115,3 +118,33 @@ def test_bad_recording_paths_raise_input_error(tmp_path):
     junk.write_bytes(b"not an mcap file at all")
     with pytest.raises(InputError, match="not an MCAP file"):
         next(read_frames(junk))
+
+
+@pytest.mark.parametrize("variant", ["end", "instant"])
+def test_end_stamped_and_instant_sweeps_round_trip(tmp_path, variant):
+    """A sweep stamped at its end records the Velodyne driver's `time` (s, <= 0, float64 here so it
+    restores bit-exact); an instantaneous sweep records no time field and reads back without times.
+    Either way each frame holds the IMU samples after the previous sweep's end up to its own."""
+    from dataclasses import replace
+
+    spec = replace(SPEC, stamp="end") if variant == "end" else SPEC
+    cfg = SimConfig(duration=0.5, sweep="instant") if variant == "instant" else SimConfig(duration=0.5)
+    flight = fly(_scene(), FlightPlan(waypoints=[[0, -10, 10], [0, 10, 10]], speed=2.0), spec, seed=3, config=cfg)
+    path = write_flight(tmp_path / "f.mcap", flight)
+    original, back = list(flight.frames()), list(read_frames(path))
+    assert len(back) == len(original) == 6
+    for k, (a, b) in enumerate(zip(original, back)):
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.imu, b.imu)
+        if variant == "instant":
+            assert a.point_time is None and b.point_time is None
+        else:
+            assert a.point_time.max() <= 0 and b.point_time.dtype == np.float64 and np.array_equal(a.point_time, b.point_time)
+        lo = flight.sweep_end(k - 1) if k else -np.inf
+        assert len(b.imu) and (b.imu[:, 0] > lo).all() and (b.imu[:, 0] <= flight.sweep_end(k)).all()
+    with open(path, "rb") as f:
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
+
+        _, _, _, msg = next(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/lidar/points"]))
+    names = {f.name: f.datatype for f in msg.fields}
+    assert ("time" in names and names["time"] == 8) if variant == "end" else not {"t", "time"} & names.keys()

@@ -8,7 +8,14 @@ Topics (header stamps = message log times, nanoseconds since the flight start):
 
 =====================  ============================  ===============================================
 /lidar/points          sensor_msgs/msg/PointCloud2   frame "lidar": x y z intensity float32, ring
-                                                     column uint16 (point_step 20), valid returns
+                                                     column uint16, valid returns; each point's time:
+                                                     `t` uint32, ns after the stamp (the Ouster
+                                                     driver's field) for a sweep stamped at its
+                                                     start; `time` float64, s relative to the stamp
+                                                     (the Velodyne driver's field and meaning, in
+                                                     float64 so it restores exactly) for one stamped
+                                                     at its end (times <= 0); none for an
+                                                     instantaneous sweep
 /imu/data              sensor_msgs/msg/Imu           frame "base_link": body rate and specific force
 /gps/fix               sensor_msgs/msg/NavSatFix     WGS84, diagonal covariance from std_h / std_v
 /ground_truth/pose     geometry_msgs/msg/PoseStamped frame "map" (ENU): world <- lidar, true pose
@@ -17,11 +24,13 @@ Topics (header stamps = message log times, nanoseconds since the flight start):
 /aerotraj/metadata     std_msgs/msg/String           JSON once: LiDAR spec, sim config, origin, plan
 /aerotraj/frame        std_msgs/msg/String           JSON per frame: seq, leg, sensor, exact 4x4
                                                      pose_true and mount (quaternions would round),
-                                                     the take-off state on a flight's first frame
+                                                     the sweep's end (its last column's time), the
+                                                     take-off state on a flight's first frame
 =====================  ============================  ===============================================
 
-`read_frames` rebuilds `Frame`s: IMU samples in (previous frame, this frame], the latest fix at or
-before the frame. A recording without the /aerotraj topics (a real flight) still reads: mount is
+`read_frames` rebuilds `Frame`s: point times bit-exact (the simulator's are whole nanoseconds), IMU
+samples after the previous sweep's end up to this sweep's end (aerotraj.sweep_imu; without
+/aerotraj/frame the end is the latest point's time), the latest fix at or before the frame. A recording without the /aerotraj topics (a real flight) still reads: mount is
 identity, leg -1, pose_true from /ground_truth/pose if present; organised clouds get ring/column
 from their row/column, and zero or non-finite points are dropped.
 """
@@ -39,6 +48,7 @@ from scipy.spatial.transform import Rotation
 
 from aerotraj.errors import InputError
 from aerotraj.frame import Frame, GpsFix, TakeOff
+from aerotraj.sweep_imu import SweepImu
 
 T_POINTS, T_IMU, T_GPS, T_POSE, T_TF, T_META, T_FRAME = (
     "/lidar/points", "/imu/data", "/gps/fix", "/ground_truth/pose", "/tf", "/aerotraj/metadata", "/aerotraj/frame",
@@ -53,9 +63,17 @@ _TOPIC_TYPES = {
     T_FRAME: "std_msgs/msg/String",
 }
 _POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
-_FLOAT32, _UINT16 = 7, 4
+_FLOAT32, _UINT16, _UINT32, _FLOAT64 = 7, 4, 6, 8
 POINT_FIELDS = (("x", _FLOAT32), ("y", _FLOAT32), ("z", _FLOAT32), ("intensity", _FLOAT32), ("ring", _UINT16), ("column", _UINT16))
-POINT_DTYPE = np.dtype([(name, _POINTFIELD_DTYPES[code]) for name, code in POINT_FIELDS])
+
+
+def _time_field(point_time: np.ndarray | None) -> tuple[tuple[str, int] | None, np.ndarray | None]:
+    """The cloud's time field (name, PointField datatype) and its values (module docstring table)."""
+    if point_time is None:
+        return None, None
+    if len(point_time) == 0 or (point_time.min() >= 0 and point_time.max() < 4.29):  # uint32 ns holds 4.29 s
+        return ("t", _UINT32), np.rint(point_time * 1e9).astype(np.uint32)
+    return ("time", _FLOAT64), point_time
 
 
 @lru_cache(maxsize=1)
@@ -126,8 +144,9 @@ class _Writer:
         tr = self.T["geometry_msgs/msg/Transform"](self.T["geometry_msgs/msg/Vector3"](p.position.x, p.position.y, p.position.z), p.orientation)
         return self.T["geometry_msgs/msg/TransformStamped"](self._header(t, parent), child, tr)
 
-    def frame(self, f: Frame) -> None:
-        info = {"seq": f.seq, "t": f.t, "leg": f.leg, "sensor": f.sensor, "mount": np.asarray(f.mount).reshape(16).tolist()}
+    def frame(self, f: Frame, sweep_end: float) -> None:
+        info = {"seq": f.seq, "t": f.t, "leg": f.leg, "sensor": f.sensor, "mount": np.asarray(f.mount).reshape(16).tolist(),
+                "sweep_end": sweep_end}
         info["pose_true"] = None if f.pose_true is None else np.asarray(f.pose_true).reshape(16).tolist()
         info["take_off"] = None if f.take_off is None else f.take_off.to_list()
         self.string(T_FRAME, f.t, info)
@@ -136,19 +155,25 @@ class _Writer:
             body = f.pose_true @ np.linalg.inv(f.mount)
             tfs = [self._transform(f.t, "map", "base_link", body), self._transform(f.t, "base_link", "lidar", f.mount)]
             self._put(T_TF, f.t, self.T["tf2_msgs/msg/TFMessage"](tfs))
+        self._put(T_POINTS, f.t, self._cloud(f))
+
+    def _cloud(self, f: Frame):
+        time_field, times = _time_field(f.point_time)
+        fields = list(POINT_FIELDS) + ([time_field] if time_field else [])
+        dtype = np.dtype([(name, "<" + _POINTFIELD_DTYPES[code].lstrip("<")) for name, code in fields])
         n = len(f)
-        rec = np.zeros(n, POINT_DTYPE)
+        rec = np.zeros(n, dtype)
         rec["x"], rec["y"], rec["z"] = f.points.T
         for name in ("intensity", "ring", "column"):
             if getattr(f, name) is not None:
                 rec[name] = getattr(f, name)
+        if time_field:
+            rec[time_field[0]] = times
         PF = self.T["sensor_msgs/msg/PointField"]
-        fields = [PF(name, POINT_DTYPE.fields[name][1], code, 1) for name, code in POINT_FIELDS]
-        msg = self.T["sensor_msgs/msg/PointCloud2"](
-            self._header(f.t, "lidar"), 1, n, fields, False, POINT_DTYPE.itemsize, POINT_DTYPE.itemsize * n,
-            rec.view(np.uint8), True,
+        table = [PF(name, dtype.fields[name][1], code, 1) for name, code in fields]
+        return self.T["sensor_msgs/msg/PointCloud2"](
+            self._header(f.t, "lidar"), 1, n, table, False, dtype.itemsize, dtype.itemsize * n, rec.view(np.uint8), True,
         )
-        self._put(T_POINTS, f.t, msg)
 
 
 def write_flight(path, flight, progress: Callable[[int, int], None] | None = None) -> Path:
@@ -169,7 +194,7 @@ def write_flight(path, flight, progress: Callable[[int, int], None] | None = Non
                 while g < len(fixes) and fixes[g].t <= f.t:
                     w.gps(fixes[g])
                     g += 1
-                w.frame(f)
+                w.frame(f, flight.sweep_end(f.seq))
             for row in imu[i:]:
                 w.imu(row)
             for fix in fixes[g:]:
@@ -237,7 +262,7 @@ def read_frames(path) -> Iterator[Frame]:
     ts = _typestore()
     with _open(path) as stream:
         reader = _open_reader(stream)
-        imu: list[list[float]] = []
+        sweeps = SweepImu()
         gps: GpsFix | None = None
         info: dict | None = None
         pose: np.ndarray | None = None
@@ -254,28 +279,35 @@ def read_frames(path) -> Iterator[Frame]:
                 pose = _pose_matrix(m.pose)
             elif topic == T_IMU:
                 a, w = m.linear_acceleration, m.angular_velocity
-                imu.append([msg.log_time / 1e9, a.x, a.y, a.z, w.x, w.y, w.z])
+                yield from sweeps.sample([msg.log_time / 1e9, a.x, a.y, a.z, w.x, w.y, w.z])
             elif topic == T_GPS:
                 c = m.position_covariance
                 gps = GpsFix(msg.log_time / 1e9, m.latitude, m.longitude, m.altitude, math.sqrt(c[0]), math.sqrt(c[8]), m.status.status)
             else:
-                t = m.header.stamp.sec + m.header.stamp.nanosec / 1e9
-                f = _cloud_fields(m)
-                pts = np.column_stack([f["x"], f["y"], f["z"]])
-                ok = np.isfinite(pts).all(axis=1) & (pts != 0).any(axis=1)
-                sel = {k: v[ok] for k, v in f.items()}
-                if info is not None:
-                    mount = np.asarray(info["mount"]).reshape(4, 4)
-                    pose_true = None if info["pose_true"] is None else np.asarray(info["pose_true"]).reshape(4, 4)
-                    t, seq, leg, name = info["t"], info["seq"], info["leg"], info["sensor"]
-                    take_off = TakeOff.from_list(info["take_off"]) if info.get("take_off") else None
-                else:
-                    mount, pose_true, leg, name, take_off = np.eye(4), pose, -1, sensor or m.header.frame_id, None
-                yield Frame(
-                    seq=seq, t=t, points=pts[ok], ring=sel.get("ring"), column=sel.get("column"),
-                    intensity=sel.get("intensity"), gps=gps,
-                    imu=np.array(imu, float).reshape(-1, 7), pose_true=pose_true, mount=mount, sensor=name, leg=leg,
-                    take_off=take_off,
-                )
-                imu, info, pose = [], None, None
-                seq += 1
+                frame = _frame(m, info, pose, gps, sensor, seq)
+                yield from sweeps.sweep(frame, None if info is None else info.get("sweep_end"))
+                info, pose = None, None
+                seq = frame.seq + 1
+        yield from sweeps.finish()
+
+
+def _frame(m, info: dict | None, pose: np.ndarray | None, gps: GpsFix | None, sensor: str, seq: int) -> Frame:
+    """A Frame from a /lidar/points message and the /aerotraj/frame JSON before it (if any); its
+    IMU samples are attached later (SweepImu)."""
+    t = m.header.stamp.sec + m.header.stamp.nanosec / 1e9
+    f = _cloud_fields(m)
+    pts = np.column_stack([f["x"], f["y"], f["z"]])
+    ok = np.isfinite(pts).all(axis=1) & (pts != 0).any(axis=1)
+    sel = {k: v[ok] for k, v in f.items()}
+    point_time = sel["t"] / 1e9 if "t" in sel else sel["time"].astype(np.float64) if "time" in sel else None
+    if info is not None:
+        mount = np.asarray(info["mount"]).reshape(4, 4)
+        pose_true = None if info["pose_true"] is None else np.asarray(info["pose_true"]).reshape(4, 4)
+        t, seq, leg, name = info["t"], info["seq"], info["leg"], info["sensor"]
+        take_off = TakeOff.from_list(info["take_off"]) if info.get("take_off") else None
+    else:
+        mount, pose_true, leg, name, take_off = np.eye(4), pose, -1, sensor or m.header.frame_id, None
+    return Frame(
+        seq=seq, t=t, points=pts[ok], ring=sel.get("ring"), column=sel.get("column"), intensity=sel.get("intensity"),
+        gps=gps, pose_true=pose_true, mount=mount, sensor=name, leg=leg, take_off=take_off, point_time=point_time,
+    )
