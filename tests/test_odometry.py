@@ -162,11 +162,7 @@ def roof_flight():
 @pytest.mark.parametrize("stride", [1, 4])
 def test_tracks_a_roof_mount_flight(roof_flight, stride):
     # Streamed every `stride`-th frame (0.4 s gaps at 4) with all IMU samples since the last one.
-    ks = range(0, 161, stride)
-    frames = [roof_flight.simulate(k)[0] for k in ks]
-    imu_t = roof_flight.imu[:, 0]
-    for prev, f in zip(frames, frames[1:]):
-        f.imu = roof_flight.imu[(imu_t > prev.t) & (imu_t <= f.t)]
+    frames = [f for _, f in roof_flight.strided(stride, 0, 161)]
     assert not np.allclose(frames[0].mount[:3, 2], [0, 0, 1])  # really the roof mount
     odo = Odometry(start_pose=frames[0].pose_true)
     _run(odo, frames)
@@ -194,10 +190,7 @@ def test_take_off_climb_keeps_the_map():
     scene = scene_preset("demo-campus")
     spec = preset("ouster-os1-64")
     flight = fly(scene, plan_collection(scene.buildings[2], spec), spec, seed=1, config=SimConfig(duration=13.0, nthreads=1))
-    frames = [flight.simulate(k)[0] for k in range(0, 121, 4)]
-    imu_t = flight.imu[:, 0]
-    for prev, f in zip(frames, frames[1:]):
-        f.imu = flight.imu[(imu_t > prev.t) & (imu_t <= f.t)]
+    frames = [f for _, f in flight.strided(4, 0, 121)]
     truth = np.array([f.pose_true for f in frames])
     assert truth[-1, 2, 3] - truth[0, 2, 3] > 1.5  # it climbed
     odo = Odometry(start_pose=truth[0])

@@ -153,9 +153,12 @@ def test_frames_carry_truth_imu_gps_and_points_on_the_scene(flight):
         assert f.leg == 0 and f.sensor == SPEC.name
         assert f.ring.max() < SPEC.beams and f.column.max() < SPEC.horizontal_samples
     frame, scan = flight.simulate(40)
-    world = frame.world_points(frame.pose_true)
+    assert frame.point_time is not None and np.array_equal(frame.point_time, SPEC.column_times()[frame.column])
+    world = flight.true_points(frame) @ frame.pose_true[:3, :3].T + frame.pose_true[:3, 3]
     ground = scan.label == TERRAIN
     assert np.abs(world[ground, 2]).max() < 0.1  # the ground is z = 0 (noise 1.5 cm, 6-sigma margin)
+    # The sweep is rolling: placed at its stamp's pose alone, the ground is visibly off.
+    assert np.abs(frame.world_points(frame.pose_true)[ground, 2]).max() > 0.1
     on_box = np.isin(scan.label, [WALL, ROOF])
     assert on_box.sum() > 1000 and (np.abs(world[on_box, :2]).max(axis=1) < 10.1).all()
     # Ranges: the points' norms are the range, quantised to 1 mm (up to float32 rounding).

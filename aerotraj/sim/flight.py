@@ -142,6 +142,18 @@ class Flight:
         )
         return frame, scan
 
+    def true_points(self, frame: Frame) -> np.ndarray:
+        """Truth for the evaluator: `frame`'s points in the sensor frame at its stamp, each moved by
+        the true motion between its own time and the stamp (a perfect deskew; float64)."""
+        points = frame.points.astype(np.float64)
+        if frame.point_time is None:
+            return points
+        times, inverse = np.unique(frame.point_time, return_inverse=True)
+        R, p = self.motion.sensor_poses_at(frame.t + times)
+        R0, p0 = frame.pose_true[:3, :3], frame.pose_true[:3, 3]
+        world = np.einsum("nij,nj->ni", R[inverse], points) + p[inverse]
+        return (world - p0) @ R0
+
     def sweep_end(self, k: int) -> float:
         """Time of frame k's last point (its stamp for an instantaneous sweep)."""
         t = float(self.frame_times[k])

@@ -15,6 +15,11 @@ the wall; unmodified KISS-ICP barely moves on such a flight. What this module ad
   and the velocity are corrected from each registration (alpha-beta-gamma filter terms). A frame
   must carry every IMU sample since the previous frame it follows. The prior's sigmas grow with
   gaps longer than `prior_dt`, so sparse streams are not held to a stale prediction.
+* **Deskewing** (aerotraj.slam.deskew): a frame with per-point times is moved into the sensor frame
+  at its stamp from the IMU samples across the sweep and the predicted velocity, before anything
+  else sees it (FAST-LIO2's order); `last_points` are the deskewed points, which the map, the
+  keyframes and the model use. The IMU samples after a frame's stamp (the rest of its sweep) are
+  kept for the next frame's prediction.
 * **Fusion**: one information-weighted step ``delta = (s H + P)^-1 P delta_prior`` with small_gicp's
   Hessian H moves the pose towards the prior only along the directions the scan does not constrain
   (sliding along a flat wall). Written here because small_gicp's Python API has no custom factors;
@@ -83,6 +88,7 @@ class OdometryConfig(BaseModel):
     max_correction: float = Field(1.0, gt=0, description="a registration moving the pose further than this from the prior is rejected")
     min_inlier_fraction: float = Field(0.05, gt=0, le=1, description="registrations matching fewer of the scan's points are rejected; low, because the view can open up faster than the map grows (the H of the matched part weights the result)")
     max_frame_gap: float = Field(1.0, gt=0, description="longer gaps between frames drop the velocity")
+    deskew: bool = Field(True, description="move each point to the frame's stamp from the IMU (frames with per-point times); off only to measure what it buys")
 
     def save(self, path) -> Path:
         path = Path(path)
@@ -134,6 +140,10 @@ class Odometry:
         self._session = -1
         self._last_t = -np.inf
         self._gyro_bias = np.zeros(3)  # body frame, rad/s; the IMU is the same across sessions
+        self._imu_after = np.zeros((0, 7))  # the last frame's IMU samples after its stamp (the rest of its sweep)
+        self._rate = np.zeros(3)  # sensor-frame angular rate of the last frame step, for sweeps without IMU
+        self.last_points = np.zeros((0, 3), np.float32)  # the last frame's points at its stamp (deskewed)
+        self.timing = {"deskew_s": 0.0, "deskewed_frames": 0}
         self._accel_bias = np.zeros(3)  # body frame, m/s²
         self.start_session(np.eye(4) if start_pose is None else start_pose)
 
@@ -178,6 +188,7 @@ class Odometry:
     # ---- the frame step ----------------------------------------------------------------------
     def register_frame(self, frame: Frame) -> np.ndarray:
         self.stats["frames"] += 1
+        self.last_points = frame.points
         t = float(frame.t)
         if not np.isfinite(t):
             self.stats["skipped_bad_time"] += 1
@@ -193,14 +204,16 @@ class Odometry:
             dt_motion = 0.0
         else:
             dt_motion = dt
-        near, far = self._clean_points(frame)
-        usable = len(near) + len(far)
         self._source = None
         mount_R = np.asarray(frame.mount, float)[:3, :3] if np.isfinite(frame.mount).all() else np.eye(3)
+        imu = self._imu_since_last(frame)
         if self._fresh_session:
             predicted, velocity = self._pose, self._velocity
         else:
-            predicted, velocity = self._predict(frame, dt_motion, mount_R)
+            predicted, velocity = self._predict(frame, imu, dt_motion, mount_R)
+        self.last_points = self._deskewed(frame, imu, predicted, velocity, mount_R)
+        near, far = self._clean_points(self.last_points)
+        usable = len(near) + len(far)
         pose = self._correct(near, far, predicted, dt_motion) if usable >= self.config.min_points else None
         if pose is None:
             if usable < self.config.min_points:
@@ -215,7 +228,10 @@ class Odometry:
             pose = self._pose
         if dt_motion > 0 and not self._fresh_session:  # a session's first pose is given, not measured
             velocity = self._update_velocity_and_accel_bias(predicted, pose, velocity, mount_R, dt_motion)
+        if dt_motion > 0 and not self._fresh_session:
+            self._rate = Rotation.from_matrix(self._pose[:3, :3].T @ pose[:3, :3]).as_rotvec() / dt_motion
         self._pose, self._velocity, self._last_t = pose, velocity, t
+        self._imu_after = imu[imu[:, 0] > t]
         if self._fresh_session or self._is_keyframe(pose):
             if usable >= self.config.min_points:
                 self._add_keyframe(near, far, pose, t)
@@ -226,10 +242,36 @@ class Odometry:
         return pose.copy()
 
     # ---- pieces ------------------------------------------------------------------------------
-    def _clean_points(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
-        """The frame's usable returns, split at `far_range` into (near, far)."""
+    def _imu_since_last(self, frame: Frame) -> np.ndarray:
+        """The IMU samples after the last frame's stamp: the rest of its sweep, then this frame's
+        (finite rows, in time order, none twice)."""
+        imu = np.asarray(frame.imu, float).reshape(-1, 7)
+        imu = imu[np.isfinite(imu).all(axis=1)] if len(imu) else imu
+        if len(self._imu_after) and len(imu):
+            imu = imu[imu[:, 0] > self._imu_after[-1, 0]]
+        imu = np.vstack([self._imu_after, imu])
+        return imu[imu[:, 0] > self._last_t] if np.isfinite(self._last_t) else imu
+
+    def _deskewed(self, frame: Frame, imu: np.ndarray, pose: np.ndarray, velocity: np.ndarray, mount_R: np.ndarray) -> np.ndarray:
+        """The frame's points at its stamp (aerotraj.slam.deskew), from the predicted state."""
+        if frame.point_time is None or not self.config.deskew or len(frame.point_time) != len(frame.points):
+            return frame.points
+        import time
+
+        from aerotraj.slam.deskew import SweepState, deskew
+
+        started = time.perf_counter()
+        R = pose[:3, :3]
+        state = SweepState(R.T @ velocity, R.T @ GRAVITY, self._gyro_bias, self._accel_bias, self._rate)
+        out = deskew(frame.points, frame.point_time, imu, float(frame.t), mount_R, state)
+        self.timing["deskew_s"] += time.perf_counter() - started
+        self.timing["deskewed_frames"] += 1
+        return out
+
+    def _clean_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The usable returns, split at `far_range` into (near, far)."""
         c = self.config
-        pts = np.asarray(frame.points, dtype=np.float64).reshape(-1, 3)
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         r2 = np.einsum("ij,ij->i", pts, pts)  # NaN or inf in any coordinate makes it non-finite
         finite = np.isfinite(r2)
         if not finite.all():
@@ -238,12 +280,12 @@ class Odometry:
         far = (r2 > c.far_range**2) & (r2 <= c.max_range**2)
         return pts[near], pts[far]
 
-    def _predict(self, frame: Frame, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pose and velocity at the frame's time from the IMU (and the plan's commanded velocity)."""
+    def _predict(self, frame: Frame, imu: np.ndarray, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pose and velocity at the frame's time from the IMU samples since the last frame's stamp
+        (and the plan's commanded velocity)."""
         R_ws = self._pose[:3, :3]
         R_wb = R_ws @ mount_R.T
-        imu = np.asarray(frame.imu, float).reshape(-1, 7)
-        imu = imu[np.isfinite(imu).all(axis=1) & (imu[:, 0] > self._last_t) & (imu[:, 0] <= frame.t)] if len(imu) else imu
+        imu = imu[imu[:, 0] <= frame.t]
         velocity = self._velocity.copy()
         position = self._pose[:3, 3].copy()
         if len(imu) >= 2 and dt > 0:
@@ -365,4 +407,7 @@ class Odometry:
         self._keyframes.append(Keyframe(t, pose.copy(), np.asarray(cloud.points())[:, :3].astype(np.float32)))
 
     def summary(self) -> dict:
-        return {"config": json.loads(self.config.model_dump_json()), "sessions": self._session + 1, **self.stats}
+        n = self.timing["deskewed_frames"]
+        deskew_ms = round(1e3 * self.timing["deskew_s"] / n, 3) if n else None
+        return {"config": json.loads(self.config.model_dump_json()), "sessions": self._session + 1, **self.stats,
+                "deskewed_frames": n, "deskew_ms_per_frame": deskew_ms}

@@ -75,7 +75,9 @@ class Positioning:
         raise NotImplementedError
 
     def pose(self, frame: Frame) -> np.ndarray | None:
-        """World <- sensor for this frame, or None when this backend cannot place it."""
+        """World <- sensor for this frame at its stamp, or None when this backend cannot place it.
+        A backend that deskews replaces `frame.points` with the points at the stamp and clears
+        `frame.point_time`; the loop's later stages (origin map, model) use them."""
         raise NotImplementedError
 
     def finish(self, t: np.ndarray, sessions: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -134,9 +136,12 @@ class OdometryPositioning(Positioning):
         self.session, self._session_t0 = index, float(frame.t)
 
     def _odometry_pose(self, frame: Frame) -> tuple[np.ndarray, bool]:
-        """(pose, registered): the odometry's pose with any injected drift, and whether the scan registered."""
+        """(pose, registered): the odometry's pose with any injected drift, and whether the scan
+        registered. The frame's points become the odometry's deskewed ones."""
         before = self.odometry.stats["registered"]
         pose = self._inject(self.odometry.register_frame(frame), float(frame.t) - self._session_t0, self.session)
+        if frame.point_time is not None and self.odometry.last_points is not frame.points:
+            frame.points, frame.point_time = self.odometry.last_points, None
         return pose, self.odometry.stats["registered"] > before
 
     @property

@@ -1,0 +1,111 @@
+"""Deskewing: every point of a rolling sweep moved into the sensor frame at the sweep's stamp.
+
+A spinning LiDAR measures each column from where the sensor was at that column's firing time;
+placing the whole sweep at one pose smears every wall by the motion during the sweep (10 cm at
+1 m/s, and more from turns: 0.1 rad over 100 ms moves a point at 30 m by 30 cm). As FAST-LIO2's
+back-propagation does, the sensor's motion across the sweep is integrated from the IMU samples at
+IMU rate (gyro for the rotation, the accelerometer with gravity removed on top of the velocity for
+the translation), relative to the state at the stamp, and each point is moved by the motion at
+its own time:
+
+    x_ref = R(tau) x + p(tau),  with (R, p) = sensor(t) <- sensor(t + tau)
+
+Between IMU samples a sample's rate holds over the interval that ends at its stamp (the odometry's
+convention); beyond the last sample (a source whose frames carry IMU only up to their stamp) the
+last rate holds. Without any IMU sample the rotation follows `SweepState.rate` (e.g. the last
+frame-to-frame turn) and the translation the velocity. The points of one column share a time, so
+the motion is computed once per distinct time and applied with one batched product.
+
+Written here because no library offers deskewing as a function of NumPy arrays: small_gicp and
+KISS-ICP take no IMU, and KISS-ICP's own deskew (a constant velocity between its last two poses) is
+what its baseline keeps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class SweepState:
+    """The motion state at the sweep's stamp that the IMU does not give: the velocity and gravity
+    in the sensor frame at the stamp, and the IMU biases (body frame)."""
+
+    velocity: np.ndarray  # (3,) m/s, sensor frame at the stamp
+    gravity: np.ndarray  # (3,) m/s², sensor frame at the stamp
+    gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rate: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s, sensor frame, when no IMU covers the sweep
+
+
+def _rates(imu: np.ndarray, times: np.ndarray, mount_R: np.ndarray, state: SweepState) -> tuple[np.ndarray, np.ndarray]:
+    """Angular rate and specific force (sensor frame) holding over [times[i], times[i+1])."""
+    if not len(imu):
+        n = len(times) - 1
+        return np.tile(state.rate, (n, 1)), np.tile(-state.gravity, (n, 1))
+    mid = 0.5 * (times[:-1] + times[1:])
+    k = np.minimum(np.searchsorted(imu[:, 0], mid, side="left"), len(imu) - 1)
+    omega = (imu[k, 4:7] - state.gyro_bias) @ mount_R  # rows: mount^T @ (w - b)
+    force = (imu[k, 1:4] - state.accel_bias) @ mount_R
+    return omega, force
+
+
+def _integrate(nodes: np.ndarray, omega: np.ndarray, force: np.ndarray, state: SweepState):
+    """Rotation, velocity and position at each node, integrated outwards from the node at tau = 0
+    (nodes sorted, one of them 0): piecewise-constant rate and force between nodes."""
+    n = len(nodes)
+    R = np.empty((n, 3, 3))
+    v = np.empty((n, 3))
+    p = np.empty((n, 3))
+    zero = int(np.flatnonzero(nodes == 0.0)[0])
+    R[zero], v[zero], p[zero] = np.eye(3), state.velocity, 0.0
+    for i in range(zero + 1, n):  # forwards over [nodes[i-1], nodes[i])
+        dt = nodes[i] - nodes[i - 1]
+        a = R[i - 1] @ force[i - 1] + state.gravity
+        R[i] = R[i - 1] @ Rotation.from_rotvec(omega[i - 1] * dt).as_matrix()
+        p[i] = p[i - 1] + v[i - 1] * dt + 0.5 * a * dt * dt
+        v[i] = v[i - 1] + a * dt
+    for i in range(zero - 1, -1, -1):  # backwards over [nodes[i], nodes[i+1])
+        dt = nodes[i + 1] - nodes[i]
+        R[i] = R[i + 1] @ Rotation.from_rotvec(-omega[i] * dt).as_matrix()
+        a = R[i] @ force[i] + state.gravity
+        v[i] = v[i + 1] - a * dt
+        p[i] = p[i + 1] - v[i + 1] * dt + 0.5 * a * dt * dt
+    return R, v, p
+
+
+def sweep_motion(tau: np.ndarray, imu: np.ndarray, t_ref: float, mount_R: np.ndarray, state: SweepState) -> tuple[np.ndarray, np.ndarray]:
+    """sensor(t_ref) <- sensor(t_ref + tau) for each of the sorted times `tau`: (R (n, 3, 3), p (n, 3)).
+
+    `imu`: (M, 7) rows (t, specific force, angular rate; body frame); `mount_R`: body <- sensor."""
+    tau = np.asarray(tau, float)
+    imu = np.asarray(imu, float).reshape(-1, 7)
+    lo, hi = min(float(tau[0]), 0.0), max(float(tau[-1]), 0.0)
+    inside = imu[(imu[:, 0] > t_ref + lo) & (imu[:, 0] < t_ref + hi), 0] - t_ref if len(imu) else np.zeros(0)
+    nodes = np.unique(np.concatenate([[lo, 0.0, hi], inside]))
+    omega, force = _rates(imu, nodes + t_ref, mount_R, state)
+    if len(nodes) == 1:
+        return np.broadcast_to(np.eye(3), (len(tau), 3, 3)).copy(), np.zeros((len(tau), 3))
+    R, v, p = _integrate(nodes, omega, force, state)
+    # Each time from its node below (the last node: from the one before it, so tau == hi is exact).
+    k = np.clip(np.searchsorted(nodes, tau, side="right") - 1, 0, len(nodes) - 2)
+    dt = tau - nodes[k]
+    a = np.einsum("nij,nj->ni", R[k], force[k]) + state.gravity
+    R_tau = R[k] @ Rotation.from_rotvec(omega[k] * dt[:, None]).as_matrix()
+    p_tau = p[k] + v[k] * dt[:, None] + 0.5 * a * (dt * dt)[:, None]
+    return R_tau, p_tau
+
+
+def deskew(points: np.ndarray, point_time: np.ndarray, imu: np.ndarray, t_ref: float, mount_R: np.ndarray,
+           state: SweepState) -> np.ndarray:
+    """The points (sensor frame at each point's own time) in the sensor frame at `t_ref`, float32."""
+    points = np.asarray(points, np.float32).reshape(-1, 3)
+    if not len(points):
+        return points
+    times, inverse = np.unique(np.asarray(point_time, float), return_inverse=True)
+    R, p = sweep_motion(times, imu, t_ref, np.asarray(mount_R, float), state)
+    R32, p32 = R.astype(np.float32), p.astype(np.float32)
+    return np.einsum("nij,nj->ni", R32[inverse], points) + p32[inverse]
