@@ -74,7 +74,7 @@ def test_geojson_kml_csv_carry_every_waypoint(plan, files):
     assert {f["properties"]["name"] for f in g["features"]} >= {"plan", "sides", "roof", "home"}
     root = ET.parse(files["kml"]).getroot()
     ns = {"k": "http://www.opengis.net/kml/2.2"}
-    coords = [c.text.split() for c in root.iterfind(".//k:coordinates", ns)]
+    coords = [c.text.split() for c in root.iterfind(".//k:LineString/k:coordinates", ns)]
     assert sum(len(c) for c in coords) == sum(t.last - t.first + 1 for t in plan.tours)
     rows = list(csv.DictReader(files["csv"].open()))
     assert len(rows) == len(plan.waypoints)
@@ -198,12 +198,16 @@ def test_qgc_plan_passes_qgroundcontrols_format(plan, files, tmp_path):
     assert broken(lambda b: b.pop("rallyPoints"))
     assert broken(lambda b: b["mission"]["items"][0]["params"].pop())
     assert broken(lambda b: b["mission"]["items"][1].update(autoContinue=1))
-    assert broken(lambda b: b["mission"]["items"][1].pop("AMSLAltAboveTerrain"))
+    assert broken(lambda b: b["mission"]["items"][0].pop("AMSLAltAboveTerrain"))
     assert broken(lambda b: b["mission"]["items"][2].update(doJumpId=7))
-    assert broken(lambda b: b["mission"]["items"][1].update(Altitude=b["mission"]["items"][1]["Altitude"] + 1))
+    assert broken(lambda b: b["mission"]["items"][0].update(Altitude=b["mission"]["items"][0]["Altitude"] + 1))
     assert broken(lambda b: b["mission"].update(items=[]))
-    # The recon plan's file conforms too.
+    # The recon plan's file conforms too, and so does every mount command's.
     from aerotraj.plan.export import to_qgc_plan
+    from aerotraj.plan.mount import MOUNT_KINDS, MountConfig
+
+    for kind in MOUNT_KINDS:
+        assert qgc_plan_problems(to_qgc_plan(plan, FRAME, MountConfig(kind))) == [], kind
 
     b = building_preset("small-rect")
     assert qgc_plan_problems(to_qgc_plan(plan_recon([b], preset("ouster-os1-64"), nominal_roof_height=b.top), FRAME)) == []

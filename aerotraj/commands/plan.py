@@ -1,7 +1,8 @@
 """`aerotraj plan` (model collection around one building) and `aerotraj plan-recon` (lawnmower over an area).
 
 Each writes a run folder: plan.json (FlightPlan.save, what `aerotraj simulate --plan` flies), the
-autopilot/GIS exports, config.json (with the mission frame the plan is in) and plan.png. A GeoJSON
+autopilot/GIS exports (the LiDAR mount set at each tour boundary by the `--mount` command, see
+aerotraj.plan.mount), config.json (with the mission frame and the mount) and plan.png. A GeoJSON
 or .osm input is planned in its own frame at its centroid, so the exports lie where the building is;
 a preset lives at the presets' origin. A file of several buildings (or several `--id`) plans each
 into its own subfolder (named by its OSM id, else its name) and writes summary.json beside them; a
@@ -114,11 +115,21 @@ def plan_cmd(
     parallel_penalty: Annotated[float, typer.Option(help="lambda: metres per non-parallel edge")] = 5.0,
     margin: Annotated[float, typer.Option(help="clearance margin: never closer than distance - margin")] = 2.0,
     solver: Annotated[str, typer.Option(help="TSP method: auto, dfj, mtz, heuristic")] = "auto",
+    mount: Annotated[str, typer.Option("--mount", help="how the autopilot exports turn the LiDAR between tours: gimbal-manager "
+                                                       "(MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW), mount-control (MAV_CMD_DO_MOUNT_CONTROL), "
+                                                       "servo (MAV_CMD_DO_SET_SERVO), manual (MAV_CMD_DO_PAUSE_CONTINUE: "
+                                                       "the operator turns it)")] = "gimbal-manager",
+    hover: Annotated[float | None, typer.Option(help="s hovering at each tour boundary while the mount turns "
+                                                     "(default: a few seconds, a gimbal's 90° turn)")] = None,
+    servo_channel: Annotated[int | None, typer.Option(help="--mount servo: the servo output (default: AUX1, servo 9)")] = None,
+    servo_pwm_vertical: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis vertical (sides)")] = None,
+    servo_pwm_horizontal: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis horizontal (roof)")] = None,
     out: Annotated[Path, typer.Option("--out", help="run folder")],
 ):
     """Plan the model-collection flight around a building, or around each building of a file."""
     from aerotraj.lidar import preset, recommended
     from aerotraj.plan.collection import PlannerConfig
+    from aerotraj.plan.mount import MountConfig
 
     targets, frame, warnings = _buildings(building, ids)
     spec = preset(lidar)
@@ -126,14 +137,17 @@ def plan_cmd(
     distance = rec.distance if distance is None else distance
     speed = rec.speed if speed is None else speed
     cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty, margin=margin, solver=solver)
-    common = {"frame": frame.to_dict(), "lidar": spec.to_dict(), "planner": cfg.to_dict(), "recommended": rec.to_dict()}
+    mount_options = {"hover_s": hover, "servo_channel": servo_channel, "servo_pwm_vertical": servo_pwm_vertical,
+                     "servo_pwm_horizontal": servo_pwm_horizontal}
+    mount_cfg = MountConfig(kind=mount, **{k: v for k, v in mount_options.items() if v is not None})
+    common = {"frame": frame.to_dict(), "lidar": spec.to_dict(), "planner": cfg.to_dict(), "recommended": rec.to_dict(), "mount": mount_cfg.to_dict()}
     if len(targets) == 1:
-        _plan_building(targets[0], frame, spec, cfg, out, {"building": building, **common})
+        _plan_building(targets[0], frame, spec, cfg, mount_cfg, out, {"building": building, **common})
     else:
         others = _obstacles(building, frame, targets, warnings)
         rows = []
         for b, folder in zip(targets, _folders(targets)):
-            run = _plan_building(b, frame, spec, cfg, out / folder, {"building": building, "id": b.osm_id, "name": b.name, **common})
+            run = _plan_building(b, frame, spec, cfg, mount_cfg, out / folder, {"building": building, "id": b.osm_id, "name": b.name, **common})
             near, who = _clearance_from_others(run.plan, b, others, distance)
             m = run.plan.meta
             rows.append({"id": b.osm_id, "name": b.name, "folder": folder, "part_of": b.part_of, "top_m": round(b.top, 3),
@@ -149,7 +163,7 @@ def plan_cmd(
         typer.echo(f"warning: {w}", err=True)
 
 
-def _plan_building(b, frame, spec, cfg, out: Path, config: dict):
+def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict):
     """Plan one building into `out` (plan.json, exports, config.json, plan.png); returns the run."""
     from aerotraj.plan.clearance import min_clearance
     from aerotraj.plan.collection import run_collection
@@ -160,7 +174,7 @@ def _plan_building(b, frame, spec, cfg, out: Path, config: dict):
     out.mkdir(parents=True, exist_ok=True)
     run.plan.meta["min_clearance_m"] = min_clearance(run.plan, b)
     run.plan.save(out / "plan.json")
-    export_all(run.plan, out, frame)
+    export_all(run.plan, out, frame, mount=mount)
     (out / "config.json").write_text(json.dumps(config, indent=1))
     plot_collection(run, b, out / "plan.png")
     m = run.plan.meta

@@ -1,10 +1,13 @@
-"""Pictures of plans (matplotlib, Agg): the unfolded meshes with the tour, and the folded 3D path."""
+"""Pictures of plans (matplotlib, Agg): the unfolded meshes with the tour, and the folded 3D path
+with the points where the LiDAR mount changes (each tour's first waypoint, its gimbal angles)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+
+from aerotraj.plan.mount import mount_angles
 
 _COLOURS = {"sides": "tab:blue", "roof": "tab:orange", "recon": "tab:green"}
 
@@ -41,6 +44,7 @@ def _folded(ax, plan, building):
         ax.plot(w[:, 0], w[:, 1], w[:, 2], lw=1.2, color=_COLOURS.get(t.surface, "k"), label=t.name)
     o = np.asarray(plan.origin)
     ax.scatter([o[0]], [o[1]], [o[2]], marker="x", color="k", s=40, label="origin")
+    _mount_changes(ax, plan)
     lo, hi = plan.waypoints.min(axis=0), plan.waypoints.max(axis=0)
     span = (hi - lo).max() / 2
     mid = (hi + lo) / 2
@@ -50,6 +54,15 @@ def _folded(ax, plan, building):
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
     ax.legend(fontsize=7, loc="upper left")
+
+
+def _mount_changes(ax, plan):
+    """A diamond where each tour sets its mount, labelled with the angles in the legend (growing, so
+    the changes at one point, the origin, stay apart)."""
+    for k, t in enumerate(plan.tours):
+        a, p = mount_angles(t, plan.yaw), plan.waypoints[t.first]
+        ax.scatter([p[0]], [p[1]], [p[2]], marker="D", s=60 + 60 * k, facecolors="none", edgecolors=_COLOURS.get(t.surface, "k"), linewidths=1.5,
+                   label=f"mount for {t.name}: pitch {a.pitch:g}°, yaw {a.yaw:g}°" + (f", roll {a.roll:g}°" if a.roll else ""))
 
 
 def plot_collection(run, building, path) -> Path:
