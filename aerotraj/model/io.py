@@ -61,19 +61,26 @@ def height_colours(z: np.ndarray, cmap: str = "viridis") -> np.ndarray:
     return (colormaps[cmap](u)[:, :3] * 255).round().astype(np.uint8)
 
 
-def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False) -> Path:
-    """Write the model (ENU in `frame`) as LAZ in EPSG `epsg` (default: the origin's UTM zone)."""
-    import laspy
+def projected_crs(frame: LocalFrame, epsg: int | None = None):
+    """The pyproj CRS the products are written in: EPSG `epsg`, by default the origin's UTM zone."""
     from pyproj import CRS
 
-    _check_model(model)
     code = epsg or frame.utm_epsg
     try:
         crs = CRS.from_epsg(code)
     except Exception as exc:
         raise InputError("epsg", code, f"not a known EPSG code ({exc})") from None
     require(crs.is_projected, "epsg", code, "must be a projected CRS (metres east/north)")
-    coords = frame.enu_to_crs(model.xyz, code)
+    return crs
+
+
+def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False) -> Path:
+    """Write the model (ENU in `frame`) as LAZ in EPSG `epsg` (default: the origin's UTM zone)."""
+    import laspy
+
+    _check_model(model)
+    crs = projected_crs(frame, epsg)
+    coords = frame.enu_to_crs(model.xyz, crs.to_epsg())
     header = laspy.LasHeader(point_format=7 if color_by_height else 6, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
     header.offsets = np.floor(coords.min(axis=0))

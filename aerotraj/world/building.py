@@ -165,7 +165,8 @@ class Building:
         return Polygon(self.footprint, self.holes)
 
     @cached_property
-    def _planes(self) -> np.ndarray:
+    def planes(self) -> np.ndarray:
+        """(P,3) planes z = a*x + b*y + c whose lower envelope over the footprint is the roof."""
         if self.roof_shape == "flat":
             return np.array([[0.0, 0.0, self.eave]])
         return roof_planes(self.roof_shape, self.footprint, self.eave, self.roof_height, self.ridge)
@@ -173,40 +174,14 @@ class Building:
     def roof_z(self, x, y) -> np.ndarray:
         """Height of the roof surface above (x, y) (the envelope, also valid outside the footprint)."""
         x, y = np.asarray(x, float), np.asarray(y, float)
-        p = self._planes
+        p = self.planes
         z = p[:, 0] * x[..., None] + p[:, 1] * y[..., None] + p[:, 2]
         z = z.min(axis=-1)
         return np.minimum(z, self.eave + self.roof_height) if self.roof_shape == "mansard" else z
 
     @cached_property
     def _faces(self) -> tuple[list[Face], list[Face]]:
-        roofs = []
-        if self.roof_shape == "flat":
-            lift = lambda r: np.column_stack([r, np.full(len(r), self.eave)])  # noqa: E731
-            roofs.append(Face(lift(self.footprint), np.array([0.0, 0.0, 1.0]), "roof", tuple(lift(h) for h in self.holes)))
-        else:
-            for i, reg in envelope_regions(self.footprint, self._planes):
-                a, b, c = self._planes[i]
-                poly3 = np.column_stack([reg, reg @ [a, b] + c])
-                roofs.append(Face(poly3, newell_normal(poly3), "roof"))
-        roof_vertices = np.vstack([f.polygon for f in roofs])
-        walls = []
-        for ring in (self.footprint, *self.holes):
-            for k in range(len(ring)):
-                p, q = ring[k], ring[(k + 1) % len(ring)]
-                d = q - p
-                L = float(np.linalg.norm(d))
-                # Roof vertices on this side become the wall's top breakpoints (watertight seam).
-                rel = roof_vertices[:, :2] - p
-                t = rel @ d / L**2
-                off = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0]) / L
-                on = (off < _TOL) & (t > _TOL / L) & (t < 1 - _TOL / L)
-                ts = np.unique(np.round(t[on], 12))
-                top_xy = np.vstack([q, p + ts[::-1, None] * d, p])
-                top = np.column_stack([top_xy, self.roof_z(top_xy[:, 0], top_xy[:, 1])])
-                poly3 = np.vstack([[p[0], p[1], self.base], [q[0], q[1], self.base], top])
-                walls.append(Face(poly3, np.array([d[1], -d[0], 0.0]) / L, "wall"))
-        return walls, roofs
+        return solid_faces(self.footprint, self.holes, self.base, self.planes)
 
     def wall_faces(self) -> list[Face]:
         return list(self._faces[0])
@@ -219,8 +194,7 @@ class Building:
         return self.wall_faces() + self.roof_faces()
 
     def bottom_face(self) -> Face:
-        lift = lambda r: np.column_stack([r[::-1], np.full(len(r), self.base)])  # noqa: E731
-        return Face(lift(self.footprint), np.array([0.0, 0.0, -1.0]), "bottom", tuple(lift(h) for h in self.holes))
+        return bottom_face(self.footprint, self.holes, self.base)
 
     def mesh(self) -> SceneMesh:
         """Closed (watertight) triangle mesh, labels WALL / ROOF (the bottom is labelled WALL)."""
@@ -269,6 +243,49 @@ class Building:
             "properties": props,
             "geometry": {"type": "Polygon", "coordinates": [lonlat(self.footprint)] + [lonlat(h) for h in self.holes]},
         }
+
+
+def solid_faces(footprint: np.ndarray, holes: tuple, base: float, planes: np.ndarray) -> tuple[list[Face], list[Face]]:
+    """(walls, roof faces) of the solid on `footprint` (CCW; holes CW) whose walls stand on `base`
+    and whose roof is the lower envelope of `planes` (P,3: z = a*x + b*y + c; one plane for a flat
+    or skillion roof, which may have holes; several need a convex footprint without holes)."""
+    planes = np.asarray(planes, float).reshape(-1, 3)
+    roof_z = lambda xy: (planes[:, :2] @ xy.T + planes[:, 2:]).min(axis=0)  # noqa: E731
+    roofs = []
+    if len(planes) == 1:
+        lift = lambda r: np.column_stack([r, roof_z(r)])  # noqa: E731
+        top = lift(footprint)
+        normal = np.array([0.0, 0.0, 1.0]) if not planes[0, :2].any() else newell_normal(top)
+        roofs.append(Face(top, normal, "roof", tuple(lift(h) for h in holes)))
+    else:
+        for i, reg in envelope_regions(footprint, planes):
+            a, b, c = planes[i]
+            poly3 = np.column_stack([reg, reg @ [a, b] + c])
+            roofs.append(Face(poly3, newell_normal(poly3), "roof"))
+    roof_vertices = np.vstack([f.polygon for f in roofs])
+    walls = []
+    for ring in (footprint, *holes):
+        for k in range(len(ring)):
+            p, q = ring[k], ring[(k + 1) % len(ring)]
+            d = q - p
+            L = float(np.linalg.norm(d))
+            # Roof vertices on this side become the wall's top breakpoints (watertight seam).
+            rel = roof_vertices[:, :2] - p
+            t = rel @ d / L**2
+            off = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0]) / L
+            on = (off < _TOL) & (t > _TOL / L) & (t < 1 - _TOL / L)
+            ts = np.unique(np.round(t[on], 12))
+            top_xy = np.vstack([q, p + ts[::-1, None] * d, p])
+            top = np.column_stack([top_xy, roof_z(top_xy)])
+            poly3 = np.vstack([[p[0], p[1], base], [q[0], q[1], base], top])
+            walls.append(Face(poly3, np.array([d[1], -d[0], 0.0]) / L, "wall"))
+    return walls, roofs
+
+
+def bottom_face(footprint: np.ndarray, holes: tuple, base: float) -> Face:
+    """The face closing the solid at `base` (facing down)."""
+    lift = lambda r: np.column_stack([r[::-1], np.full(len(r), base)])  # noqa: E731
+    return Face(lift(footprint), np.array([0.0, 0.0, -1.0]), "bottom", tuple(lift(h) for h in holes))
 
 
 def default_ridge(footprint: np.ndarray) -> float:

@@ -59,9 +59,10 @@ def _plane_basis(n: np.ndarray) -> np.ndarray:
     return np.stack([u, np.cross(n, u)])  # (2,3): 2D coords, CCW seen from the +n side
 
 
-def faces_to_mesh(faces: list, labels: list[int]) -> SceneMesh:
-    """Triangulate planar faces into one mesh whose shared edges share vertices (T-junctions fixed)."""
-    import shapely
+def indexed_rings(faces: list) -> tuple[np.ndarray, list[list[np.ndarray]]]:
+    """Planar faces as shared vertices (V,3) and, per face, its rings (outer, then holes) as vertex
+    indices: vertices within _TOL are one, and every vertex lying inside an edge of a ring is
+    inserted into it, so each edge of the closed surface is used by exactly two faces."""
     from scipy.spatial import cKDTree
 
     rings_per_face = [[f.polygon, *f.holes] for f in faces]
@@ -73,13 +74,23 @@ def faces_to_mesh(faces: list, labels: list[int]) -> SceneMesh:
         rep[j] = min(rep[j], rep[i])
     uniq, inv = np.unique(rep, return_inverse=True)
     verts = allv[uniq]
-    tris, labs, pos = [], [], 0
-    for rings, face, lab in zip(rings_per_face, faces, labels):
+    out, pos = [], 0
+    for rings in rings_per_face:
         idx_rings = []
         for r in rings:
-            ids = inv[pos : pos + len(r)]
+            idx_rings.append(_insert_on_edges(inv[pos : pos + len(r)], verts))
             pos += len(r)
-            idx_rings.append(_insert_on_edges(ids, verts))
+        out.append(idx_rings)
+    return verts, out
+
+
+def faces_to_mesh(faces: list, labels: list[int]) -> SceneMesh:
+    """Triangulate planar faces into one mesh whose shared edges share vertices (T-junctions fixed)."""
+    import shapely
+
+    verts, rings_per_face = indexed_rings(faces)
+    tris, labs = [], []
+    for idx_rings, face, lab in zip(rings_per_face, faces, labels):
         B = _plane_basis(face.normal)
         shell = verts[idx_rings[0]] @ B.T
         holes = [verts[h] @ B.T for h in idx_rings[1:]]

@@ -1,0 +1,167 @@
+"""Buildings as CityJSON 2.0: written, read back with cjio, checked as the official validator's
+geometry checks do (closed shells, semantics per surface, indices, no duplicate or orphan
+vertices); and the LOD2 fit to a point model built from a building's own surfaces."""
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import shapely
+import trimesh
+from cjio import cityjson
+from pyproj import Transformer
+
+from aerotraj.errors import InputError
+from aerotraj.geo import DEFAULT_ORIGIN
+from aerotraj.model.cityjson import ROOF_TYPE, city_json, write_cityjson
+from aerotraj.model.lod2 import from_building, rms, sample_faces, surface_distances
+from aerotraj.model.lod2_fit import FitConfig, refine, trimmed_fit
+from aerotraj.world.building import Building
+
+FLAT = Building("flat", [[0, 0], [30, 0], [30, 20], [0, 20]], 12.0, base=2.0)
+GABLED = Building("gabled", [[40, 0], [60, 0], [60, 12], [40, 12]], 6.0, "gabled", 4.0)
+HIPPED = Building("hipped", [[0, 40], [24, 40], [24, 56], [0, 56]], 7.0, "hipped", 3.5, base=1.0)
+COURTYARD = Building("courtyard", [[70, 0], [100, 0], [100, 30], [70, 30]], 9.0, holes=([[78, 8], [92, 8], [92, 22], [78, 22]],))
+BUILDINGS = (FLAT, GABLED, HIPPED, COURTYARD)
+
+
+def _read(path):
+    with open(path) as f:
+        cm = cityjson.reader(f)
+    cm.check_version()
+    return cm
+
+
+def _shell_is_closed(shell) -> bool:
+    """Every directed edge of the shell's rings used once and its reverse once (a closed, consistently oriented 2-manifold)."""
+    edges = {}
+    for face in shell:
+        for ring in face:
+            for a, b in zip(ring, ring[1:] + ring[:1]):
+                edges[(a, b)] = edges.get((a, b), 0) + 1
+    return all(n == 1 and edges.get((b, a)) == 1 for (a, b), n in edges.items())
+
+
+def _volume(shell, v) -> float:
+    """Divergence theorem over planar polygons: 1/3 sum of (point . area vector), holes included."""
+    total = 0.0
+    for face in shell:
+        for ring in face:
+            p = v[ring]
+            area = 0.5 * np.cross(p, np.roll(p, -1, axis=0)).sum(axis=0)
+            total += float(p[0] @ area)
+    return total / 3.0
+
+
+def test_buildings_read_back_with_cjio_as_closed_semantic_solids(tmp_path):
+    models = [from_building(b, {"source": "test"}) for b in BUILDINGS]
+    path = write_cityjson(tmp_path / "buildings.city.json", models, DEFAULT_ORIGIN)
+    cm = _read(path)
+    j = cm.j
+    assert j["version"] == "2.0" and cm.get_epsg() == DEFAULT_ORIGIN.utm_epsg
+    assert j["metadata"]["referenceSystem"] == f"https://www.opengis.net/def/crs/EPSG/0/{DEFAULT_ORIGIN.utm_epsg}"
+    assert j["transform"]["scale"] == [0.001] * 3 and all(isinstance(c, int) for v in j["vertices"] for c in v)
+    ints = np.array(j["vertices"])
+    assert len(np.unique(ints, axis=0)) == len(ints)  # no duplicate vertices
+    used = {i for o in j["CityObjects"].values() for g in o["geometry"] for s in g["boundaries"] for f in s for r in f for i in r}
+    assert used == set(range(len(ints)))  # no orphans, no index out of range
+    assert set(j["CityObjects"]) == {b.name for b in BUILDINGS}
+    cm.decompress()
+    crs = np.array(cm.j["vertices"], float)
+    lon, lat = Transformer.from_crs(f"EPSG:{cm.get_epsg()}", "EPSG:4326", always_xy=True).transform(crs[:, 0], crs[:, 1])
+    enu = DEFAULT_ORIGIN.to_enu(lat, lon, crs[:, 2])
+    for b in BUILDINGS:
+        o = cm.j["CityObjects"][b.name]
+        assert o["type"] == "Building" and [g["lod"] for g in o["geometry"]] == ["1", "2"]
+        a = o["attributes"]
+        assert a["roofType"] == ROOF_TYPE[b.roof_shape] and a["roofShape"] == b.roof_shape and a["source"] == "test"
+        assert a["measuredHeight"] == pytest.approx(b.top - b.base, abs=1e-3) and a["eaveHeight"] == pytest.approx(b.height, abs=1e-3)
+        truth = trimesh.Trimesh(b.mesh().vertices, b.mesh().triangles, process=False)
+        assert truth.is_watertight
+        for g in o["geometry"]:
+            assert g["type"] == "Solid" and len(g["boundaries"]) == 1
+            (shell,) = g["boundaries"]
+            kinds = [g["semantics"]["surfaces"][i]["type"] for i in g["semantics"]["values"][0]]
+            assert len(kinds) == len(shell) and set(kinds) == {"WallSurface", "RoofSurface", "GroundSurface"}
+            assert _shell_is_closed(shell), (b.name, g["lod"])
+            # Both solids hold the building's volume (LOD1 by construction), read back in ENU.
+            assert _volume(shell, enu) == pytest.approx(truth.volume, rel=2e-4), (b.name, g["lod"])
+        lod2 = o["geometry"][1]
+        kinds = [lod2["semantics"]["surfaces"][i]["type"] for i in lod2["semantics"]["values"][0]]
+        assert kinds.count("RoofSurface") == len(b.roof_faces()) and kinds.count("WallSurface") == len(b.wall_faces())
+        # The roof surfaces lie on the building's roof.
+        roof_v = np.unique([i for f, k in zip(lod2["boundaries"][0], kinds) if k == "RoofSurface" for r in f for i in r])
+        assert np.abs(enu[roof_v, 2] - b.roof_z(enu[roof_v, 0], enu[roof_v, 1])).max() < 2e-3
+
+
+def test_bad_input_is_named():
+    m = from_building(FLAT)
+    with pytest.raises(InputError, match="models"):
+        city_json([m, m], DEFAULT_ORIGIN)
+    with pytest.raises(InputError, match="epsg"):
+        city_json([m], DEFAULT_ORIGIN, epsg=4326)  # geographic: not metres
+    with pytest.raises(InputError, match="min_cover"):
+        FitConfig(min_cover=0.0)
+    assert json.loads(json.dumps(city_json([], DEFAULT_ORIGIN)))["CityObjects"] == {}
+
+
+def _scan(b: Building, rng, noise=0.03, clutter=True) -> np.ndarray:
+    """What a collection flight sees of `b`: its walls and roof sampled with noise, the ground
+    around it, a box on the roof and a tree beside it."""
+    pts = [sample_faces(b.faces(), 0.3)]
+    ring = b.polygon.buffer(6.0).difference(b.polygon)
+    xy = rng.uniform(*np.reshape(ring.bounds, (2, 2)), size=(20000, 2))
+    xy = xy[shapely.contains_xy(ring, xy[:, 0], xy[:, 1])]
+    pts.append(np.column_stack([xy, np.full(len(xy), b.base)]))
+    if clutter:
+        c = np.asarray(b.polygon.centroid.coords[0])
+        box = Building("box", c + [[-1.5, -1.5], [1.5, -1.5], [1.5, 1.5], [-1.5, 1.5]], 1.2, base=float(b.roof_z(*c)))
+        box = sample_faces(box.faces(), 0.1)
+        box = box[box[:, 2] > b.roof_z(box[:, 0], box[:, 1])]  # what shows above the roof
+        tree = rng.normal([*b.footprint[0] + [-3.0, -3.0], b.base + 5], [1.2, 1.2, 2.0], size=(3000, 3))
+        pts += [box, tree]
+    p = np.vstack(pts)
+    return p + rng.normal(0, noise, p.shape)
+
+
+@pytest.mark.parametrize("truth", (FLAT, GABLED, HIPPED), ids=lambda b: b.name)
+def test_the_fit_moves_a_wrong_roof_and_walls_onto_the_points(truth):
+    rng = np.random.default_rng(3)
+    pts = _scan(truth, rng)
+    # Recon's guess: the eave 0.9 m too high, the roof 30 % too tall, the footprint 0.4 m off.
+    wrong = replace(truth, height=truth.height + 0.9, roof_height=truth.roof_height * 1.3, footprint=truth.footprint + [0.4, -0.3])
+    first = from_building(wrong)
+    fitted = refine(first, pts)
+    samples = lambda m: sample_faces(m.roof_faces(), 0.25)  # noqa: E731
+    assert rms(surface_distances(samples(first), truth.roof_faces())) > 0.5
+    assert rms(surface_distances(samples(fitted), truth.roof_faces())) < 0.03
+    assert fitted.figures["lod2FittedRoofFaces"] == f"{len(truth.roof_faces())}/{len(truth.roof_faces())}"
+    assert fitted.figures["lod2FittedWalls"] == "4/4" and fitted.figures["lod2BaseFitted"]
+    assert fitted.polygon.symmetric_difference(truth.polygon).area < 0.01 * truth.polygon.area
+    assert abs(fitted.eave - truth.eave) < 0.05 and abs(fitted.top - truth.top) < 0.05 and abs(fitted.base - truth.base) < 0.02
+    # Still one closed solid, the truth's volume.
+    mesh = fitted.mesh()
+    tm = trimesh.Trimesh(mesh.vertices, mesh.triangles, process=False)
+    assert tm.is_watertight and tm.volume == pytest.approx(fitted.volume) == pytest.approx(from_building(truth).volume, rel=0.01)
+
+
+def test_without_points_the_model_stays_and_says_so():
+    first = from_building(GABLED)
+    for pts in (None, np.zeros((0, 3)), np.array([[500.0, 500.0, 0.0]])):
+        m = refine(first, pts)
+        assert np.array_equal(m.planes, first.planes) and np.array_equal(m.footprint, first.footprint)
+        assert m.figures["lod2FittedRoofFaces"] == "0/2" and m.figures["lod2RoofFitRms"] is None
+
+
+def test_trimmed_fit_ignores_outliers_and_finds_a_far_offset():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 10, 500)
+    y = 0.3 * x + 5.0 + rng.normal(0, 0.02, 500)
+    y[:100] += rng.uniform(0.5, 3.0, 100)  # a fifth of them clutter above the plane
+    X = np.column_stack([x, np.ones_like(x)])
+    beta, inl = trimmed_fit(X, y, np.array([0.3, 6.5]), search=2.5)  # started 1.5 m off
+    assert beta == pytest.approx([0.3, 5.0], abs=0.01) and not inl[:100].any()
+    assert trimmed_fit(X, y, np.array([0.3, 50.0]), search=2.5) is None
+    assert math.isclose(FitConfig().max_tilt, math.radians(15))
