@@ -155,6 +155,7 @@ def test_unknown_point_fields(tmp_path):
     text = _words(res.output)
     assert res.exit_code == 0 and "Traceback" not in res.output, res.output
     assert "fields not used: curvature" in text and "'lidar' is no preset" in text
+    assert text.count("no per-point time field") == 1 and "taken as instantaneous" in text  # said once, processed anyway
     assert json.loads((tmp_path / "run" / "process.json").read_text())["frames"] == 4
     res = _cli(["process", str(path), "--out", str(tmp_path / "run2"), "--lidar-topic", "/xy", "--origin", "47.37,8.54,400"])
     assert res.exit_code == 2 and res.output.startswith("error: bag =") and "no z field" in res.output

@@ -37,6 +37,12 @@ def _print(info) -> None:
         shape = f"organised {c['height']} x {c['width']}" if c["organised"] else f"unorganised, {c['width']} points"
         console.print(f"LiDAR clouds: {c['layout']} layout, {shape}; fields {', '.join(c['fields']) or 'none'}"
                       + (f"; not used: {', '.join(c['unknown_fields'])}" if c["unknown_fields"] else ""))
+        if c.get("time"):
+            tm = c["time"]
+            span = (f"{tm['first_s']:.6f} .. {tm['last_s']:.6f} s from the stamp, spanning {tm['span_s']:.6f} s per sweep (first cloud)"
+                    if tm["span_s"] is not None else "no valid points in the first cloud")
+            console.print(f"per-point time: field {tm['field']!r} ({tm['meaning']}), "
+                          + (f"refused: {tm['refused']}" if tm["refused"] else span))
     if info.gps:
         g = info.gps
         console.print(f"GPS: {g['fixes']} fixes, {100 * g['fraction_with_fix']:.1f} % with a fix, "

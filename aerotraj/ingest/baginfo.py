@@ -1,5 +1,6 @@
 """`inspect_bag`: what `aerotraj info` shows about a bag (topics, rates, duration, GPS fix quality,
-what is missing and why), from one raw pass over it, so it also finds damage."""
+the LiDAR's layout and per-point time field, what is missing and why), from one raw pass over it,
+so it also finds damage."""
 
 from __future__ import annotations
 
@@ -10,8 +11,9 @@ import numpy as np
 
 from aerotraj.frame import GpsFix
 from aerotraj.ingest.bagfile import IMU, NAVSATFIX, POINTCLOUD2, TF, Bag, Problems, choose_topics
-from aerotraj.ingest.layouts import Cloud, decode_cloud
-from aerotraj.ingest.rosbag import TfTree, gps_fix
+from aerotraj.errors import InputError
+from aerotraj.ingest.layouts import TIME_FIELDS, Cloud, decode_cloud, point_times, time_field
+from aerotraj.ingest.rosbag import TfTree, gps_fix, header_ns
 
 
 @dataclass
@@ -72,9 +74,11 @@ def inspect_bag(path, lidar_topic: str | None = None, gps_topic: str | None = No
             elif topic == chosen["lidar"] and not cloud_info:
                 msg = bag.deserialize(raw, msgtype)
                 if msg is not None:
-                    cloud_info, frame_id = _describe_cloud(decode_cloud(msg)), msg.header.frame_id
+                    cloud_info, frame_id = _describe_cloud(decode_cloud(msg), header_ns(msg, log_ns)), msg.header.frame_id
                     for text in cloud_info["problems"]:
                         problems.add(f"{topic}: {text}")
+                    if (cloud_info["time"] or {}).get("refused"):
+                        problems.add(f"{topic}: aerotraj process will refuse its clouds: {cloud_info['time']['refused']}")
         topics = []
         for name, t in bag.topics.items():
             ts = times[name]
@@ -84,18 +88,8 @@ def inspect_bag(path, lidar_topic: str | None = None, gps_topic: str | None = No
                 problems.add(f"{name}: {len(ts)} of the {t.count} messages the index lists could be read")
         all_t = [x for ts in times.values() for x in ts]
         start, end = (min(all_t) * 1e-9, max(all_t) * 1e-9) if all_t else (None, None)
-        missing = []
-        if chosen["lidar"] is None:
-            missing.append(f"LiDAR: no {POINTCLOUD2} topic, so there are no frames")
-        elif cloud_info and not cloud_info["frames"]:
-            missing.append(f"LiDAR: {chosen['lidar']} clouds lack x, y, z, so there are no frames")
-        if chosen["gps"] is None:
-            missing.append(f"GPS: no {NAVSATFIX} topic, so drift cannot be checked against GPS and the model has no geographic anchor")
-        if chosen["imu"] is None:
-            missing.append(f"IMU: no {IMU} topic, so odometry runs on LiDAR alone")
         mount = tree.mount(base_frame, frame_id.lstrip("/")) if frame_id else None
-        if chosen["lidar"] is not None and mount is None:
-            missing.append(f"mount: no tf {base_frame} <- {frame_id or 'LiDAR frame'}, so the LiDAR is taken to sit at {base_frame}")
+        missing = _missing(chosen, cloud_info, mount is not None, frame_id, base_frame)
         return BagInfo(
             str(path), bag.format, start, end, (end - start) if all_t else 0.0, topics,
             chosen["lidar"], chosen["gps"], chosen["imu"], cloud_info, _gps_quality(fixes),
@@ -105,12 +99,51 @@ def inspect_bag(path, lidar_topic: str | None = None, gps_topic: str | None = No
         bag.close()
 
 
-def _describe_cloud(cloud: Cloud) -> dict:
+def _missing(chosen: dict, cloud_info: dict, has_mount: bool, frame_id: str | None, base_frame: str) -> list[str]:
+    """What the bag lacks for `aerotraj process`, and what that means."""
+    missing = []
+    if chosen["lidar"] is None:
+        missing.append(f"LiDAR: no {POINTCLOUD2} topic, so there are no frames")
+    elif cloud_info and not cloud_info["frames"]:
+        missing.append(f"LiDAR: {chosen['lidar']} clouds lack x, y, z, so there are no frames")
+    elif cloud_info and cloud_info["time"] is None:
+        missing.append(f"per-point time: {chosen['lidar']} clouds have no time field ({', '.join(tf.name for tf in TIME_FIELDS)}), "
+                       "so each sweep is taken as instantaneous and the motion during a sweep is not corrected")
+    if chosen["gps"] is None:
+        missing.append(f"GPS: no {NAVSATFIX} topic, so drift cannot be checked against GPS and the model has no geographic anchor")
+    if chosen["imu"] is None:
+        missing.append(f"IMU: no {IMU} topic, so odometry runs on LiDAR alone")
+    if chosen["lidar"] is not None and not has_mount:
+        missing.append(f"mount: no tf {base_frame} <- {frame_id or 'LiDAR frame'}, so the LiDAR is taken to sit at {base_frame}")
+    return missing
+
+
+def _describe_cloud(cloud: Cloud, stamp_ns: int) -> dict:
+    frames = {"x", "y", "z"} <= cloud.fields.keys()
     return {
         "layout": cloud.layout, "height": cloud.height, "width": cloud.width, "organised": cloud.organised,
         "fields": list(cloud.fields), "unknown_fields": cloud.unknown, "problems": list(cloud.problems),
-        "frames": {"x", "y", "z"} <= cloud.fields.keys(),
+        "frames": frames, "time": _describe_time(cloud, stamp_ns) if frames else None,
     }
+
+
+def _describe_time(cloud: Cloud, stamp_ns: int) -> dict | None:
+    """The cloud's per-point time field: its name, meaning and the span of the valid points' times
+    (s relative to the stamp), or the reason `aerotraj process` would refuse it; None without one."""
+    tf = time_field(cloud)
+    if tf is None:
+        return None
+    f = cloud.fields
+    pts = np.column_stack([f["x"], f["y"], f["z"]])
+    idx = np.flatnonzero(np.isfinite(pts).all(axis=1) & (pts != 0).any(axis=1))
+    out = {"field": tf.name, "meaning": tf.meaning, "first_s": None, "last_s": None, "span_s": None, "refused": None}
+    try:
+        rel = point_times(cloud, idx, stamp_ns)
+    except InputError as exc:
+        return out | {"refused": str(exc)}
+    if len(rel):
+        out |= {"first_s": float(rel.min()), "last_s": float(rel.max()), "span_s": float(rel.max() - rel.min())}
+    return out
 
 
 _COVARIANCE_TYPES = {0: "unknown", 1: "approximated", 2: "diagonal known", 3: "known"}

@@ -19,10 +19,13 @@ def write_bag(path, frames, *, layout="ouster", storage: str = "mcap", shape: tu
     """Write Frames as a ROS bag the way a drone's drivers would have recorded them.
 
     `path` ending in .bag gives a ROS 1 bag, anything else a rosbag2 folder (`storage` "mcap" or
-    "sqlite3"). `layout` (a name in layouts.LAYOUTS or a Layout): "ouster" (organised `shape` = beams x columns, default from the frame's
-    LiDAR preset or its largest ring/column; needs ring and column) or "velodyne" (unorganised,
-    valid returns only). The first frame's mount goes to /tf_static; per frame the IMU rows, a
-    NavSatFix when the fix changed, then the cloud, each logged at its own stamp.
+    "sqlite3"). `layout` (a name in layouts.LAYOUTS or a Layout): "ouster" (organised `shape` =
+    beams x columns, default from the frame's LiDAR preset or its largest ring/column; needs ring
+    and column) or an unorganised one of valid returns only ("velodyne", "hesai", "robosense",
+    "livox", "livox-custom", "xyzi"). Each point's time goes to the layout's time field as its
+    driver writes it (`_times`; zeros for a frame without point times; "xyzi" has none). The first
+    frame's mount goes to /tf_static; the IMU rows, a NavSatFix when the fix changed and the
+    clouds are each logged at their own stamp, in time order.
     """
     from rosbags.rosbag1 import Writer as Writer1
     from rosbags.rosbag2 import StoragePlugin
@@ -42,16 +45,20 @@ def write_bag(path, frames, *, layout="ouster", storage: str = "mcap", shape: tu
     writer.open()
     try:
         out = _Messages(writer, store, ros1)
-        last_fix = None
+        last_fix, imu = None, []  # samples after a cloud's stamp (its sweep's later part) wait for their time
         for k, f in enumerate(frames):
             if k == 0:
                 out.put("/tf_static", TF, f.t, out.tf_static(f, base_frame, frame_id))
-            for row in f.imu if imu_topic else ():
+            imu += list(f.imu) if imu_topic else []
+            for row in (r for r in imu if r[0] <= f.t):
                 out.put(imu_topic, IMU, row[0], out.imu(row, base_frame, imu_topic))
+            imu = [r for r in imu if r[0] > f.t]
             if gps_topic and f.gps is not None and f.gps is not last_fix:
                 g = last_fix = f.gps
                 out.put(gps_topic, NAVSATFIX, g.t, out.fix(g, gps_topic))
             out.put(lidar_topic, POINTCLOUD2, f.t, out.cloud(f, lay, shape, frame_id, lidar_topic))
+        for row in imu:
+            out.put(imu_topic, IMU, row[0], out.imu(row, base_frame, imu_topic))
     finally:
         writer.close()
     return path
@@ -127,7 +134,28 @@ class _Messages:
         fields, step, blob = data
         PF = T["sensor_msgs/msg/PointField"]
         return T[POINTCLOUD2](self.header(f.t, frame_id, topic), height, width, [PF(n, o, d, 1) for n, o, d in fields],
-                              False, step, step * width, np.frombuffer(blob, np.uint8), lay.name == "velodyne")
+                              False, step, step * width, np.frombuffer(blob, np.uint8), not lay.organised)
+
+
+def _times(f: Frame, lay) -> dict[str, np.ndarray]:
+    """The frame's point times as `lay`'s time field holds them (layouts module docstring)."""
+    from aerotraj.ingest.layouts import TIME_FIELDS
+
+    names = [name for name, _, _ in lay.fields]
+    tf = next((tf for tf in TIME_FIELDS if tf.name in names), None)
+    if tf is None:
+        return {}
+    rel = np.zeros(len(f.points)) if f.point_time is None else f.point_time
+    ns = np.rint(rel * 1e9)
+    if tf.from_start and len(ns) and ns.min() < 0:
+        raise InputError("frame.point_time", float(rel.min()), f"the {lay.name} layout's {tf.name} counts from the "
+                                                               "sweep's start: the frame must be stamped at its start")
+    stamp_ns = int(round(f.t * 1e9))
+    if lay.name == "livox":  # absolute ns
+        return {tf.name: (stamp_ns + ns.astype(np.int64)).astype(np.float64)}
+    if tf.absolute:  # absolute s
+        return {tf.name: f.t + rel}
+    return {tf.name: ns if tf.per_second == 1e9 else rel}
 
 
 def _pack(f: Frame, lay, shape):
@@ -135,9 +163,12 @@ def _pack(f: Frame, lay, shape):
 
     pts = f.points
     intensity = f.intensity if f.intensity is not None else np.zeros(len(pts), np.float32)
+    names = {name for name, _, _ in lay.fields}
+    times = _times(f, lay)
     if not lay.organised:
-        cols = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], "intensity": intensity}
-        if f.ring is not None:
+        cols = {"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2], **times}
+        cols.update({"intensity": intensity} if "intensity" in names else {"reflectivity": np.clip(intensity, 0, 255)})
+        if f.ring is not None and "ring" in names:
             cols["ring"] = f.ring
         return 1, len(pts), encode_cloud(lay, cols)
     if f.ring is None or f.column is None:
@@ -157,6 +188,11 @@ def _pack(f: Frame, lay, shape):
         grid[name][cell] = pts[:, i]
     grid["intensity"][cell] = intensity
     grid["ring"] = np.repeat(np.arange(h), w)  # the driver sets the ring of empty cells too
+    for name, values in times.items():  # ... and their column's time, where a return shows it
+        column_time = np.zeros(w, values.dtype)
+        column_time[f.column] = values
+        grid[name] = np.tile(column_time, h)
+        grid[name][cell] = values
     rng = np.zeros(h * w, np.uint32)
     rng[cell] = np.rint(np.linalg.norm(pts.astype(np.float64), axis=1) * 1000)
     grid["range"] = rng

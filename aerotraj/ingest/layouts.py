@@ -1,15 +1,37 @@
-"""sensor_msgs/PointCloud2 point layouts: the Ouster and Velodyne ROS drivers', and decoding any layout.
+"""sensor_msgs/PointCloud2 point layouts: the LiDAR ROS drivers', decoding any layout, and per-point times.
 
 A PointCloud2 is a byte blob with a field table (name, offset, datatype, count) and a point step.
-The two drivers this module knows:
+The drivers this module knows (each table checked against the driver's source):
 
-* **Ouster** (`ouster_ros`, `ouster_ros::Point`, EIGEN_ALIGN16, point_step 48): x y z float32 at
-  0/4/8 (PCL's 16-byte point), intensity float32 @16, t uint32 @20 (ns since the scan started),
-  reflectivity uint16 @24, ring uint16 @26 (uint8 in older drivers), ambient uint16 @28,
-  range uint32 @32 (mm). Organised: height = beams, width = columns, zeros where there was no return.
+* **Ouster** (`ouster_ros`, `ouster_ros::Point` in os_point.h, EIGEN_ALIGN16, point_step 48): x y z
+  float32 at 0/4/8 (PCL's 16-byte point), intensity float32 @16, t uint32 @20 (ns since the stamp,
+  the scan's first column), reflectivity uint16 @24, ring uint16 @26 (uint8 in older drivers),
+  ambient uint16 @28, range uint32 @32 (mm). Organised: height = beams, width = columns, zeros
+  where there was no return.
 * **Velodyne** (`velodyne_pointcloud` PointcloudXYZIRT, fields packed by setPointCloud2Fields,
-  point_step 22): x y z intensity float32 @0/4/8/12, ring uint16 @16, time float32 @18 (s since the
-  scan started). Unorganised (height 1), or organised rings x columns with NaN for no return.
+  point_step 22): x y z intensity float32 @0/4/8/12, ring uint16 @16, time float32 @18 (s relative
+  to the stamp: `RawData::unpack` subtracts the scan's stamp, its last packet's unless the driver's
+  `timestamp_first_packet`, so times are <= 0 by default). Unorganised (height 1), or organised
+  rings x columns with NaN for no return.
+* **Hesai** (`HesaiLidar_ROS_2.0`, source_driver_ros2.hpp `ToRosMsg`, fields packed by
+  addPointField, point_step 26): x y z intensity float32 @0/4/8/12, ring uint16 @16, timestamp
+  float64 @18 (absolute s); stamp = the frame's start. Unorganised, valid returns only.
+* **Robosense** (`rslidar_sdk`, source_pointcloud_ros.hpp `toRosMsg`, POINT_TYPE_XYZIRT, packed by
+  addPointField): the same table as Hesai's, timestamp absolute s; stamp = the last point's time
+  (rs_driver `ts_first_point` false) or the first's.
+* **Livox** (`livox_ros_driver2`, lddc.cpp `InitPointcloud2MsgHeader`, `LivoxPointXyzrtlt` under
+  `#pragma pack(1)`, point_step 26): x y z intensity float32 @0/4/8/12, tag uint8 @16, line uint8
+  @17, timestamp float64 @18 (absolute ns: each point's `offset_time`, base time included); stamp =
+  the packet's base time. Its custom format (livox_ros_driver2/CustomMsg) gives each CustomPoint an
+  `offset_time` uint32 (ns after `timebase`, which is the stamp); a PointCloud2 carrying those
+  points (`LIVOX_CUSTOM`: offset_time uint32 @0, x y z float32 @4/8/12, reflectivity tag line
+  uint8 @16/17/18, point_step 19, the message's field order) reads with them.
+
+Per-point times (`TIME_FIELDS`, the first present wins): t (ns after the stamp), time (s relative),
+offset_time (ns after the stamp), timestamp (absolute; ns in the Livox layout, s otherwise). Absolute
+times become offsets from the header stamp. `point_times` refuses nonsense (NaN or inf, a negative
+count from the start, times more than three sweeps from the stamp or spanning more) with an
+InputError naming the field and the value.
 
 `decode_cloud` reads any layout through a NumPy structured dtype built from the message's own
 field table (so unaligned and big-endian clouds read too) and names what it could not use.
@@ -24,11 +46,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from aerotraj.errors import InputError
+
 # sensor_msgs/PointField datatypes -> NumPy type (without byte order)
 POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 # Fields this package uses; everything else in a cloud is reported and skipped.
-KNOWN_FIELDS = {"x", "y", "z", "intensity", "ring", "column", "t", "time", "reflectivity", "ambient", "range", "noise"}
+KNOWN_FIELDS = {"x", "y", "z", "intensity", "ring", "column", "t", "time", "timestamp", "offset_time", "reflectivity",
+                "ambient", "range", "noise"}
+DEFAULT_SWEEP = 0.1  # s: one revolution at 10 Hz, every driver's default rate, when no LiDAR preset is given
 
 
 @dataclass(frozen=True)
@@ -65,17 +91,101 @@ VELODYNE = Layout(
      ("time", 18, FLOAT32)),
     22, False,
 )
-LAYOUTS = {layout.name: layout for layout in (OUSTER, OUSTER_LEGACY, VELODYNE)}
+_XYZI = (("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("intensity", 12, FLOAT32))
+HESAI = Layout("hesai", _XYZI + (("ring", 16, UINT16), ("timestamp", 18, FLOAT64)), 26, False)
+ROBOSENSE = Layout("robosense", HESAI.fields, 26, False)
+LIVOX = Layout("livox", _XYZI + (("tag", 16, UINT8), ("line", 17, UINT8), ("timestamp", 18, FLOAT64)), 26, False)
+LIVOX_CUSTOM = Layout(
+    "livox-custom",
+    (("offset_time", 0, UINT32), ("x", 4, FLOAT32), ("y", 8, FLOAT32), ("z", 12, FLOAT32), ("reflectivity", 16, UINT8),
+     ("tag", 17, UINT8), ("line", 18, UINT8)),
+    19, False,
+)
+XYZI = Layout("xyzi", (("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("intensity", 16, FLOAT32)), 32, False)  # pcl::PointXYZI: no time
+LAYOUTS = {layout.name: layout for layout in (OUSTER, OUSTER_LEGACY, VELODYNE, HESAI, ROBOSENSE, LIVOX, LIVOX_CUSTOM, XYZI)}
 
 
 def identify(names) -> str:
-    """Which driver a field table looks like: 'ouster', 'velodyne' or 'generic'."""
+    """Which driver a field table looks like: 'ouster', 'velodyne', 'livox', 'livox-custom',
+    'hesai/robosense' (one table) or 'generic'."""
     names = set(names)
-    if {"x", "y", "z", "t", "reflectivity", "ring"} <= names:
+    if not {"x", "y", "z"} <= names:
+        return "generic"
+    if {"t", "reflectivity", "ring"} <= names:
         return "ouster"
-    if {"x", "y", "z", "ring", "time"} <= names:
+    if {"ring", "time"} <= names:
         return "velodyne"
+    if {"tag", "line"} <= names:
+        return "livox-custom" if "offset_time" in names else "livox" if "timestamp" in names else "generic"
+    if {"ring", "timestamp"} <= names:
+        return "hesai/robosense"
     return "generic"
+
+
+@dataclass(frozen=True)
+class TimeField:
+    """How a point field gives each point's time: counts per second, and whether it is absolute
+    (time of day) or counted from the sweep's start (so never negative)."""
+
+    name: str
+    per_second: float
+    absolute: bool = False
+    from_start: bool = False
+
+    @property
+    def meaning(self) -> str:
+        unit = "ns" if self.per_second == 1e9 else "s"
+        return f"{unit}, absolute" if self.absolute else f"{unit} after the stamp" if self.from_start else f"{unit} relative to the stamp"
+
+
+TIME_FIELDS = (TimeField("t", 1e9, from_start=True), TimeField("time", 1.0), TimeField("offset_time", 1e9, from_start=True),
+               TimeField("timestamp", 1.0, absolute=True))
+
+
+def time_field(cloud: "Cloud") -> TimeField | None:
+    """The cloud's per-point time field (TIME_FIELDS order), None when it has none."""
+    for tf in TIME_FIELDS:
+        if tf.name in cloud.fields:
+            if tf.name == "timestamp" and cloud.layout == "livox":
+                return TimeField("timestamp", 1e9, absolute=True)
+            return tf
+    return None
+
+
+def point_times(cloud: "Cloud", idx: np.ndarray, stamp_ns: int, sweep: float = DEFAULT_SWEEP) -> np.ndarray | None:
+    """Times (float64 s relative to the header stamp `stamp_ns`) of the points `idx`, None when the
+    cloud has no time field; InputError naming the field and the value when they are nonsense."""
+    tf = time_field(cloud)
+    if tf is None:
+        return None
+    raw = cloud.fields[tf.name][idx]
+    v = raw.astype(np.float64)
+    sec, nsec = divmod(int(stamp_ns), 10**9)
+    if tf.absolute and tf.per_second == 1e9:
+        rel = ((v - float(sec * 10**9)) - nsec) / 1e9  # exact for whole ns
+    elif tf.absolute:
+        rel = (v - sec) - nsec / 1e9
+    else:
+        rel = v / tf.per_second
+    _check_times(rel, raw, tf, sweep)
+    return rel
+
+
+def _check_times(rel: np.ndarray, raw: np.ndarray, tf: TimeField, sweep: float) -> None:
+    field, limit = f"point field {tf.name!r} ({tf.meaning})", 3 * sweep
+    if not len(rel):
+        return
+    bad = ~np.isfinite(rel)
+    if bad.any():
+        raise InputError(field, float(raw[np.argmax(bad)]), "per-point times must be finite (no NaN or inf)")
+    if tf.from_start and rel.min() < 0:
+        raise InputError(field, raw[np.argmin(rel)].item(), "counts from the sweep's start, so it cannot be negative")
+    far = int(np.argmax(np.abs(rel)))
+    if abs(rel[far]) > limit:
+        raise InputError(field, raw[far].item(), f"lies {rel[far]:.6g} s from the header stamp, more than three sweeps "
+                                                 f"({limit:g} s; give the LiDAR preset if its sweep is longer)")
+    if rel.max() - rel.min() > limit:
+        raise InputError(field, f"{rel.min():.6g} .. {rel.max():.6g} s", f"spans more than three sweeps ({limit:g} s)")
 
 
 @dataclass

@@ -7,6 +7,10 @@ Frames from `read_bag` are compressed, wrapped in the wire protocol's frame mess
 unpacked exactly as `aerotraj fly` and the mission send them to the service, then fed to
 `aerotraj.cloud.pipeline.ReconstructionPipeline` (odometry, drift detection against GPS, model
 assembly) in this process, so the model is the one the cloud would build from the same bag.
+Each frame keeps its points' times (`read_bag`'s point_time; they travel in the frame message, so
+the odometry deskews the sweeps); a cloud without a time field is processed as instantaneous
+(said once in the problems), one whose time field holds nonsense stops processing with an
+InputError naming the field and the value.
 `aerotraj.drone.frame_message_of` is that drone-side step; `aerotraj fly --replay BAG` streams the same messages.
 
 The run folder holds what the pipeline's `finish` writes (model.laz with the mission's CRS,

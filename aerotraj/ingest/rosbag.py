@@ -12,10 +12,15 @@ Each cloud becomes the same `aerotraj.frame.Frame` the simulator yields:
   get the column from the azimuth, in bins of the LiDAR preset's horizontal resolution or, without
   one, of the resolution measured from the cloud (the median azimuth step along a ring);
 * t: the header stamp in seconds (the log time where a driver leaves the stamp at 0), as recorded
-  (epoch seconds for a real flight); per-point times are not kept (`Frame` is instantaneous);
+  (epoch seconds for a real flight);
+* point_time: each point's time in s relative to t, from the layout's time field
+  (`aerotraj.ingest.layouts.point_times`: absolute times become offsets from the stamp; nonsense
+  values are refused with an InputError naming the field). A cloud without one gives None (every
+  point taken at t, said once in the problems, since motion during the sweep then goes uncorrected);
 * gps: the latest NavSatFix received before the cloud; std_h / std_v from its covariance
   (GpsFix's defaults where the covariance type is UNKNOWN); status from NavSatStatus;
-* imu: the Imu samples received since the previous cloud (t, ax, ay, az, gx, gy, gz);
+* imu: the Imu samples (t, ax, ay, az, gx, gy, gz) stamped after the previous sweep's last point up
+  to this sweep's last point (t + the largest point time), attached by `aerotraj.sweep_imu`;
 * mount: from tf, identity when there is none; pose_true None; sensor: the LiDAR preset's name
   when given, else the cloud's frame_id (else the topic).
 
@@ -32,15 +37,20 @@ import numpy as np
 from aerotraj.errors import InputError
 from aerotraj.frame import Frame, GpsFix
 from aerotraj.ingest.bagfile import POINTCLOUD2, ROLES, TF, Bag, Problems, choose_topics
-from aerotraj.ingest.layouts import Cloud, decode_cloud
+from aerotraj.ingest.layouts import DEFAULT_SWEEP, TIME_FIELDS, Cloud, decode_cloud, point_times, time_field
+from aerotraj.sweep_imu import SweepImu
 
 
 # ---------------------------------------------------------------- message -> aerotraj
 
 
-def _stamp(msg, log_ns: int) -> float:
+def header_ns(msg, log_ns: int) -> int:
     s = msg.header.stamp
-    return (s.sec * 10**9 + s.nanosec) / 1e9 if (s.sec or s.nanosec) else log_ns / 1e9
+    return s.sec * 10**9 + s.nanosec if (s.sec or s.nanosec) else int(log_ns)
+
+
+def _stamp(msg, log_ns: int) -> float:
+    return header_ns(msg, log_ns) / 1e9
 
 
 def gps_fix(msg, log_ns: int) -> GpsFix:
@@ -105,9 +115,11 @@ def _azimuth_columns(points: np.ndarray, ring: np.ndarray, columns: int | None) 
     return col.astype(np.uint16), columns
 
 
-def cloud_frame(cloud: Cloud, seq: int, t: float, columns: int | None = None) -> tuple[dict | None, int | None]:
-    """Frame fields (points, ring, column, intensity) from a decoded cloud (None when it has no xyz),
-    and the azimuth bin count used for an unorganised cloud (measured when `columns` is None)."""
+def cloud_frame(cloud: Cloud, seq: int, t: float, columns: int | None = None, *, stamp_ns: int | None = None,
+                sweep: float = DEFAULT_SWEEP) -> tuple[dict | None, int | None]:
+    """Frame fields (points, ring, column, intensity, point_time) from a decoded cloud (None when it
+    has no xyz), and the azimuth bin count used for an unorganised cloud (measured when `columns` is
+    None). Point times count from the header stamp `stamp_ns` (default: t); `sweep` (s) bounds them."""
     f = cloud.fields
     if not {"x", "y", "z"} <= f.keys():
         return None, columns
@@ -125,7 +137,9 @@ def cloud_frame(cloud: Cloud, seq: int, t: float, columns: int | None = None) ->
         else:
             column, columns = _azimuth_columns(pts[idx], ring, columns)
     intensity = f["intensity"][idx].astype(np.float32) if "intensity" in f else None
-    return {"seq": seq, "t": t, "points": pts[idx], "ring": ring, "column": column, "intensity": intensity}, columns
+    point_time = point_times(cloud, idx, round(t * 1e9) if stamp_ns is None else stamp_ns, sweep)
+    return {"seq": seq, "t": t, "points": pts[idx], "ring": ring, "column": column, "intensity": intensity,
+            "point_time": point_time}, columns
 
 
 # ---------------------------------------------------------------- reading frames
@@ -160,42 +174,66 @@ def read_bag(path, lidar_topic: str | None = None, gps_topic: str | None = None,
 
 
 def _frames(bag: Bag, topics: dict, tf_topics: list[str], spec, base_frame: str, problems: Problems) -> Iterator[Frame]:
-    columns = spec.horizontal_samples if spec is not None else None
     by_topic = {topics["lidar"]: "lidar", topics["gps"]: "gps", topics["imu"]: "imu", **dict.fromkeys(tf_topics, "tf")}
     by_topic.pop(None, None)
-    tree, fix, imu, seq = TfTree(), None, [], 0
-    mounts: dict[str, np.ndarray] = {}
+    clouds = _Clouds(spec, base_frame, problems)
+    sweeps = SweepImu()
     for topic, msgtype, log_ns, raw in bag.messages(list(by_topic)):
         msg = bag.deserialize(raw, msgtype)
         if msg is None:
             continue
         role = by_topic[topic]
         if role == "gps":
-            fix = gps_fix(msg, log_ns)
+            clouds.fix = gps_fix(msg, log_ns)
         elif role == "imu":
-            imu.append(imu_row(msg, log_ns))
+            yield from sweeps.sample(imu_row(msg, log_ns))
         elif role == "tf":
-            tree.add(msg)
-            mounts.clear()
+            clouds.tree.add(msg)
+            clouds.mounts.clear()
         else:
-            cloud = decode_cloud(msg)
-            for text in cloud.problems:
-                problems.add(f"{topic}: {text}")
-            if cloud.unknown:
-                problems.add(f"{topic}: fields not used: {', '.join(cloud.unknown)}")
-            # The first measured azimuth binning holds for the whole flight.
-            got, columns = cloud_frame(cloud, seq, _stamp(msg, log_ns), columns)
-            if got is None:
-                problems.add(f"{topic}: clouds without x, y, z fields are skipped")
-                continue
-            if got["column"] is None and got["ring"] is not None:
-                problems.add(f"{topic}: too few points to measure the azimuth resolution; column left empty")
-            frame_id = msg.header.frame_id.lstrip("/")
-            if frame_id not in mounts:
-                m = tree.mount(base_frame, frame_id) if frame_id else None
-                if m is None:
-                    problems.add(f"no tf from {base_frame} to the LiDAR frame {frame_id or '(empty)'}: mount is identity")
-                mounts[frame_id] = np.eye(4) if m is None else m
-            yield Frame(**got, gps=fix, imu=np.array(imu, float).reshape(-1, 7), mount=mounts[frame_id].copy(),
-                        sensor=spec.name if spec is not None else (frame_id or topic))
-            imu, seq = [], seq + 1
+            frame = clouds.frame(topic, msg, log_ns)
+            if frame is not None:
+                yield from sweeps.sweep(frame)
+    yield from sweeps.finish()
+
+
+class _Clouds:
+    """PointCloud2 messages to Frames (IMU attached later), with the state that carries over: the
+    latest fix, the tf tree, the mount of each frame_id, the azimuth binning, the frame count."""
+
+    def __init__(self, spec, base_frame: str, problems: Problems):
+        self.spec, self.base_frame, self.problems = spec, base_frame, problems
+        self.columns = spec.horizontal_samples if spec is not None else None
+        self.sweep = spec.sweep_duration if spec is not None else DEFAULT_SWEEP
+        self.tree, self.fix, self.seq = TfTree(), None, 0
+        self.mounts: dict[str, np.ndarray] = {}
+
+    def frame(self, topic: str, msg, log_ns: int) -> Frame | None:
+        problems = self.problems
+        cloud = decode_cloud(msg)
+        for text in cloud.problems:
+            problems.add(f"{topic}: {text}")
+        if cloud.unknown:
+            problems.add(f"{topic}: fields not used: {', '.join(cloud.unknown)}")
+        stamp_ns = header_ns(msg, log_ns)
+        try:  # the first measured azimuth binning holds for the whole flight
+            got, self.columns = cloud_frame(cloud, self.seq, stamp_ns / 1e9, self.columns, stamp_ns=stamp_ns, sweep=self.sweep)
+        except InputError as exc:
+            raise InputError(f"{topic}: {exc.field}", exc.value, exc.limit) from None
+        if got is None:
+            problems.add(f"{topic}: clouds without x, y, z fields are skipped")
+            return None
+        if got["column"] is None and got["ring"] is not None:
+            problems.add(f"{topic}: too few points to measure the azimuth resolution; column left empty")
+        if time_field(cloud) is None:
+            problems.add(f"{topic}: no per-point time field ({', '.join(tf.name for tf in TIME_FIELDS)}): each sweep is taken "
+                         "as instantaneous, so the motion during a sweep is not corrected")
+        frame_id = msg.header.frame_id.lstrip("/")
+        if frame_id not in self.mounts:
+            m = self.tree.mount(self.base_frame, frame_id) if frame_id else None
+            if m is None:
+                problems.add(f"no tf from {self.base_frame} to the LiDAR frame {frame_id or '(empty)'}: mount is identity")
+            self.mounts[frame_id] = np.eye(4) if m is None else m
+        self.seq += 1
+        return Frame(**got, gps=self.fix, mount=self.mounts[frame_id].copy(),
+                     sensor=self.spec.name if self.spec is not None else (frame_id or topic))
