@@ -226,6 +226,8 @@ class ReconPipeline:
         T = self.odometry.register_frame(frame if self.gyro is None else replace(frame, imu=self.gyro.correct(frame.imu)))
         self.odometry_seconds += time.process_time() - t0
         self.odometry_frames += 1
+        if frame.point_time is not None:  # the odometry deskewed the sweep
+            frame.points, frame.point_time = self.odometry.last_points, None
         self._track.append((float(frame.t), float(T[0, 3]), float(T[1, 3])))
         g = frame.gps
         if g is not None and g.valid and g.t not in self._fixes:

@@ -4,7 +4,10 @@
   configuration (`kiss_icp.config.load_config(None)`: 100 m range, 1 m voxels, adaptive threshold).
   The only settings touched are the thread count (one core, for the timing) and the start pose
   (KISS-ICP starts at the identity; its poses are mapped into the world by the session pose).
-  Frames here are instantaneous, so no per-point timestamps are passed and KISS-ICP does not deskew.
+  Frames with per-point times get them, and KISS-ICP deskews with its own constant-velocity model
+  (it normalises the times over the sweep and moves every point to the sweep's last one by its last
+  frame-to-frame motion); its pose and deskewed points are then moved back to the frame's stamp by
+  the same model, so its trajectory is compared at the same times as the others'.
 * `GpsOdometry`: GPS-only positioning. Position = the GPS fix in the local ENU frame, moved from
   the body origin to the sensor by the mount; attitude = the plan's yaw (the drone never yaws
   within a tour) with roll and pitch from the gravity direction in the frame's accelerometer
@@ -19,6 +22,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from scipy.linalg import expm, logm
 from scipy.spatial.transform import Rotation
 
 from aerotraj.frame import Frame
@@ -69,6 +73,7 @@ class KissIcpOdometry(_FrameStepper):
     def __init__(self, start_pose: np.ndarray | None = None, num_threads: int = 1):
         super().__init__()
         self._threads = num_threads
+        self.last_points = np.zeros((0, 3), np.float32)  # the last frame's points at its stamp (KISS-ICP's deskew)
         self.start_session(np.eye(4) if start_pose is None else start_pose)
 
     def start_session(self, pose: np.ndarray) -> None:
@@ -82,6 +87,7 @@ class KissIcpOdometry(_FrameStepper):
         self._session_pose = np.asarray(pose, float).copy()
 
     def register_frame(self, frame: Frame) -> np.ndarray:
+        self.last_points = frame.points
         if not self._accept_time(frame):
             return self._poses[-1].copy() if self._poses else self._session_pose.copy()
         pts = np.asarray(frame.points, dtype=np.float64).reshape(-1, 3)
@@ -93,8 +99,19 @@ class KissIcpOdometry(_FrameStepper):
             self.stats["held"] += 1
             pose = self._poses[-1] if self._poses else self._session_pose
             return self._record(float(frame.t), pose)
-        self._pipeline.register_frame(pts, np.zeros(0))
+        times = None if frame.point_time is None else np.asarray(frame.point_time, float)[finite]
+        delta = self._pipeline.last_delta.copy()
+        deskewed, _ = self._pipeline.register_frame(pts, times if times is not None else np.zeros(0))
         pose = self._session_pose @ self._pipeline.last_pose
+        if times is not None and len(times) and times.max() > times.min():
+            # sensor(last point) <- sensor(stamp) under KISS-ICP's model: exp((s0 - 1) log(delta)).
+            s0 = -times.min() / (times.max() - times.min())
+            end_from_stamp = np.real(expm((s0 - 1.0) * np.real(logm(delta))))
+            pose = pose @ end_from_stamp
+            stamp_from_end = np.linalg.inv(end_from_stamp)
+            self.last_points = (deskewed @ stamp_from_end[:3, :3].T + stamp_from_end[:3, 3]).astype(np.float32)
+        else:
+            self.last_points = np.asarray(deskewed, np.float32)
         if not np.isfinite(pose).all():
             self.stats["held"] += 1
             pose = self._poses[-1] if self._poses else self._session_pose

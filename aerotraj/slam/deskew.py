@@ -13,8 +13,7 @@ its own time:
 Between IMU samples a sample's rate holds over the interval that ends at its stamp (the odometry's
 convention); beyond the last sample (a source whose frames carry IMU only up to their stamp) the
 last rate holds. Without any IMU sample the rotation follows `SweepState.rate` (e.g. the last
-frame-to-frame turn) and the translation the velocity. The points of one column share a time, so
-the motion is computed once per distinct time and applied with one batched product.
+frame-to-frame turn) and the translation the velocity.
 
 Written here because no library offers deskewing as a function of NumPy arrays: small_gicp and
 KISS-ICP take no IMU, and KISS-ICP's own deskew (a constant velocity between its last two poses) is
@@ -25,8 +24,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+
+# Motion nodes across a sweep: 3 ms apart over 100 ms, where linear interpolation of the rotation
+# is exact to 1e-6 rad at 1 rad/s.
+GRID_NODES = 33
 
 
 @dataclass(frozen=True)
@@ -99,13 +104,40 @@ def sweep_motion(tau: np.ndarray, imu: np.ndarray, t_ref: float, mount_R: np.nda
     return R_tau, p_tau
 
 
+@numba.njit(cache=True, nogil=True)
+def _apply(points, tau, lo, scale, table):  # pragma: no cover - compiled
+    """Each point through the motion interpolated between its two grid nodes (see `deskew`)."""
+    n, last = len(points), len(table) - 2
+    out = np.empty_like(points)
+    for i in range(n):
+        x = (tau[i] - lo) * scale
+        k = min(max(int(x), 0), last)
+        f = x - k
+        a, b = table[k], table[k + 1]
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        for r in range(3):
+            m0 = a[3 * r] + f * (b[3 * r] - a[3 * r])
+            m1 = a[3 * r + 1] + f * (b[3 * r + 1] - a[3 * r + 1])
+            m2 = a[3 * r + 2] + f * (b[3 * r + 2] - a[3 * r + 2])
+            t = a[9 + r] + f * (b[9 + r] - a[9 + r])
+            out[i, r] = m0 * px + m1 * py + m2 * pz + t
+    return out
+
+
 def deskew(points: np.ndarray, point_time: np.ndarray, imu: np.ndarray, t_ref: float, mount_R: np.ndarray,
            state: SweepState) -> np.ndarray:
-    """The points (sensor frame at each point's own time) in the sensor frame at `t_ref`, float32."""
+    """The points (sensor frame at each point's own time) in the sensor frame at `t_ref`, float32.
+
+    The motion is computed on GRID_NODES times across the sweep and interpolated linearly to each
+    point (its rotation matrix entries and translation) in one compiled pass over the points:
+    NumPy's gathers and broadcasts over a (N, 12) table cost several times the whole odometry
+    budget for deskewing (docs/measurements.md, "Deskewing")."""
     points = np.asarray(points, np.float32).reshape(-1, 3)
+    tau = np.asarray(point_time, float).reshape(-1)
     if not len(points):
         return points
-    times, inverse = np.unique(np.asarray(point_time, float), return_inverse=True)
-    R, p = sweep_motion(times, imu, t_ref, np.asarray(mount_R, float), state)
-    R32, p32 = R.astype(np.float32), p.astype(np.float32)
-    return np.einsum("nij,nj->ni", R32[inverse], points) + p32[inverse]
+    lo, hi = float(tau.min()), float(tau.max())
+    grid = np.linspace(lo, hi, GRID_NODES) if hi > lo else np.array([lo, lo + 1.0])
+    R, p = sweep_motion(grid, imu, t_ref, np.asarray(mount_R, float), state)
+    table = np.hstack([R.reshape(-1, 9), p])  # (nodes, 12): row-major R, then p
+    return _apply(points, tau, lo, (GRID_NODES - 1) / (hi - lo) if hi > lo else 0.0, table)

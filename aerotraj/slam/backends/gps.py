@@ -3,6 +3,8 @@
 Position = the frame's GPS fix in the mission's ENU frame; attitude = the frame's mount (the
 drone never yaws within a tour). A frame without a valid fix from the last second is not placed.
 Drift is measured against GPS as in the other modes, but GPS against itself is never acted on.
+A rolling sweep's points are placed at their own times: moved along the velocity of the last two
+fixes (the attitude being the mount's, there is no rotation to undo).
 """
 
 from __future__ import annotations
@@ -31,9 +33,25 @@ class GpsPositioning(Positioning):
     name = "gps"
     drift_recalibrates = False
     gps_heading = False
+    _fixes: tuple = ()  # the last two distinct fixes: (t, ENU position)
 
     def start_session(self, index: int, frame: Frame, start: np.ndarray, anchored: bool) -> None:
         """GPS has no session state."""
 
     def pose(self, frame: Frame) -> np.ndarray | None:
-        return gps_pose(frame, self.context.geo)
+        pose = gps_pose(frame, self.context.geo)
+        if pose is None:
+            return None
+        if not self._fixes or frame.gps.t > self._fixes[-1][0]:
+            self._fixes = (*self._fixes[-1:], (frame.gps.t, pose[:3, 3].copy()))
+        if frame.point_time is not None:
+            from aerotraj.slam.deskew import SweepState, deskew
+
+            velocity = np.zeros(3)
+            if len(self._fixes) == 2 and 0 < self._fixes[1][0] - self._fixes[0][0] <= 2 * FIX_MAX_AGE_S:
+                velocity = (self._fixes[1][1] - self._fixes[0][1]) / (self._fixes[1][0] - self._fixes[0][0])
+            R = pose[:3, :3]
+            state = SweepState(R.T @ velocity, R.T @ np.array([0.0, 0.0, -9.80665]))
+            frame.points = deskew(frame.points, frame.point_time, np.zeros((0, 7)), frame.t, np.eye(3), state)
+            frame.point_time = None
+        return pose

@@ -23,7 +23,10 @@ class KissIcpPositioning(Positioning):
             self.odometry.start_session(start)
 
     def pose(self, frame: Frame) -> np.ndarray:
-        return self.odometry.register_frame(frame)
+        pose = self.odometry.register_frame(frame)
+        if frame.point_time is not None:  # KISS-ICP deskewed it (aerotraj.slam.baselines)
+            frame.points, frame.point_time = self.odometry.last_points, None
+        return pose
 
     @property
     def online_trajectory(self):
