@@ -50,6 +50,7 @@ class MissionConfig(BaseModel):
     rerun: str | None = Field(None, description="live view of each collection session (aerotraj.viz.view_target)")
     planner: Literal["aerotraj", "rectilinear"] = Field("aerotraj", description="rectilinear: the paper's AeroTraj-st baseline")
     workers: int = Field(1, ge=1, description="buildings planned and reconstructed at once (Ray tasks when > 1)")
+    sweep: Literal["rolling", "instant"] = Field("rolling", description="simulation: LiDAR sweeps fired column by column while the drone moves (as the real sensor), or instantaneous (for comparison only)")
     cloud: dict = Field(default_factory=dict, description="further PipelineConfig sections for every cloud session")
 
     def pipeline_settings(self, frame) -> dict:

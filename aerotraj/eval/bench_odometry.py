@@ -4,7 +4,8 @@ The flight: the simulator (`aerotraj.sim.fly`) flies a loop around the "small-re
 from its walls (`aerotraj.sim.flight.standin_plan`: take-off, the loop, 1 m/s) with an OS1-64 whose
 spin axis is vertical (the sides tour's mount), 200 Hz IMU and GPS with its bias. Three estimators
 fly it frame by frame: `aerotraj.slam.odometry.Odometry` (ours), unmodified KISS-ICP and GPS-only
-(`aerotraj.slam.baselines`). Figures: ms/frame on one core (goal <= 33 ms, the paper's per-frame
+(`aerotraj.slam.baselines`), and ours without deskewing the rolling sweeps; ours also flies the
+first stretch on instantaneous sweeps (the per-frame time before sweeps were rolling). Figures: ms/frame on one core (goal <= 33 ms, the paper's per-frame
 reconstruction time) and drift in % of distance flown (goal <= 1 %). `aerotraj_lio_refined` is
 ours after the session's keyframe pose graph (aerotraj.slam.refine), as the cloud assembles the
 model: its figures, and the refinement's keyframes, loop edges and seconds.
@@ -99,6 +100,7 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     start = truth.poses[0]
     estimators = {
         "aerotraj_lio": Odometry(OdometryConfig(), start_pose=start, plan=plan),
+        "aerotraj_lio_no_deskew": Odometry(OdometryConfig(deskew=False), start_pose=start, plan=plan),
         "gps_only": GpsOdometry(flight.frame, yaw=plan.yaw),
         "kiss_icp_unmodified": KissIcpOdometry(start_pose=start),
     }
@@ -113,6 +115,12 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     poses = correct_poses(online.t, online.poses, [k.t for k in keyframes], np.array([k.pose for k in keyframes]), refined.poses)
     results["aerotraj_lio_refined"] = {**drift_figures(Trajectory(online.t, poses), truth), "refine": refined.summary()}
     ours = results["aerotraj_lio"]
+    ours["deskew_ms_per_frame"] = odometry.summary()["deskew_ms_per_frame"]
+    # Today's odometry on instantaneous sweeps of the same flight (KISS-ICP's stretch): the per-frame
+    # time that deskewing distorted sweeps must not exceed.
+    instant = fly(world, plan, preset("ouster-os1-64"), seed=0, config=SimConfig(duration=min(duration, kiss_duration), nthreads=1, sweep="instant"))
+    results["aerotraj_lio_instantaneous_sweeps"] = run_estimators({"lio": Odometry(OdometryConfig(), start_pose=start, plan=plan)},
+                                                                  instant.frames(), instant.trajectory())["lio"]
     return {
         "flight": {
             "scene": "small-rect",
@@ -123,8 +131,9 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
             "lidar": "ouster-os1-64 1024x10, spin axis vertical",
             "simulate_and_estimate_s": round(time.perf_counter() - c0, 1),
         },
-        "goals": {"ms_per_frame": 33.0, "drift_pct": 1.0},
-        "meets_goals": {"ms_per_frame": ours["ms_per_frame_mean"] <= 33.0, "drift_pct": ours["drift_pct"] <= 1.0},
+        "goals": {"ms_per_frame": 33.0, "drift_pct": 1.0, "deskew_ms_per_frame": 3.0},
+        "meets_goals": {"ms_per_frame": ours["ms_per_frame_mean"] <= 33.0, "drift_pct": ours["drift_pct"] <= 1.0,
+                        "deskew_ms_per_frame": (ours["deskew_ms_per_frame"] or 0.0) <= 3.0},
         "results": results,
         "odometry_stats": estimators["aerotraj_lio"].stats,
         "clock": "time.process_time per register_frame call, one thread; the machine's load inflates it",

@@ -43,15 +43,16 @@ from typing import Callable, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from aerotraj.defaults import DEFAULT_STRIDE
-from aerotraj.eval.verdicts import (HEAD_ROW, HEAD_S, NO_RECAL_ROW, UNREFINED_ROW, fmt, verdict_baselines, verdict_buildings,
-                                    verdict_compression, verdict_density, verdict_distance, verdict_orientation,
-                                    verdict_planner, verdict_recalibration, verdict_speed)
+from aerotraj.eval.verdicts import (CEILING, DESKEWED, HEAD_ROW, HEAD_S, INSTANT, NO_DESKEW, NO_RECAL_ROW, RAW, UNREFINED_ROW, fmt,
+                                    verdict_baselines, verdict_buildings, verdict_compression, verdict_density, verdict_distance,
+                                    verdict_orientation, verdict_planner, verdict_recalibration, verdict_speed, verdict_sweeps)
 from aerotraj.errors import InputError
-from aerotraj.eval.runs import SEEN_RADIUS, run_kiss, run_mission, run_sweep
+from aerotraj.eval.runs import SEEN_RADIUS, run_replay, run_mission, run_sweep
 
 BUILDINGS = ("tall-rect", "large-rect", "pentagon", "small-rect", "gabled", "plus")  # the paper's order
 FULL_STRIDE = DEFAULT_STRIDE  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
 QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
+NOT_DESKEWED = {"odometry": {"deskew": False}}  # the cloud setting of the rows without deskewing
 QUICK_SCALE = 0.4  # --quick flies the same shapes at 40 % size (small-rect: 20 x 20 x 8 m)
 QUICK_PASS_M = 10.0  # m of wall each --quick sweep cell flies (aerotraj.eval.sweep's default: 20)
 
@@ -61,7 +62,7 @@ class Case(BaseModel):
     `replay_s`: only the first `replay_s` seconds of the (first) flight are flown (None: all)."""
 
     model_config = ConfigDict(frozen=True)
-    method: Literal["mission", "kiss-icp", "sweep"] = "mission"
+    method: Literal["mission", "kiss-icp", "true-pose", "sweep"] = "mission"
     building: str = "small-rect"
     scale: float = Field(1.0, gt=0)
     config: dict = Field(default_factory=dict)
@@ -114,7 +115,7 @@ def _paper_buildings() -> dict[str, dict]:
             for b, v in rows.items()}
 
 
-TABLE_NAMES = ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "density", "distance", "orientation")
+TABLE_NAMES = ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "sweeps", "density", "distance", "orientation")
 
 
 # long: one block per table of the paper, in its order, so each reads beside the paper's
@@ -181,9 +182,18 @@ def plan_tables(quick: bool) -> list[Table]:
               + [Row(p, mission("small-rect", profile=p), dict(zip(("uplink_mbps", "accuracy_m", "completeness_m"), v)))
                  for p, v in (("lossless", (7.86, 0.10, 0.10)), ("low", (3.80, 0.12, 0.09)), ("medium", (2.50, 0.35, 0.09)), ("high", (1.27, 0.44, 0.10)))
                  if not quick or p in ("low", "high")], verdict_compression),
-        Table("speed", "Flight speed", "tab:flight_speeds (large rectangle)", (ACC, COMP, FLIGHT, RECAL),
-              [Row(f"{s:g} m/s", mission("small-rect" if quick else "large-rect", speed=s), dict(zip(("accuracy_m", "completeness_m", "flight_time_s"), v)))
-               for s, v in ((0.5, (0.43, 0.34, 2045)), (1.0, (0.09, 0.05, 1145)), (2.0, (0.91, 0.45, 768)))], verdict_speed),
+        Table("speed", "Flight speed, on rolling sweeps deskewed and not", "tab:flight_speeds (large rectangle)", (ACC, COMP, FLIGHT, RECAL),
+              [r for s, v in ((0.5, (0.43, 0.34, 2045)), (1.0, (0.09, 0.05, 1145)), (2.0, (0.91, 0.45, 768)), (3.0, ()))
+               for r in (Row(f"{s:g} m/s", mission("small-rect" if quick else "large-rect", speed=s), dict(zip(("accuracy_m", "completeness_m", "flight_time_s"), v))),
+                         Row(f"{s:g} m/s, {NO_DESKEW}", mission("small-rect" if quick else "large-rect", speed=s, cloud=NOT_DESKEWED)))],
+              verdict_speed),
+        Table("sweeps", "Rolling sweeps: deskewed, not deskewed, instantaneous, and the true-pose ceiling", "issue 18 (no paper table)",
+              (ACC, COMP, SLAM, FLIGHT), [r for b in buildings for r in (
+                  Row(f"{b} {DESKEWED}", mission(b)), Row(f"{b} {RAW}", mission(b, cloud=NOT_DESKEWED)),
+                  Row(f"{b} {INSTANT}", mission(b, sweep="instant")),
+                  Row(f"{b} {CEILING}", Case(method="true-pose", building=b, scale=scale, config=canonical(recalibrate=False))))],
+              verdict_sweeps, "the ceiling: the same planned flight with every frame at its true pose and every point moved by the "
+                              "true motion of its sweep, uncompressed (aerotraj.eval.runs.run_replay)"),
         Table("density", "Target density", "text, Sensitivity: Target Density (tall rectangle)", (ACC, COMP, FLIGHT, RECAL),
               [Row(f"{d:g} points/m²", None if quick else mission("tall-rect", density=d), v, "not run in --quick" if quick else "")
                for d, v in ((1.0, {"accuracy_m": 0.18, "completeness_m": 0.24, "flight_time_s": "31 % of 7.5's"}),
@@ -216,7 +226,7 @@ def _sweep_tables(quick: bool) -> list[Table]:
 
 # ------------------------------------------------------------------------------------ verdicts
 
-RUNNERS = {"mission": run_mission, "kiss-icp": run_kiss, "sweep": run_sweep}
+RUNNERS = {"mission": run_mission, "kiss-icp": run_replay, "true-pose": run_replay, "sweep": run_sweep}
 
 
 def same_run(case: Case, done: dict[str, dict]) -> dict | None:

@@ -1,5 +1,5 @@
 """How one experiments case runs: a simulated mission (aerotraj.mission.Mission), unmodified
-KISS-ICP on the same flight (the one frame loop with the kiss-icp backend), or a sweep cell; each
+KISS-ICP or the true poses on the same flight (the one frame loop with that backend), or a sweep cell; each
 returns its figures measured against the scene's truth (this is the evaluator, which may read it).
 A run of part of a flight (`Case.replay_s`) is judged on what its frames saw (`seen_truth`).
 """
@@ -87,7 +87,7 @@ def run_mission(case: Case, work: Path, progress) -> dict:
 
     def keep(plan, flight):  # the flights, whose truth the cloud's trajectory is compared with
         if case.replay_s is not None and not flights:  # the same flight (seed), stopped after replay_s
-            flight = fly(scene, plan, flight.spec, seed=flight.seed, config=SimConfig(duration=case.replay_s))
+            flight = fly(scene, plan, flight.spec, seed=flight.seed, config=SimConfig(duration=case.replay_s, sweep=config.sweep))
         flights.append(flight)
         return flight
 
@@ -115,24 +115,55 @@ def run_mission(case: Case, work: Path, progress) -> dict:
             "frames_streamed": r.frames, "planned_length_m": round(r.plans[0].length, 1), "model_points": q.get("model_points", 0)}
 
 
-def run_kiss(case: Case, work: Path, progress) -> dict:
-    """Unmodified KISS-ICP (aerotraj.slam.baselines) on AeroTraj's planned flight (its first
-    `case.replay_s` seconds when set), every streamed frame uncompressed (the paper's SLAM baselines
-    took raw LiDAR), model assembled like the cloud's."""
+class TruePositioning:
+    """Evaluation only: every frame at its true pose (the frames come deskewed by the true motion),
+    for the ceiling that positioning alone limits. A `Positioning` (aerotraj.slam.backends) by duck
+    typing, registered as "true-pose" when first used, so the library never ships it."""
+
+    name = "true-pose"
+    deferred, drift_recalibrates, gps_heading = False, False, False
+    online_trajectory = None
+
+    def __init__(self, config, context):
+        self.config, self.context = config, context
+
+    def start_session(self, index, frame, start, anchored) -> None:
+        """The truth has no session state."""
+
+    def pose(self, frame):
+        return frame.pose_true
+
+    def finish(self, t, sessions, poses):
+        return poses, {}
+
+    def summary(self) -> dict:
+        return {}
+
+
+# long: plan, fly and feed the loop frame by frame, judged whole or in part like the missions
+def run_replay(case: Case, work: Path, progress) -> dict:
+    """AeroTraj's planned flight (its first `case.replay_s` seconds when set) through the one frame
+    loop with another positioning, every streamed frame uncompressed (the paper's SLAM baselines
+    took raw LiDAR), model assembled like the cloud's: unmodified KISS-ICP (`case.method`
+    "kiss-icp", its own deskew) or the true poses with each point moved by the true motion of its
+    sweep ("true-pose": the ceiling of a perfect positioning)."""
+    from aerotraj.cloud.frameloop import FrameLoop, PipelineConfig
     from aerotraj.lidar import preset
     from aerotraj.mission import MissionConfig
     from aerotraj.plan.collection import PlannerConfig, run_collection
     from aerotraj.report import TRUTH_SPACING, crop_to_building, quality
-    from aerotraj.sim.flight import fly
-    from aerotraj.cloud.frameloop import FrameLoop, PipelineConfig
+    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.slam.backends import positioning_names, register_positioning
 
+    if "true-pose" not in positioning_names():
+        register_positioning("true-pose", TruePositioning)
     scene = case_scene(case)
     cfg = MissionConfig(**case.config)
     spec = preset(cfg.lidar)
     building = scene.buildings[0]
     plan = run_collection(building, spec, PlannerConfig(density=cfg.density, distance=cfg.distance, speed=cfg.speed)).plan
-    flight = fly(scene, plan, spec, seed=cfg.seed * 1000 + 1)
-    pipe = PipelineConfig(density=cfg.density, positioning="kiss-icp", detect_drift=False)
+    flight = fly(scene, plan, spec, seed=cfg.seed * 1000 + 1, config=SimConfig(sweep=cfg.sweep))
+    pipe = PipelineConfig(density=cfg.density, positioning=case.method, detect_drift=False)
     loop = FrameLoop(pipe)
     n = len(flight) if case.replay_s is None else min(len(flight), int(np.floor(case.replay_s * spec.rate_hz + 1e-9)) + 1)
     t, errors, flown = [], [], []
@@ -140,10 +171,12 @@ def run_kiss(case: Case, work: Path, progress) -> dict:
     for k, frame in flight.strided(cfg.frame_stride, stop=n):
         if not whole:  # a part is judged on what it saw (seen_truth); a whole flight's frames would not fit
             flown.append(frame)
+        if case.method == "true-pose":
+            frame.points, frame.point_time = flight.true_points(frame).astype(np.float32), None
         _, pose = loop.step(frame, 0, frame.pose_true)  # the take-off pose, as the cloud pipeline uses
         t.append(frame.t)
         errors.append(float(np.linalg.norm(pose[:3, 3] - frame.pose_true[:3, 3])))
-        progress(f"kiss-icp {building.name}", k + 1, n)
+        progress(f"{case.method} {building.name}", k + 1, n)
     model = loop.finish().model
     crop = crop_to_building(scene, building.name, model.xyz, scene.truth_points(TRUTH_SPACING))
     q = quality(crop) if whole else _evaluate_part(crop, flown, pipe.model_max_range)

@@ -118,8 +118,32 @@ def verdict_best(res, labels, best: str, what: str):
     return (f"holds: {what} is best on accuracy and completeness: " if wins else f"does NOT hold: {what} is not best on both: ") + text
 
 
+NO_DESKEW = "no deskew"
+DESKEWED, RAW, INSTANT, CEILING = "deskewed", "not deskewed", "instantaneous sweeps", "true poses (ceiling)"
+
+
 def verdict_speed(res):
-    return verdict_best(res, list(res), "1 m/s", "1 m/s")
+    v = verdict_best(res, [lab for lab in res if not lab.endswith(NO_DESKEW)], "1 m/s", "1 m/s")
+    gains = [f"{name} m/s {qa(a)} vs {qa(b)}" for name, a, b in pairs(res, "m/s", f"m/s, {NO_DESKEW}")]
+    return v + (f"; deskewed vs not: {', '.join(gains)}" if gains else "")
+
+
+def verdict_sweeps(res):
+    """Issue 18's goals on rolling sweeps: deskewed within 25 % of the true-pose ceiling and at
+    most 0.05 / 0.04 m on every building, and better than the same flight not deskewed."""
+    ceiling = {name: (a, c) for name, a, c in pairs(res, DESKEWED, CEILING)}
+    if not ceiling:
+        return "not run yet"
+    raw = {name: r for name, _, r in pairs(res, DESKEWED, RAW)}
+    parts = []
+    for name, (a, c) in ceiling.items():
+        near = all(a[k] <= 1.25 * c[k] + 1e-9 for k in QA)
+        goal = a["accuracy_m"] <= 0.05 and a["completeness_m"] <= 0.04
+        gain = f", not deskewed {qa(raw[name])}" if name in raw else ""
+        parts.append(f"{name} {qa(a)} vs ceiling {qa(c)}{gain} ({'within' if near else 'NOT within'} 25 %, "
+                     f"{'meets' if goal else 'misses'} ≤ 0.05/0.04 m)")
+    ok = all("NOT" not in p and "misses" not in p for p in parts)
+    return ("holds: " if ok else "does NOT hold on every building: ") + "; ".join(parts)
 
 
 def verdict_density(res):

@@ -51,8 +51,12 @@ class SimulatedDrone:
     `on_flight(plan, flight) -> flight` sees each simulated flight before it streams (the
     experiments keep them, or cut one short)."""
 
-    def __init__(self, scene, spec, seed: int, max_lag_frames: int, progress=None, on_flight=None, lte: bool = False):
+    def __init__(self, scene, spec, seed: int, max_lag_frames: int, progress=None, on_flight=None, lte: bool = False,
+                 sim=None):
+        from aerotraj.sim.flight import SimConfig
+
         self.scene, self.spec, self.seed = scene, spec, seed
+        self.sim = sim or SimConfig()  # the simulated sensors of every flight
         self.max_lag_frames, self.lte = max_lag_frames, lte
         self.progress = progress or (lambda phase, done, total: None)
         self.on_flight = on_flight
@@ -85,7 +89,7 @@ class SimulatedDrone:
         from aerotraj.sim.flight import fly
 
         self.flight_index += 1
-        flight = fly(self.scene, plan, self.spec, seed=self.seed * 1000 + self.flight_index)
+        flight = fly(self.scene, plan, self.spec, seed=self.seed * 1000 + self.flight_index, config=self.sim)
         if self.on_flight is not None:
             flight = self.on_flight(plan, flight)
         n = len(flight)
