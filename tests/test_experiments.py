@@ -97,9 +97,14 @@ def test_equal_runs_share_one_case_across_tables():
     keys = {k for v in aerotraj.values() for k in v}
     assert len(keys) == 1, aerotraj
     full = {r.case.key for t in plan_tables(False) for r in t.rows if r.case}
-    assert len(full) == 50  # 6 buildings each add AeroTraj's first HEAD_S seconds, which the baselines are compared with, and an unrefined run
+    # 6 buildings each add AeroTraj's first HEAD_S seconds, which the baselines are compared with, and an unrefined run (50);
+    # the speed table 3 m/s and four runs without deskew, one of them the sweeps table's (+5); the sweeps table's
+    # not deskewed, instantaneous and true-pose runs of each building (+18, one shared with the speed table).
+    assert len(full) == 72
     quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
-    assert len(quick) == 15
+    assert len(quick) == 25
+    not_deskewed = lambda t, label: next(r.case.key for r in tables[t].rows if r.label == label)  # noqa: E731
+    assert not_deskewed("speed", "1 m/s, no deskew") == not_deskewed("sweeps", "small-rect not deskewed")
     # The baselines replay the first HEAD_S seconds in both modes; density is left out of --quick, and says so.
     both = (tables, {t.name: t for t in plan_tables(False)})
     kiss = [r.case for t in both for r in t["baselines"].rows if r.case.method == "kiss-icp"]
@@ -118,7 +123,7 @@ def test_quick_tables_say_what_they_leave_out():
     assert "Note: --quick does not run this table" in density and "**Verdict:** not run in this mode (see the note)" in density
     assert "| 1 points/m² | — (0.180) | — (0.240) | — (31 % of 7.5's) | — (—) | not run in --quick |" in density
     assert md.count(f"first {HEAD_S:g} s of the flight only") == 3 and "10 m pass along the wall" in md  # the baselines and ours on their piece
-    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True]
+    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True, True]
 
 
 def test_a_run_without_recalibration_is_the_recalibrating_run_only_when_nothing_drifted():
