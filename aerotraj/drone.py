@@ -1,8 +1,10 @@
 """The drone side: encode each frame, wrap it in a protocol message, send it, watch for commands.
 
 `Mission`, `aerotraj fly`, `aerotraj process` and the benches all stream through here, so what the
-cloud receives (timing fields, sessions, codec) is the same whoever sends it. The end-to-end clock
-starts when the frame is taken, before it is encoded, as the paper's latency does.
+cloud receives (timing fields, sessions, codec) is the same whoever sends it. A frame's per-point
+times (`Frame.point_time`) travel inside the payload with its points, in every codec
+(aerotraj.compress), so the cloud deskews from the drone's own times. The end-to-end clock starts
+when the frame is taken, before it is encoded, as the paper's latency does.
 """
 
 from __future__ import annotations

@@ -199,7 +199,10 @@ def _patch(data: bytes, fmt: str, offset: int, value) -> bytes:
 
 @pytest.fixture(scope="module")
 def payloads(small):
-    return {c: encode(small, "medium", c, intensity=c != "draco") for c in codec_names()}
+    """Every codec's payload of the small frame, its points at their columns' times (a rolling
+    sweep's), so that the bad-bytes tests and the fuzz reach the time channel too."""
+    timed = replace(small, point_time=SPEC.column_times()[small.column])
+    return {c: encode(timed, "medium", c, intensity=c != "draco") for c in codec_names()}
 
 
 def test_truncated_and_corrupted(payloads):
@@ -262,15 +265,16 @@ def test_zstd_float_ring_column_bounds(small):
         decode(bad)
 
 
-def test_draco_declared_sizes_checked_before_decoding(payloads):
-    """A Draco body declaring 2^31 points once made DracoPy allocate 25 GB (CI was OOM-killed)."""
-    data = payloads["draco"]
-    start = data.index(b"DRACO")
-    for offset, fmt, value, match in [(11, "<i", 0x7F001388, "declares"), (7, "<B", 1, "kd-tree"),
-                                      (9, "<H", 0x8000, "metadata"), (19, "<B", 0xFF, "layout")]:
-        bad = _resign(_patch(data, fmt, start + offset, value))
-        with pytest.raises(CodecError, match=match):
-            decode(bad)
+def test_draco_declared_sizes_checked_before_decoding(payloads, small):
+    """A Draco body declaring 2^31 points once made DracoPy allocate 25 GB (CI was OOM-killed).
+    Both layouts: kd-tree (no point times) and sequential (with times, in order)."""
+    for data, coder in ((encode(small, "medium", "draco"), "kd-tree"), (payloads["draco"], "sequential")):
+        start = data.index(b"DRACO")
+        for offset, fmt, value, match in [(11, "<i", 0x7F001388, "declares"), (7, "<B", 1, coder),
+                                          (9, "<H", 0x8000, "metadata"), (19, "<B", 0xFF, "layout")]:
+            bad = _resign(_patch(data, fmt, start + offset, value))
+            with pytest.raises(CodecError, match=match):
+                decode(bad)
 
 
 @settings(max_examples=150, deadline=2000, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -302,6 +306,7 @@ def _decode_mutated(payloads, codec, edits, resign, cut):
         return
     # A mutation that still decodes (e.g. inside a coded value) yields a well-formed frame.
     assert out.points.shape == (codec_mod._FIXED.unpack_from(data)[5], 3) and np.isfinite(out.points).all()
+    assert out.point_time is None or (out.point_time.shape == (len(out),) and (np.abs(out.point_time) <= 0.3).all())
 
 
 @settings(max_examples=300, deadline=2000, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -99,7 +99,7 @@ class FrameLoop:
             self.events.append({"t": float(frame.t) if np.isfinite(frame.t) else None, "event": "frame_skipped", "seq": int(frame.seq), "reason": reason})
 
     def _clean(self, frame: Frame) -> None:
-        """Drop non-finite points (keeping ring/column/intensity in step), IMU rows and a bad mount."""
+        """Drop non-finite points (every per-point array in step), IMU rows and a bad mount."""
         # A whole-array sum is non-finite if any value is (or it overflows): the per-point mask,
         # 25x slower, only then.
         if np.isfinite(frame.points.sum()) and (frame.intensity is None or np.isfinite(np.sum(frame.intensity))):
@@ -111,10 +111,7 @@ class FrameLoop:
         if finite is not None and not finite.all():
             self.skipped["nonfinite_points"] = self.skipped.get("nonfinite_points", 0) + int((~finite).sum())
             log.info("frame %s: %d non-finite points dropped", frame.seq, int((~finite).sum()))
-            frame.points = frame.points[finite]
-            for name in ("ring", "column", "intensity"):
-                if getattr(frame, name) is not None:
-                    setattr(frame, name, np.asarray(getattr(frame, name))[finite])
+            frame.subset(finite)
         if len(frame.imu) and not np.isfinite(frame.imu).all():
             self._skip("nonfinite_imu_rows", frame, event=False)
             frame.imu = frame.imu[np.isfinite(frame.imu).all(axis=1)]

@@ -40,6 +40,7 @@ def frame_from_message(msg: dict, decoded) -> Frame:
         ring=decoded.ring,
         column=decoded.column,
         intensity=decoded.intensity,
+        point_time=decoded.point_time,
         gps=None if g is None else GpsFix(*g),
         imu=imu.reshape(-1, 7) if imu.size % 7 == 0 else np.zeros((0, 7)),
         pose_true=None,

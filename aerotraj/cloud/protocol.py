@@ -5,7 +5,8 @@ Drone -> cloud:
           kind: "collection" (SLAM + model) or "recon" (rooftops); mission: settings for a new
           session's pipeline (origin, density, drift threshold, ...; aerotraj.cloud.pipeline)
   frame   {v, type, seq, t, captured_at, sent_at, enc_ms, payload, gps, imu, mount, leg, slam_session, sensor, take_off}
-          seq: 0, 1, 2, ... per session; payload: aerotraj.compress bytes; gps: [t, lat, lon, alt,
+          seq: 0, 1, 2, ... per session; payload: aerotraj.compress bytes (the points, and their
+          times relative to t when the frame has them, Frame.point_time, to 1 ns); gps: [t, lat, lon, alt,
           std_h, std_v, status] or None; imu: float64 bytes of (K, 7) rows (aerotraj.frame.IMU_COLUMNS);
           mount: 16 floats (body <- sensor, row-major); take_off: None, or on a flight's first
           frame what the drone knows on the pad, [x, y, z (the LiDAR's surveyed ENU position),

@@ -2,7 +2,9 @@
 
 `protocol.unpack` checks a message's shape (a map, its type, the required fields' types); this
 checks what the values mean: sequence numbers, finite times in range, the payload's codec header
-and checksum, and the shapes of gps / imu / mount / take_off (pose_true, from older drones). A frame that fails gets a
+(its flags: intensity, organised, point times) and checksum, and the shapes of gps / imu / mount /
+take_off (pose_true, from older drones). The points and their times are checked when the pipeline
+decodes them (point times within ±0.3 s of `t`: aerotraj.compress.times). A frame that fails gets a
 `ProtocolError("bad_field", "frame.<field>: ...")`, named so the drone (and the service's log)
 can tell which field was wrong; it is neither logged nor processed.
 """

@@ -2,10 +2,11 @@
 
 Every payload starts with a self-describing, versioned header (little-endian)::
 
-    magic "ATPC" | version u8 | codec id u8 | profile id u8 | flags u8 (1 intensity, 2 organised)
+    magic "ATPC" | version u8 | codec id u8 | profile id u8 | flags u8 (1 intensity, 2 organised, 4 point times)
     point count u32 | quantisation step f64 (metres; 0 = float32 kept exactly)
     beams u16 | columns u16 | geometry crc32 u32 | sensor name (u8 length + ASCII)
     body length u32 | crc32 u32 (of everything before it, then the body) | body
+    body = the codec's own bytes | intensity (flag 1) | point times (flag 4; aerotraj.compress.times)
 
 The sensor geometry needed to rebuild points from ranges is the LiDAR preset's name plus a crc32 of
 its beam elevations and column count (`geometry_checksum`), so a decoder with a different
@@ -15,6 +16,10 @@ corrupted bytes fail fast and clearly; version 1 payloads (old session logs), wh
 the body, are still read; every size read from the bytes is checked against
 `MAX_POINTS` / `MAX_PIXELS` before anything is allocated, and zstd blobs are only inflated to a size
 that the format already fixed (`unzstd`). Any failure to decode raises `CodecError` (a ValueError).
+
+A frame with per-point times (`Frame.point_time`) always carries them, in every codec, exactly to
+1 ns (bit-exact for whole-nanosecond times) and within ±0.3 s of the stamp (aerotraj.compress.times);
+a frame without them decodes with `point_time` None.
 
 Profiles name a rate/error trade-off by the range quantisation step (the point error is at most
 half of it), from ``lossless`` (the sensor's range resolution) to ``high``; the steps are in
@@ -52,6 +57,7 @@ MAX_BODY = 256 << 20  # no frame comes near 256 MiB; a header that says so is ly
 
 FLAG_INTENSITY = 1
 FLAG_ORGANISED = 2
+FLAG_TIME = 4
 
 _FIXED = struct.Struct("<4sBBBBIdHHIB")
 _TAIL = struct.Struct("<II")
@@ -112,6 +118,10 @@ class Header:
     def has_intensity(self) -> bool:
         return bool(self.flags & FLAG_INTENSITY)
 
+    @property
+    def has_time(self) -> bool:
+        return bool(self.flags & FLAG_TIME)
+
     def pack(self, body: bytes) -> bytes:
         name = self.sensor.encode("ascii")
         head = _FIXED.pack(MAGIC, VERSION, self.codec_id, self.profile_id, self.flags, self.count, self.step,
@@ -128,7 +138,7 @@ class Header:
             raise CodecError(f"not a compressed frame (magic {bytes(magic)!r}, expected {MAGIC!r})")
         if version not in READS:
             raise CodecError(f"format version {version} is not supported (this decoder reads versions {', '.join(map(str, READS))})")
-        if flags & ~(FLAG_INTENSITY | FLAG_ORGANISED):
+        if flags & ~(FLAG_INTENSITY | FLAG_ORGANISED | FLAG_TIME):
             raise CodecError(f"unknown header flags {flags:#x}")
         if count > MAX_POINTS:
             raise CodecError(f"point count {count} exceeds the limit {MAX_POINTS}")
@@ -165,6 +175,7 @@ class DecodedFrame:
     profile: str
     step: float
     sensor: str
+    point_time: np.ndarray | None = None  # (N,) float64 s relative to the frame's stamp; None: all at it
 
     def __len__(self) -> int:
         return len(self.points)
@@ -342,16 +353,20 @@ def _check_frame(frame: Frame, intensity: bool) -> None:
 
 
 def encode(frame: Frame, profile_name: str = "medium", codec: str = "rangeimage", intensity: bool = False) -> bytes:
-    """Compress one frame (its points in the sensor frame) to bytes that `decode` reads back."""
+    """Compress one frame (its points in the sensor frame, their times when it has them) to bytes
+    that `decode` reads back."""
+    from aerotraj.compress.times import encode_times, nanoseconds
+
     prof = profile(profile_name)
     impl = get_codec(codec)
     _check_frame(frame, intensity)
+    ns = None if frame.point_time is None else nanoseconds(frame.point_time, len(frame.points))
     if intensity and not getattr(impl, "carries_intensity", True):
         raise InputError("intensity", True, f"{codec} reorders points and cannot keep intensity; use rangeimage or zstd-float")
     spec = frame_sensor(frame)
     organised = frame.ring is not None and frame.column is not None and spec is not None
-    header = Header(impl.codec_id, prof.profile_id, (FLAG_INTENSITY if intensity else 0) | (FLAG_ORGANISED if organised else 0),
-                    len(frame.points), 0.0)
+    flags = (FLAG_INTENSITY if intensity else 0) | (FLAG_ORGANISED if organised else 0) | (FLAG_TIME if ns is not None else 0)
+    header = Header(impl.codec_id, prof.profile_id, flags, len(frame.points), 0.0)
     if spec is not None:
         header.sensor, header.beams, header.columns = spec.name, spec.beams, spec.horizontal_samples
         header.geometry_crc = geometry_checksum(spec)
@@ -361,13 +376,22 @@ def encode(frame: Frame, profile_name: str = "medium", codec: str = "rangeimage"
                 raise InputError("ring/column", f"{ring.max()}/{col.max()}", f"must index a {spec.beams} x {spec.horizontal_samples} image")
     # A codec may reorder points (rangeimage emits them in image order); `order` says how.
     body, order = impl.encode(frame, prof, spec, header)
+
+    def in_order(a):
+        return a if order is None else np.asarray(a)[order]
+
     if intensity:
-        body += blob(encode_intensity(frame.intensity if order is None else np.asarray(frame.intensity)[order]))
+        body += blob(encode_intensity(in_order(frame.intensity)))
+    if ns is not None:  # per-column times need the columns back: not from a codec that drops them
+        columns = organised and getattr(impl, "carries_columns", True)
+        body += encode_times(in_order(ns), in_order(frame.column) if columns else None, header.columns)
     return header.pack(body)
 
 
 def decode(data: bytes) -> DecodedFrame:
     """Rebuild a frame from `encode`'s bytes; raises CodecError on anything that is not one."""
+    from aerotraj.compress.times import decode_times
+
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise CodecError(f"expected bytes, got {type(data).__name__}")
     header, body = Header.unpack(data)
@@ -382,6 +406,8 @@ def decode(data: bytes) -> DecodedFrame:
     out = impl.decode(header, reader, spec)
     if header.has_intensity:
         out.intensity = decode_intensity(reader, header.count)
+    if header.has_time:
+        out.point_time = decode_times(reader, header.count, out.column, header.columns)
     reader.done()
     if len(out.points) != header.count:
         raise CodecError(f"decoded {len(out.points)} points, header says {header.count}")

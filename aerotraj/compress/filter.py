@@ -120,8 +120,9 @@ def viewpoint_mask(frame: Frame, config: ViewpointFilter | None = None,
 
 def viewpoint_filter(frame: Frame, config: ViewpointFilter | None = None,
                      world_from_sensor: np.ndarray | None = None) -> tuple[Frame, FilterReport]:
-    """The frame with only the kept returns (ring, column, intensity follow) and the report."""
+    """A copy of the frame with only the kept returns (every per-point array follows: ring, column,
+    intensity, point_time) and the report."""
     keep, report = viewpoint_mask(frame, config, world_from_sensor)
-    sub = {name: None if getattr(frame, name) is None else np.asarray(getattr(frame, name))[keep]
-           for name in ("ring", "column", "intensity")}
-    return replace(frame, points=frame.points[keep], **sub), report
+    out = replace(frame)
+    out.subset(keep)
+    return out, report
