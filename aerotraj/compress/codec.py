@@ -374,7 +374,7 @@ def encode(frame: Frame, profile_name: str = "medium", codec: str = "rangeimage"
             ring, col = np.asarray(frame.ring), np.asarray(frame.column)
             if len(ring) and (ring.min() < 0 or ring.max() >= spec.beams or col.min() < 0 or col.max() >= spec.horizontal_samples):
                 raise InputError("ring/column", f"{ring.max()}/{col.max()}", f"must index a {spec.beams} x {spec.horizontal_samples} image")
-    # A codec may reorder points (rangeimage emits them in image order); `order` says how.
+    # A codec may reorder points (rangeimage emits them in image order); `order` says how (None: not).
     body, order = impl.encode(frame, prof, spec, header)
 
     def in_order(a):

@@ -242,7 +242,7 @@ class RangeImageCodec:
     def max_error(self, prof: Profile, spec: LidarSpec | None) -> float:
         return prof.step(spec) / 2 + RAY_TOLERANCE
 
-    def encode(self, frame: Frame, prof: Profile, spec: LidarSpec | None, header: Header) -> tuple[bytes, np.ndarray]:
+    def encode(self, frame: Frame, prof: Profile, spec: LidarSpec | None, header: Header) -> tuple[bytes, np.ndarray | None]:
         if spec is None or not header.flags & FLAG_ORGANISED:
             raise InputError("frame", frame.seq, "rangeimage needs an organised frame: ring, column and a sensor preset")
         step = prof.step(spec)
@@ -252,7 +252,7 @@ class RangeImageCodec:
         h, w = spec.beams, spec.horizontal_samples
         pixel = np.asarray(frame.ring, np.int64) * w + np.asarray(frame.column, np.int64)
         if (np.diff(pixel) > 0).all():  # already in image order (the sensor's): no reordering copies
-            order, pts = np.arange(len(pixel)), np.asarray(frame.points, np.float64)
+            order, pts = None, np.asarray(frame.points, np.float64)  # None: the frame's own order
         else:
             order = np.argsort(pixel, kind="stable")
             pixel = pixel[order]

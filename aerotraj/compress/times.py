@@ -59,6 +59,7 @@ def encode_times(ns: np.ndarray, column: np.ndarray | None, columns: int) -> byt
     """The channel for times `ns` (int64 ns, in the codec's point order) and the points' columns
     in the same order (None when the frame is not organised), of an image `columns` wide."""
     if column is not None and len(ns):
+        column = np.asarray(column, np.intp)  # fancy indexing by other integer types is 5x slower
         table = np.zeros(columns, np.int64)
         table[column] = ns
         if np.array_equal(table[column], ns):  # every point of a column at its column's time
@@ -76,6 +77,7 @@ def decode_times(reader: Reader, count: int, column: np.ndarray | None, columns:
     elif mode == PER_COLUMN:
         if column is None:
             raise CodecError("per-column point times in a frame without columns")
+        column = np.asarray(column, np.intp)
         present = np.zeros(columns, bool)
         present[column] = True
         table = np.zeros(columns, np.int64)
