@@ -3,7 +3,7 @@
     from aerotraj.compress import encode, decode, viewpoint_filter
     frame, report = viewpoint_filter(frame)
     data = encode(frame, "high")            # codec="rangeimage" | "rangeimage-zstd" | "draco" | "zstd-float"
-    decoded = decode(data)                  # DecodedFrame: points, ring, column, intensity
+    decoded = decode(data)                  # DecodedFrame: points, ring, column, intensity, point_time
 
 Profiles: aerotraj.compress.codec; their rates and errors: `aerotraj bench compress` (docs/measurements.md).
 """

@@ -4,9 +4,11 @@ Frames (`flight_frames`): simulated OS1-64 sweeps (aerotraj.sim: Embree ray cast
 Gaussian range noise, 1 mm range quantisation, 1 % dropout) of the textured "small-rect" scene
 (50 x 50 x 20 m building with facade detail, terrain, trees), flown by `standin_plan` 20 m from
 the facades at mid-height, spin axis vertical, 1 m/s, 10 Hz; consecutive frames from a third of
-the way round. Each frame goes through the viewpoint filter first. Errors are point errors in
-metres against the filtered input points; times are per frame on one core (best of 3 runs, median
-over frames). `facade_frames` is a faster stand-in for tests: a plain box building and a balcony.
+the way round. The sweeps roll (each point at its column's firing time, `Frame.point_time`), and
+every payload carries those times; `point_time_bytes_per_frame` is what they cost (the payload with
+them less the payload without). Each frame goes through the viewpoint filter first. Errors are
+point errors in metres against the filtered input points; times are per frame on one core (best of
+3 runs, median over frames). `facade_frames` is a faster stand-in for tests: a plain box building and a balcony.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -112,11 +115,13 @@ def measure(frames: list[Frame], codec: str, profile_name: str) -> dict:
     from aerotraj.compress.codec import decode, encode, max_error
 
     spec = preset(frames[0].sensor)
-    sizes, enc_t, dec_t, errs = [], [], [], []
+    sizes, enc_t, dec_t, errs, time_bytes = [], [], [], [], []
     for f in frames:
         data, te = _timed(encode, f, profile_name, codec)
         dec, td = _timed(decode, data)
         sizes.append(len(data))
+        if f.point_time is not None:
+            time_bytes.append(len(data) - len(encode(replace(f, point_time=None), profile_name, codec)))
         enc_t.append(te)
         dec_t.append(td)
         errs.append(point_errors(f, dec))
@@ -128,6 +133,7 @@ def measure(frames: list[Frame], codec: str, profile_name: str) -> dict:
         "bits_per_point": 8 * sum(sizes) / points,
         "mbps_at_rate": mean_bytes * 8 * spec.rate_hz / 1e6,
         "bytes_per_frame": mean_bytes,
+        "point_time_bytes_per_frame": float(np.mean(time_bytes)) if time_bytes else 0.0,
         "encode_ms": 1e3 * float(np.median(enc_t)), "decode_ms": 1e3 * float(np.median(dec_t)),
         "rms_error_m": float(np.sqrt(np.mean(e**2))), "max_error_m": float(e.max()),
         "stated_max_error_m": max_error(codec, profile_name, spec),
