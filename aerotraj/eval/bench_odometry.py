@@ -79,6 +79,17 @@ def run_estimators(estimators: dict, frames, truth: Trajectory, until: dict | No
     return {name: _score(est, seconds[name], truth) for name, est in estimators.items()}
 
 
+def _on_instantaneous_sweeps(world, plan, start, duration: float) -> dict:
+    """Our odometry on instantaneous sweeps of the same flight: the per-frame time that deskewing
+    rolling sweeps must not exceed."""
+    from aerotraj.lidar import preset
+    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.slam.odometry import Odometry, OdometryConfig
+
+    flight = fly(world, plan, preset("ouster-os1-64"), seed=0, config=SimConfig(duration=duration, nthreads=1, sweep="instant"))
+    return run_estimators({"lio": Odometry(OdometryConfig(), start_pose=start, plan=plan)}, flight.frames(), flight.trajectory())["lio"]
+
+
 def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     """The `bench slam` figures on `duration` s of the flight (default: the 5-minute collection flight).
 
@@ -116,11 +127,7 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     results["aerotraj_lio_refined"] = {**drift_figures(Trajectory(online.t, poses), truth), "refine": refined.summary()}
     ours = results["aerotraj_lio"]
     ours["deskew_ms_per_frame"] = odometry.summary()["deskew_ms_per_frame"]
-    # Today's odometry on instantaneous sweeps of the same flight (KISS-ICP's stretch): the per-frame
-    # time that deskewing distorted sweeps must not exceed.
-    instant = fly(world, plan, preset("ouster-os1-64"), seed=0, config=SimConfig(duration=min(duration, kiss_duration), nthreads=1, sweep="instant"))
-    results["aerotraj_lio_instantaneous_sweeps"] = run_estimators({"lio": Odometry(OdometryConfig(), start_pose=start, plan=plan)},
-                                                                  instant.frames(), instant.trajectory())["lio"]
+    results["aerotraj_lio_instantaneous_sweeps"] = _on_instantaneous_sweeps(world, plan, start, min(duration, kiss_duration))
     return {
         "flight": {
             "scene": "small-rect",
