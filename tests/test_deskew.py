@@ -78,3 +78,15 @@ def test_without_imu_the_sweep_follows_the_given_rate_and_velocity():
     R, p = sweep_motion(tau, np.zeros((0, 7)), 0.0, np.eye(3), state)
     assert np.allclose(Rotation.from_matrix(R).as_rotvec()[:, 2], 0.5 * tau)
     assert np.allclose(p[:, 0], tau, atol=1e-4)
+
+
+def test_the_frame_loop_drops_points_whose_time_is_not_finite(tmp_path):
+    from aerotraj.cloud.frameloop import FrameLoop, PipelineConfig
+    from aerotraj.frame import Frame
+
+    loop = FrameLoop(PipelineConfig(positioning="gps"))
+    times = np.array([0.0, np.nan, 0.05, np.inf])
+    frame = Frame(seq=0, t=1.0, points=np.ones((4, 3)), column=np.arange(4), point_time=times)
+    loop._clean(frame)
+    assert len(frame) == 2 and np.array_equal(frame.point_time, [0.0, 0.05]) and np.array_equal(frame.column, [0, 2])
+    assert loop.skipped["nonfinite_points"] == 2

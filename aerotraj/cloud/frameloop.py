@@ -102,12 +102,13 @@ class FrameLoop:
         """Drop non-finite points (every per-point array in step), IMU rows and a bad mount."""
         # A whole-array sum is non-finite if any value is (or it overflows): the per-point mask,
         # 25x slower, only then.
-        if np.isfinite(frame.points.sum()) and (frame.intensity is None or np.isfinite(np.sum(frame.intensity))):
+        extra = [a for a in (frame.intensity, frame.point_time) if a is not None]
+        if np.isfinite(frame.points.sum()) and all(np.isfinite(np.sum(a)) for a in extra):
             finite = None
         else:
             finite = np.isfinite(frame.points).all(axis=1)
-            if frame.intensity is not None:
-                finite &= np.isfinite(frame.intensity)
+            for a in extra:
+                finite &= np.isfinite(a)
         if finite is not None and not finite.all():
             self.skipped["nonfinite_points"] = self.skipped.get("nonfinite_points", 0) + int((~finite).sum())
             log.info("frame %s: %d non-finite points dropped", frame.seq, int((~finite).sum()))
