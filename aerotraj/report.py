@@ -81,7 +81,7 @@ def shape_quality(scene, truth_name: str | None, model: np.ndarray | None, truth
     q, T = quality(crop[:3]), crop[3]
     return {"shape_accuracy_m": q["accuracy_m"], "shape_completeness_m": q["completeness_m"],
             "alignment": {"rotation_deg": round(float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec()))), 3),
-                          "translation_m": round(float(np.linalg.norm(T[:3, 3])), 3)}}
+                          "translation_m": round(float(np.linalg.norm(T[:3, 3])), 3), "matrix": np.round(T, 6).tolist()}}
 
 
 def quality(crop) -> dict:
@@ -197,6 +197,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
 
     matplotlib.use("Agg")
     from aerotraj.model.io import write_laz, write_ply
+    from aerotraj.report_lod2 import lod2_row
 
     out = Path(out)
     frame = result.frame
@@ -210,6 +211,8 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
     if model is not None:
         products["model_laz"] = write_laz(out / "model.laz", model, frame).name
         products["model_ply"] = write_ply(out / "model.ply", model, color_by_height=True).name
+    cityjson = lod2_row(result, scene, buildings, out, model_points)
+    products["cityjson"] = cityjson["file"]
     def mean(key):
         v = [b[key] for b in buildings if b.get(key) is not None]
         return round(float(np.mean(v)), 4) if v else None
@@ -237,6 +240,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
             "latency_ms": _latency(result.results),
             "wall_time_s": round(wall_s, 1),
         },
+        "cityjson": cityjson,
         "paper": PAPER,
         "products": products,
     }
@@ -355,6 +359,8 @@ def _model_pngs(result, crops: dict) -> list[str]:
 
 
 def _html(result, scene, report, crops: dict) -> str:
+    from aerotraj.report_lod2 import lod2_table
+
     figs = {"area": _area_png(result, scene), "drift": _drift_png(result), "latency": _latency_png(result),
             "bandwidth": _uplink_png(result)}
     rows = _model_pngs(result, crops)
@@ -382,6 +388,7 @@ Found {report['recon'].get('buildings', len(report['buildings']))} of {report['r
 the truth); the shape figures come after a rigid fit of the model onto the truth (what is left once the
 take-off heading and pad errors that turn and move the whole model are taken out).
 Paper (AirSim, six buildings): accuracy 0.08-0.16 m, completeness 0.05-0.09 m; end-to-end latency 234 ms mean, 552 ms p99 over LTE.</p>
+{lod2_table(report['cityjson'])}
 <h2>Area and flights</h2><img alt="area" src="{figs['area']}">
 <h2>Drift detection</h2><img alt="drift" src="{figs['drift']}">
 <h2>Latency per stage</h2><img alt="latency" src="{figs['latency']}">

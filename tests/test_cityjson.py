@@ -165,3 +165,29 @@ def test_trimmed_fit_ignores_outliers_and_finds_a_far_offset():
     assert beta == pytest.approx([0.3, 5.0], abs=0.01) and not inl[:100].any()
     assert trimmed_fit(X, y, np.array([0.3, 50.0]), search=2.5) is None
     assert math.isclose(FitConfig().max_tilt, math.radians(15))
+
+
+def test_the_report_row_fits_the_collected_model_and_scores_it_against_the_truth(tmp_path):
+    """report_lod2.lod2_row on a mission of one building whose model sits 0.5 m north of the truth
+    (a georeferencing error) and whose rigid fit onto the truth says so."""
+    from types import SimpleNamespace
+
+    from aerotraj.report import model_points
+    from aerotraj.report_lod2 import lod2_row, lod2_table
+
+    pts = _scan(GABLED, np.random.default_rng(5)) + [0.0, 0.5, 0.0]
+    np.save(tmp_path / "model.npy", pts)
+    found = replace(GABLED, name="recon-1", height=GABLED.height + 0.6, footprint=GABLED.footprint + [0.2, 0.2])
+    T = np.eye(4)
+    T[1, 3] = -0.5  # lays the model onto the truth
+    mission = SimpleNamespace(results=[SimpleNamespace(summary={"points": len(pts), "model_xyz": str(tmp_path / "model.npy")})],
+                              buildings=[found], frame=DEFAULT_ORIGIN, config=SimpleNamespace(recon=True))
+    rows = [{"truth": "gabled", "alignment": {"matrix": T.tolist()}}]
+    row = lod2_row(mission, SimpleNamespace(buildings=[GABLED]), rows, tmp_path, model_points)
+    (b,) = row["buildings"]
+    assert row["file"] == "buildings.city.json" and set(_read(tmp_path / row["file"]).j["CityObjects"]) == {"recon-1"}
+    # Across the ridge, 0.5 m moves the roof by 0.5 m * sin(slope) off the truth: that stays as placed.
+    slope = math.atan(GABLED.roof_height / 6.0)
+    assert b["roof_shape_rms_m"] < 0.03 and b["roof_rms_m"] == pytest.approx(0.5 * math.sin(slope), abs=0.04)
+    assert b["recon_roof_shape_rms_m"] > 0.3 and b["model_to_lod2_rms_m"] < 0.5 and b["model_points"] > 1000
+    assert b["lod2FittedRoofFaces"] == "2/2" and "recon-1" in lod2_table(row)

@@ -235,6 +235,8 @@ def test_cli_recon_on_a_recorded_flight(tmp_path):
     assert b.roof_shape == "pyramidal" and abs(b.height - sc.buildings[0].height) <= 0.5
     assert boundary_scores([b.polygon], [sc.buildings[0].polygon])["accuracy"] <= 0.5
     assert (tmp_path / "rec" / "recon.png").stat().st_size > 10_000 and "odometry" in r.output
+    city = json.loads((tmp_path / "rec" / "buildings.city.json").read_text())  # read back by cjio in tests/test_cityjson.py
+    assert [o["attributes"]["roofType"] for o in city["CityObjects"].values()] == ["1070"]  # CityGML's pyramidal (pavilion) roof
     r = runner.invoke(app, ["recon", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "recording" in r.output
 

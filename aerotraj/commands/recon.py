@@ -1,4 +1,5 @@
-"""`aerotraj recon FLIGHT.mcap --out DIR`: buildings (GeoJSON, OSM tags) and a picture from a recon flight.
+"""`aerotraj recon FLIGHT.mcap --out DIR`: buildings (GeoJSON with OSM tags, and CityJSON 2.0 LOD1/LOD2)
+and a picture from a recon flight.
 
 The buildings are georeferenced in the flight's own mission frame: the origin its recording names,
 or else the take-off pad's first valid GPS fix.
@@ -18,7 +19,7 @@ from aerotraj.commands import friendly_errors
 @friendly_errors
 def recon(
     flight: Annotated[Path, typer.Argument(help="recorded flight (.mcap, as `aerotraj simulate` writes)")],
-    out: Annotated[Path, typer.Option("--out", help="output folder: buildings.geojson, recon.png")],
+    out: Annotated[Path, typer.Option("--out", help="output folder: buildings.geojson, buildings.city.json (CityJSON 2.0, LOD1 and LOD2), recon.png")],
     every: Annotated[int, typer.Option("--every", help="keep every N-th frame (10 -> 1 Hz at 10 Hz)")] = 1,
     truth: Annotated[str, typer.Option("--truth", help="ground truth for the picture and scores: a GeoJSON file or a scene preset name")] = "",
     position: Annotated[str, typer.Option("--position", help="'odometry' (LiDAR odometry from the take-off pose), 'gps' (less the bias seen on the take-off pad), or 'true' (simulation truth)")] = "odometry",
@@ -29,6 +30,8 @@ def recon(
     import numpy as np
 
     from aerotraj.errors import require
+    from aerotraj.model.cityjson import write_cityjson
+    from aerotraj.model.lod2 import from_building
     from aerotraj.recon.pipeline import ReconConfig, ReconPipeline, plot, subsample, write_geojson
     from aerotraj.sim.recording import read_frames, read_metadata
 
@@ -51,6 +54,8 @@ def recon(
     gt = _truth(truth, origin) if truth else None
     out.mkdir(parents=True, exist_ok=True)
     write_geojson(result, out / "buildings.geojson", origin)
+    write_cityjson(out / "buildings.city.json", [from_building(b, {"source": "recon", "reconRoofPlanes": len(e.planes)})
+                                                 for b, e in zip(result.buildings, result.roofs)], origin)
     pts = np.vstack(shown) if shown else None
     plot(result, out / "recon.png", pts, gt)
     odo = f", odometry {result.odometry_ms_per_frame:.1f} ms per frame" if position == "odometry" else ""
@@ -60,7 +65,7 @@ def recon(
 
         s = score(result, gt)
         typer.echo(json.dumps({k: v for k, v in s.items() if k != "per_building"}))
-    typer.echo(f"wrote {out / 'buildings.geojson'} and {out / 'recon.png'}")
+    typer.echo(f"wrote {out / 'buildings.geojson'}, {out / 'buildings.city.json'} and {out / 'recon.png'}")
 
 
 def _mission_frame(flight: Path, meta: dict):

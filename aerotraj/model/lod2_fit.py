@@ -40,7 +40,7 @@ class FitConfig:
     wall_foot: float = 1.0  # m above the base where wall points start (ground, plants, cars below)
     wall_gap: float = 0.5  # m below the eave where wall points stop (the roof's edge)
     ground_ring: tuple[float, float] = (1.0, 4.0)  # m out from the footprint: the ground around it
-    max_points: int = 400_000  # the model is thinned to this many points first (seeded)
+    max_points: int = 250_000  # the points around the building are thinned to this many first (seeded)
     passes: int = 2
 
     def __post_init__(self):
@@ -178,25 +178,75 @@ def _moved_ring(ring: np.ndarray, lines: list) -> np.ndarray:
     return np.array(out)
 
 
-def _fit_walls(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig) -> tuple[tuple, int]:
-    """(footprint, holes) with each wall's side on its fitted line, and how many walls were
-    fitted; the old rings when the moved ones are no valid footprint for this roof."""
+def _rigid(rings: tuple, lines: list, centre: np.ndarray) -> tuple[float, np.ndarray] | None:
+    """The small turn (rad, about `centre`) and shift (2,) that best explain the fitted walls'
+    lines (each side's offset at both ends, weighted by its length), or None when the fitted sides
+    do not pin down all three."""
+    A, y = [], []
+    for ring, ring_lines in zip(rings, lines):
+        for k, line in enumerate(ring_lines):
+            if line is None:
+                continue
+            d = ring[(k + 1) % len(ring)] - ring[k]
+            L = float(np.linalg.norm(d))
+            n = np.array([d[1], -d[0]]) / L
+            lever = n @ (np.array([[0.0, -1.0], [1.0, 0.0]]) @ (ring[k] - centre))
+            for u in (0.0, L):  # a turn by w moves side k's line outwards by w * (lever - u)
+                A.append(math.sqrt(L) * np.array([lever - u, n[0], n[1]]))
+                y.append(math.sqrt(L) * (line[0] + line[1] * u))
+    if len(A) < 3 or np.linalg.matrix_rank(np.array(A), tol=1e-3 * max(1.0, np.abs(A).max())) < 3:
+        return None
+    w, tx, ty = np.linalg.lstsq(np.array(A), np.array(y), rcond=None)[0]
+    return float(w), np.array([tx, ty])
+
+
+def _moved_rigidly(m: Lod2, w: float, t: np.ndarray, centre: np.ndarray) -> Lod2:
+    """`m` turned by w about `centre` and shifted by t (its roof planes with it)."""
+    R = np.array([[math.cos(w), -math.sin(w)], [math.sin(w), math.cos(w)]])
+    move = lambda r: (r - centre) @ R.T + centre + t  # noqa: E731
+    g = m.planes[:, :2] @ R.T  # z = g.x + c becomes z = (R g).x' + c - (R g).(centre + t - R centre)
+    c = m.planes[:, 2] - g @ (centre + t - R @ centre)
+    return replace(m, footprint=move(m.footprint), holes=tuple(move(h) for h in m.holes), planes=np.column_stack([g, c]))
+
+
+def _fit_walls(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig) -> tuple[Lod2, int]:
+    """`m` with its walls on their fitted lines, and how many were fitted: first the turn and
+    shift that the fitted walls share (the whole solid moves: a model placed differently from the
+    recon flight), then each fitted side onto its own line where that leaves a valid footprint
+    for this roof (convex for several roof planes)."""
     from shapely.geometry import Polygon
 
-    rings, moved, fitted = (m.footprint, *m.holes), [], 0
+    rings = (m.footprint, *m.holes)
+    lines = []
     for ring in rings:
-        lines = []
+        ring_lines = []
         for k in range(len(ring)):
             p, q = ring[k], ring[(k + 1) % len(ring)]
             z_hi = float((m.planes[:, :2] @ np.stack([p, q]).T + m.planes[:, 2:]).min()) - cfg.wall_gap
-            lines.append(_wall_line(p, q, pts, m.base + cfg.wall_foot, z_hi, search, cfg))
-        fitted += sum(x is not None for x in lines)
-        moved.append(_moved_ring(ring, lines))
+            ring_lines.append(_wall_line(p, q, pts, m.base + cfg.wall_foot, z_hi, search, cfg))
+        lines.append(ring_lines)
+    fitted = sum(x is not None for r in lines for x in r)
+    centre = np.asarray(m.polygon.centroid.coords[0])
+    rigid = _rigid(rings, lines, centre)
+    if rigid is not None:
+        w, t = rigid
+        m = _moved_rigidly(m, w, t, centre)
+        # What each fitted side still lacks after the common move (to first order in the turn).
+        lines = [[None if x is None else (x[0] - _rigid_offset(ring, k, w, t, centre), x[1] + w) for k, x in enumerate(rl)]
+                 for ring, rl in zip(rings, lines)]
+    moved = [_moved_ring(ring, rl) for ring, rl in zip((m.footprint, *m.holes), lines)]
     new = Polygon(moved[0], moved[1:])
     ok = new.is_valid and 0.8 < new.area / m.polygon.area < 1.25
     if ok and len(m.planes) > 1:
         ok = new.convex_hull.area - new.area <= 1e-6 * new.area
-    return ((moved[0], tuple(moved[1:])), fitted) if ok else ((m.footprint, m.holes), 0)
+    return (replace(m, footprint=moved[0], holes=tuple(moved[1:])) if ok else m), fitted
+
+
+def _rigid_offset(ring: np.ndarray, k: int, w: float, t: np.ndarray, centre: np.ndarray) -> float:
+    """How far the turn w and shift t move side k's line outwards at its start."""
+    d = ring[(k + 1) % len(ring)] - ring[k]
+    n = np.array([d[1], -d[0]]) / np.linalg.norm(d)
+    return float(n @ (w * (np.array([[0.0, -1.0], [1.0, 0.0]]) @ (ring[k] - centre)) + t))
 
 
 def _fit_base(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig) -> float | None:
@@ -221,7 +271,9 @@ def refine(model: Lod2, points: np.ndarray | None, config: FitConfig | None = No
     walls0, roofs0 = len(model.wall_faces()), len(model.roof_faces())
     pts = np.zeros((0, 3)) if points is None else np.asarray(points, float).reshape(-1, 3)
     zone = model.polygon.buffer(cfg.ground_ring[1] + cfg.search, join_style="mitre")
-    pts = pts[(pts[:, 2] > model.base - cfg.search) & (pts[:, 2] < model.top + cfg.search)]
+    lo, hi = np.reshape(zone.bounds, (2, 2))
+    box = np.all((pts[:, :2] > lo) & (pts[:, :2] < hi), axis=1) & (pts[:, 2] > model.base - cfg.search) & (pts[:, 2] < model.top + cfg.search)
+    pts = pts[box]
     pts = pts[shapely.contains_xy(zone, pts[:, 0], pts[:, 1])]
     if len(pts) > cfg.max_points:
         pts = pts[np.random.default_rng(0).choice(len(pts), cfg.max_points, replace=False)]
@@ -232,8 +284,7 @@ def refine(model: Lod2, points: np.ndarray | None, config: FitConfig | None = No
         base = _fit_base(model, pts, search, cfg)
         if base is not None:
             model, base_fitted = replace(model, base=base), True
-        (fp, holes), walls = _fit_walls(model, pts, search, cfg)
-        model = replace(model, footprint=fp, holes=holes)
+        model, walls = _fit_walls(model, pts, search, cfg)
         planes, fits = _fit_roof(model, pts, search, cfg)
         model = replace(model, planes=planes)
         roofs = len(fits)
