@@ -96,6 +96,7 @@ class Table:
     note: str = ""  # how this mode's table departs from the paper's (printed under the source)
 
 
+SHAPE_ACC, SHAPE_COMP = ("shape_accuracy_m", "shape accuracy (m)"), ("shape_completeness_m", "shape completeness (m)")
 ACC, COMP, FLIGHT, RECAL, BW, SLAM = (("accuracy_m", "accuracy (m)"), ("completeness_m", "completeness (m)"),
                                       ("flight_time_s", "flight (s)"), ("recalibrations", "recalibrations"),
                                       ("uplink_mbps", "uplink at 10 Hz (Mbps)"), ("slam_error_m", "SLAM error (m)"))
@@ -182,18 +183,19 @@ def plan_tables(quick: bool) -> list[Table]:
               + [Row(p, mission("small-rect", profile=p), dict(zip(("uplink_mbps", "accuracy_m", "completeness_m"), v)))
                  for p, v in (("lossless", (7.86, 0.10, 0.10)), ("low", (3.80, 0.12, 0.09)), ("medium", (2.50, 0.35, 0.09)), ("high", (1.27, 0.44, 0.10)))
                  if not quick or p in ("low", "high")], verdict_compression),
-        Table("speed", "Flight speed, on rolling sweeps deskewed and not", "tab:flight_speeds (large rectangle)", (ACC, COMP, FLIGHT, RECAL),
+        Table("speed", "Flight speed, on rolling sweeps deskewed and not", "tab:flight_speeds (large rectangle)", (ACC, COMP, SHAPE_ACC, SHAPE_COMP, FLIGHT, RECAL),
               [r for s, v in ((0.5, (0.43, 0.34, 2045)), (1.0, (0.09, 0.05, 1145)), (2.0, (0.91, 0.45, 768)), (3.0, ()))
                for r in (Row(f"{s:g} m/s", mission("small-rect" if quick else "large-rect", speed=s), dict(zip(("accuracy_m", "completeness_m", "flight_time_s"), v))),
                          Row(f"{s:g} m/s, {NO_DESKEW}", mission("small-rect" if quick else "large-rect", speed=s, cloud=NOT_DESKEWED)))],
               verdict_speed),
         Table("sweeps", "Rolling sweeps: deskewed, not deskewed, instantaneous, and the true-pose ceiling", "issue 18 (no paper table)",
-              (ACC, COMP, SLAM, FLIGHT), [r for b in buildings for r in (
+              (SHAPE_ACC, SHAPE_COMP, ACC, COMP, SLAM), [r for b in buildings for r in (
                   Row(f"{b} {DESKEWED}", mission(b)), Row(f"{b} {RAW}", mission(b, cloud=NOT_DESKEWED)),
                   Row(f"{b} {INSTANT}", mission(b, sweep="instant")),
                   Row(f"{b} {CEILING}", Case(method="true-pose", building=b, scale=scale, config=canonical(recalibrate=False))))],
-              verdict_sweeps, "the ceiling: the same planned flight with every frame at its true pose and every point moved by the "
-                              "true motion of its sweep, uncompressed (aerotraj.eval.runs.run_replay)"),
+              verdict_sweeps, "judged on the shape figures (after the rigid fit onto the truth), which leave out the take-off "
+                              "heading's error that the georeferenced ones carry; the ceiling: the same planned flight with every frame at "
+                              "its true pose and every point moved by the true motion of its sweep, uncompressed (aerotraj.eval.runs.run_replay)"),
         Table("density", "Target density", "text, Sensitivity: Target Density (tall rectangle)", (ACC, COMP, FLIGHT, RECAL),
               [Row(f"{d:g} points/m²", None if quick else mission("tall-rect", density=d), v, "not run in --quick" if quick else "")
                for d, v in ((1.0, {"accuracy_m": 0.18, "completeness_m": 0.24, "flight_time_s": "31 % of 7.5's"}),

@@ -151,7 +151,7 @@ def run_replay(case: Case, work: Path, progress) -> dict:
     from aerotraj.lidar import preset
     from aerotraj.mission import MissionConfig
     from aerotraj.plan.collection import PlannerConfig, run_collection
-    from aerotraj.report import TRUTH_SPACING, crop_to_building, quality
+    from aerotraj.report import TRUTH_SPACING, crop_to_building, quality, shape_quality
     from aerotraj.sim.flight import SimConfig, fly
     from aerotraj.slam.backends import positioning_names, register_positioning
 
@@ -177,10 +177,11 @@ def run_replay(case: Case, work: Path, progress) -> dict:
         t.append(frame.t)
         errors.append(float(np.linalg.norm(pose[:3, 3] - frame.pose_true[:3, 3])))
         progress(f"{case.method} {building.name}", k + 1, n)
-    model = loop.finish().model
-    crop = crop_to_building(scene, building.name, model.xyz, scene.truth_points(TRUTH_SPACING))
-    q = quality(crop) if whole else _evaluate_part(crop, flown, pipe.model_max_range)
+    model, truth_all = loop.finish().model, scene.truth_points(TRUTH_SPACING)
+    crop = crop_to_building(scene, building.name, model.xyz, truth_all)
+    q = {**quality(crop), **shape_quality(scene, building.name, model.xyz, truth_all)} if whole else _evaluate_part(crop, flown, pipe.model_max_range)
     return {"accuracy_m": q["accuracy_m"], "completeness_m": q["completeness_m"],
+            **{k: q[k] for k in ("shape_accuracy_m", "shape_completeness_m") if k in q},
             "flight_time_s": round(plan.duration if whole else float(flight.frame_times[n - 1]), 1), "recalibrations": 0,
             **_slam_errors(np.array(t), np.array(errors), whole), "replayed_s": round(float(flight.frame_times[n - 1]), 1),
             "frames_streamed": len(errors), "model_points": q.get("model_points", 0)}

@@ -128,19 +128,22 @@ def verdict_speed(res):
     return v + (f"; deskewed vs not: {', '.join(gains)}" if gains else "")
 
 
+SHAPE = ("shape_accuracy_m", "shape_completeness_m")
+
+
 def verdict_sweeps(res):
-    """Issue 18's goals on rolling sweeps: deskewed within 25 % of the true-pose ceiling and at
-    most 0.05 / 0.04 m on every building, and better than the same flight not deskewed."""
-    ceiling = {name: (a, c) for name, a, c in pairs(res, DESKEWED, CEILING)}
+    """Issue 18's goals on rolling sweeps, on the shape figures: deskewed within 25 % of the
+    true-pose ceiling and at most 0.05 / 0.04 m on every building, and better than not deskewed."""
+    ceiling = {name: (a, c) for name, a, c in pairs(res, DESKEWED, CEILING, SHAPE)}
     if not ceiling:
         return "not run yet"
-    raw = {name: r for name, _, r in pairs(res, DESKEWED, RAW)}
+    raw = {name: r for name, _, r in pairs(res, DESKEWED, RAW, SHAPE)}
     parts = []
     for name, (a, c) in ceiling.items():
-        near = all(a[k] <= 1.25 * c[k] + 1e-9 for k in QA)
-        goal = a["accuracy_m"] <= 0.05 and a["completeness_m"] <= 0.04
-        gain = f", not deskewed {qa(raw[name])}" if name in raw else ""
-        parts.append(f"{name} {qa(a)} vs ceiling {qa(c)}{gain} ({'within' if near else 'NOT within'} 25 %, "
+        near = all(a[k] <= 1.25 * c[k] + 1e-9 for k in SHAPE)
+        goal = a[SHAPE[0]] <= 0.05 and a[SHAPE[1]] <= 0.04
+        gain = f", not deskewed {figures(raw[name], SHAPE)}" if name in raw else ""
+        parts.append(f"{name} {figures(a, SHAPE)} vs ceiling {figures(c, SHAPE)}{gain} ({'within' if near else 'NOT within'} 25 %, "
                      f"{'meets' if goal else 'misses'} ≤ 0.05/0.04 m)")
     ok = all("NOT" not in p and "misses" not in p for p in parts)
     return ("holds: " if ok else "does NOT hold on every building: ") + "; ".join(parts)
