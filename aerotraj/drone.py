@@ -5,16 +5,26 @@ cloud receives (timing fields, sessions, codec) is the same whoever sends it. A 
 times (`Frame.point_time`) travel inside the payload with its points, in every codec
 (aerotraj.compress), so the cloud deskews from the drone's own times. The end-to-end clock starts
 when the frame is taken, before it is encoded, as the paper's latency does.
+
+When the cloud reports it is behind (protocol.Lag), a drone that cannot wait (a real flight, a
+replay at the LiDAR's rate) sends fewer frames (`KeepUp`); the simulated mission instead waits
+for the cloud (`Streamer.max_lag_frames`), as its clock can stop.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable
+
+import numpy as np
 
 from aerotraj.errors import InputError
 from aerotraj.frame import Frame
+
+log = logging.getLogger("aerotraj.drone")
 
 
 def stream_codec(frame: Frame) -> str:
@@ -36,14 +46,68 @@ def frame_message_of(frame: Frame, profile: str, slam_session: int = 0, codec: s
     return frame_message(frame, payload, enc_ms, captured, time.time(), slam_session=slam_session)
 
 
+class KeepUp:
+    """Which frames to send once the cloud is behind: every k-th, k = ceil(frame rate / share of
+    the rate the cloud says it sustains): half of it while `behind` (so its backlog drains), then
+    90 % (so it stays drained), until that share takes every frame again. A cloud that keeps up
+    gets every frame, whatever rate it reports. Never silent: `skipped` counts the frames left
+    out and each change of k is logged. A skipped frame's IMU
+    samples (and take-off, if it had one) travel with the next frame sent, so the cloud's
+    odometry still sees every sample; sent frames are numbered on without gaps from the first
+    frame's seq (the service wants consecutive seqs)."""
+
+    DRAIN, STEADY = 0.5, 0.9
+
+    def __init__(self):
+        self.skipped, self.stride = 0, 1
+        self.seq: int | None = None  # the next sent frame's seq
+        self._held: list[tuple[np.ndarray, object]] = []  # (imu, take_off) of the frames skipped since the last one sent
+        self._last_t: float | None = None
+        self._period: float | None = None  # s between the frames offered, smoothed
+
+    def admit(self, frame: Frame, lag) -> Frame | None:
+        """The frame to send for `frame` (renumbered, carrying the skipped frames' IMU), or None to skip it."""
+        if self._last_t is not None and frame.t > self._last_t:
+            dt = frame.t - self._last_t
+            self._period = dt if self._period is None else 0.8 * self._period + 0.2 * dt
+        self._last_t = frame.t
+        self._set_stride(lag)
+        if self.seq is not None and len(self._held) + 1 < self.stride:
+            self._held.append((frame.imu, frame.take_off))
+            self.skipped += 1
+            return None
+        held, self._held = self._held, []
+        seq = int(frame.seq) if self.seq is None else self.seq
+        self.seq = seq + 1
+        if not held:
+            return replace(frame, seq=seq) if seq != frame.seq else frame
+        take_off = frame.take_off or next((t for _, t in held if t is not None), None)
+        return replace(frame, seq=seq, imu=np.vstack([imu for imu, _ in held] + [frame.imu]), take_off=take_off)
+
+    def _set_stride(self, lag) -> None:
+        if lag is None or not lag.rate_hz or self._period is None:
+            return
+
+        def need(share: float) -> int:
+            return max(1, math.ceil(1.0 / (self._period * share * lag.rate_hz) - 1e-9))
+
+        stride = max(self.stride, need(self.DRAIN)) if lag.behind else need(self.STEADY) if self.stride > 1 else 1
+        if stride != self.stride:
+            log.warning("cloud %s (%.1f s, %d frames waiting, it sustains %.1f Hz): sending %s (%d skipped so far)",
+                        "behind" if lag.behind else "keeping up", lag.age_s, lag.frames, lag.rate_hz,
+                        "every frame" if stride == 1 else f"1 frame in {stride}", self.skipped)
+            self.stride = stride
+
+
 @dataclass
 class Streamed:
     """What one streamed flight sent: frames, payload bytes per frame (frame time, bytes), the
-    return_to_origin command the cloud sent (or None)."""
+    return_to_origin command the cloud sent (or None), frames skipped to keep up with the cloud."""
 
     frames: int = 0
     payload: list[tuple[float, int]] = field(default_factory=list)
     command: dict | None = None
+    skipped: int = 0
 
     @property
     def bytes(self) -> int:
@@ -56,21 +120,31 @@ class Streamer:
     `max_lag_frames`: do not run more than this many frames ahead of the cloud's pipeline, as a
     real flight at the LiDAR's rate would not outrun a cloud that keeps up (None: no pacing).
     `realtime`: send at the frames' own times on the wall clock (a replay; the drone side only).
+    `keep_up`: skip frames while the cloud is behind (`KeepUp`; the sent frames are renumbered).
     """
 
-    def __init__(self, client, profile: str, max_lag_frames: int | None = None, realtime: bool = False, codec: str | None = None):
+    def __init__(self, client, profile: str, max_lag_frames: int | None = None, realtime: bool = False, codec: str | None = None,
+                 keep_up: bool = False):
         self.client, self.profile, self.codec = client, profile, codec
         self.max_lag_frames, self.realtime = max_lag_frames, realtime
+        self.keep_up = KeepUp() if keep_up else None
         self.last_seq = -1
         self._t_start: float | None = None
 
-    def send(self, frame: Frame, slam_session: int = 0) -> int:
-        """Encode and send one frame; its payload size."""
-        msg = frame_message_of(frame, self.profile, slam_session, self.codec)
-        self.client.send_frame(msg)
-        self.last_seq = int(frame.seq)
+    @property
+    def skipped(self) -> int:
+        return 0 if self.keep_up is None else self.keep_up.skipped
+
+    def send(self, frame: Frame, slam_session: int = 0) -> int | None:
+        """Encode and send one frame; its payload size (None: skipped to keep up)."""
+        sent = frame if self.keep_up is None else self.keep_up.admit(frame, self.client.lag)
+        size = None
+        if sent is not None:
+            msg = frame_message_of(sent, self.profile, slam_session, self.codec)
+            self.client.send_frame(msg)
+            self.last_seq, size = int(sent.seq), len(msg["payload"])
         self._pace(frame)
-        return len(msg["payload"])
+        return size
 
     def _pace(self, frame: Frame) -> None:
         if self.max_lag_frames is not None:
@@ -91,8 +165,11 @@ class Streamer:
         `stop_on_return` a return_to_origin command ends the flight there."""
         out = Streamed()
         for frame, session in frames:
-            out.payload.append((float(frame.t), self.send(frame, session)))
-            out.frames += 1
+            size = self.send(frame, session)
+            if size is not None:
+                out.payload.append((float(frame.t), size))
+                out.frames += 1
+            out.skipped = self.skipped
             if on_frame is not None:
                 on_frame(frame)
             for cmd in self.client.poll_commands():

@@ -293,6 +293,7 @@ def test_fly_replay_cli(running, tmp_path):
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["odometry"]["frames"] == 6 and summary["client"]["acked"] == 6 and summary["latency_ms"]["network"]["mean"] > 50
+    assert summary["client"]["skipped_to_keep_up"] == 0 and "lag_samples" not in summary  # a cloud that keeps up gets every frame
     # A wrong token: refused, exit code 2 and a one-line error.
     (tmp_path / "token").write_text("not-the-token")
     bad = subprocess.run(cmd[:-1], capture_output=True, text=True, timeout=120)

@@ -362,7 +362,7 @@ def test_undecodable_payload_is_an_error_not_processed(running, payload):
         assert hello(ws, "d1", token, "s")["type"] == "welcome"
         ws.send(pack(0, bad))
         got = [recv(ws), recv(ws)]
-    assert got[0] == {"v": 1, "type": "ack", "seq": 0}
+    assert (got[0]["type"], got[0]["seq"]) == ("ack", 0) and got[0]["lag"]["frames"] == 1  # the frame just queued
     assert got[1]["type"] == "error" and got[1]["code"] == "frame_skipped" and got[1]["seq"] == 0 and "CodecError" in got[1]["message"]
 
 
@@ -596,7 +596,7 @@ def test_open_session_limits(running, payload):
         assert m["code"] == "too_many_sessions" and "limit 2" in m["message"] and "a, b" in m["message"]
         with connect(r.url) as ws:
             m = hello(ws, "d2", t2, "y")
-        assert m["code"] == "busy"
+        assert m["code"] == "busy" and "limit max_open_sessions = 3" in m["message"]
         with connect(r.url) as ws:  # a reconnect to an open session is not a new one
             assert hello(ws, "d1", t1, "a")["type"] == "welcome"
         ws = socks[1]  # finishing one frees its slot

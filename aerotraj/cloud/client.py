@@ -8,6 +8,12 @@ restart loses nothing and duplicates nothing. Nothing of a session is read befor
 reconnect's welcome also carries how far the pipeline is and the commands sent so far); a frame
 the service rejects (a bad field) is dropped from the queue and fails `finish` at once; a
 refusal (wrong token, a finished session, TLS verification) is reported as such, not waited out.
+
+Backpressure: `lag` is the service's latest report of how far its pipeline is behind
+(protocol.Lag, from every ack and "processed"); the flight loop decides what to send
+(aerotraj.drone.KeepUp). A "busy" service (no new session now) is asked again after the time it
+names, the reason kept in `waiting`; a frame it defers ("backlog_full") is resent, with the ones
+after it, after the time it names (`stats.deferred` counts them).
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ class ClientStats:
     dropped: int = 0
     reconnects: int = 0
     bytes_sent: int = 0
+    deferred: int = 0  # frames the service refused for now (its buffers full) and that were resent
     rejected: dict = field(default_factory=dict)  # seq -> why the service refused that frame
     errors: list = field(default_factory=list)
 
@@ -58,6 +65,10 @@ class DroneClient:
         self._closing = False
         self._fatal: str | None = None
         self.processed_seq = -1  # newest frame the cloud's pipeline has finished (or skipped)
+        self.lag: protocol.Lag | None = None  # the service's latest report
+        self.waiting: str | None = None  # why the service keeps this drone waiting (busy), if it does
+        self._retry_after = 0.0
+        self._rewind: tuple[int, float] | None = None  # (first deferred seq, monotonic time to resend)
         self._welcomed = False
         self._seen_commands: set = set()
         self._connected = threading.Event()
@@ -176,8 +187,9 @@ class DroneClient:
                 if self._closing or self._fatal:
                     return
                 self.stats.reconnects += 1
-                log.info("link down (%s); reconnecting in %.1f s", type(exc).__name__, delay)
-                await asyncio.sleep(delay)
+                wait, self._retry_after = max(delay, self._retry_after), 0.0
+                log.info("link down (%s); reconnecting in %.1f s", type(exc).__name__, wait)
+                await asyncio.sleep(wait)
                 delay = min(delay * 2, 2.0)
 
     async def _welcome(self, ws) -> dict | None:
@@ -187,8 +199,9 @@ class DroneClient:
             kind = msg.get("type") if isinstance(msg, dict) else None
             if kind == "error":
                 reason = f"refused: {msg.get('code')}: {msg.get('message')}"
-                if msg.get("code") == "rate_limited":
+                if msg.get("code") in ("rate_limited", "busy"):  # for now: hello again later
                     log.warning("%s", reason)
+                    self.waiting, self._retry_after = reason, _seconds(msg.get("retry_after_s"))
                     return None
                 self._fail(reason)
                 return None
@@ -205,7 +218,7 @@ class DroneClient:
         self.processed_seq = max(self.processed_seq, int(msg.get("processed_seq", -1)))
         for cmd in msg.get("commands", []):
             self._command(cmd)
-        self._welcomed = True
+        self._welcomed, self.waiting = True, None
         return msg
 
     def _command(self, cmd: dict) -> None:
@@ -237,6 +250,10 @@ class DroneClient:
         end_sent = False
         try:
             while True:
+                if self._rewind is not None:  # frames the service deferred: resend from the first, in time
+                    if time.monotonic() < self._rewind[1]:
+                        await asyncio.sleep(self._rewind[1] - time.monotonic())
+                    sent_upto, self._rewind = min(sent_upto, self._rewind[0] - 1), None
                 with self._lock:
                     todo = [(s, d) for s, d in self._unacked.items() if s > sent_upto]
                 for seq, data in todo:
@@ -259,6 +276,15 @@ class DroneClient:
         finally:
             task.cancel()
 
+    def _deferred(self, msg: dict) -> None:
+        """The service refused frame msg["seq"] for now: resend from it after the wait it names."""
+        self.stats.deferred += 1
+        if self._rewind is None:
+            log.warning("service deferred frame %s: %s", msg["seq"], msg.get("message"))
+        first = msg["seq"] if self._rewind is None else min(msg["seq"], self._rewind[0])
+        self._rewind = (first, time.monotonic() + _seconds(msg.get("retry_after_s")))
+        self._poke()
+
     async def _receiver(self, ws) -> None:
         async for raw in ws:
             msg = protocol.msgpack.unpackb(raw, raw=False)
@@ -267,9 +293,11 @@ class DroneClient:
                 with self._lock:
                     if self._unacked.pop(msg["seq"], None) is not None:
                         self.stats.acked += 1
+                self.lag = protocol.Lag.from_wire(msg.get("lag")) or self.lag
                 self._poke()
             elif kind == "processed":
                 self.processed_seq = max(self.processed_seq, msg["seq"])
+                self.lag = protocol.Lag.from_wire(msg.get("lag")) or self.lag
             elif kind == "command":
                 self._command(msg)
             elif kind == "done":
@@ -278,6 +306,8 @@ class DroneClient:
                 return
             elif kind == "welcome":
                 continue
+            elif kind == "error" and msg.get("code") == "backlog_full" and isinstance(msg.get("seq"), int):
+                self._deferred(msg)
             elif kind == "error":
                 code, seq = msg.get("code"), msg.get("seq")
                 self.stats.errors.append(f"{code}: {msg.get('message')}")
@@ -294,6 +324,11 @@ class DroneClient:
                 elif code == "finished":
                     self._fail(f"refused: finished: {msg.get('message')}")
                     return
+
+
+def _seconds(value, most: float = 60.0) -> float:
+    """A wait the service asked for, within [0, most] s (0 when it named none)."""
+    return min(most, max(0.0, float(value))) if isinstance(value, (int, float)) and value == value else 0.0
 
 
 def _rejected(rejected: dict) -> str:

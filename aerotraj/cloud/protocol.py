@@ -17,16 +17,27 @@ Drone -> cloud:
   end     {v, type, last_seq}                                flight over: finish the model
 Cloud -> drone:
   welcome {v, type, session, last_seq}                       last frame durably logged (-1: none)
-  ack     {v, type, seq}                                     frame seq is on disk
-  processed {v, type, seq}                                   the pipeline has finished frame seq
+  ack     {v, type, seq, lag}                                frame seq is on disk
+  processed {v, type, seq, lag}                              the pipeline has finished frame seq
   command {v, type, cmd, seq, ...}                           cmd: "return_to_origin" (with reason, at_seq)
   status  {v, type, ...}                                     frames, latency per stage, drift
   done    {v, type, summary}                                 model finished
-  error   {v, type, code, message}                           then the service may close the connection
+  error   {v, type, code, message}                           then the service may close the connection;
+          with seq when about one frame; code "backlog_full" (the frame is not acked: resend it
+          after retry_after_s) and "busy" (no new session now: hello again after retry_after_s)
+          name the limit that refused it
+
+Backpressure: `lag` (added within v1: an optional key that older drones ignore; not in a finished
+session's acks) is a map {frames, bytes, flight_s, age_s, behind, rate_hz, bound_s} (`Lag`): the
+frames logged but not yet through the session's pipeline, their bytes, the flight time they span,
+how long the oldest has waited, whether the session is behind (age_s past bound_s, the service's
+max_lag_s, until it is back under half of it) and the frame rate the pipeline sustains now (None:
+not measured yet). A drone that is behind should send fewer frames (aerotraj.drone.KeepUp).
 """
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import msgpack
@@ -50,6 +61,44 @@ class ProtocolError(ValueError):
     def __init__(self, code: str, message: str):
         self.code = code
         super().__init__(message)
+
+
+class Overloaded(ProtocolError):
+    """A frame refused for now because the service holds too many bytes waiting for pipelines:
+    not the drone's fault (no strike), not acked; the drone resends it after `retry_after_s`."""
+
+    def __init__(self, message: str, retry_after_s: float):
+        self.retry_after_s = retry_after_s
+        super().__init__("backlog_full", message)
+
+
+@dataclass(frozen=True)
+class Lag:
+    """How far a session's pipeline is behind what the service has logged (see the module docstring)."""
+
+    frames: int = 0
+    bytes: int = 0
+    flight_s: float = 0.0
+    age_s: float = 0.0
+    behind: bool = False
+    rate_hz: float | None = None
+    bound_s: float = 0.0
+
+    def to_wire(self) -> dict:
+        return {k: round(v, 3) if isinstance(v, float) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_wire(cls, value) -> "Lag | None":
+        """The Lag of a message's `lag` map; None when absent or not a map of numbers."""
+        if not isinstance(value, dict):
+            return None
+        try:
+            rate = value.get("rate_hz")
+            return cls(int(value.get("frames", 0)), int(value.get("bytes", 0)), float(value.get("flight_s", 0.0)),
+                       float(value.get("age_s", 0.0)), bool(value.get("behind", False)),
+                       None if rate is None else float(rate), float(value.get("bound_s", 0.0)))
+        except (TypeError, ValueError):
+            return None
 
 
 # WebSocket close codes (4000-4999 are the application's).

@@ -15,6 +15,14 @@ address, and an address whose hellos keep failing is refused for a while without
 Session lifecycle: a finished session's worker process exits; the session is then read-only
 (frames it logged are re-acked, new ones refused, `end` returns the stored summary), so a drone
 that lost the `done` on a reconnect still gets it. Open sessions are limited per drone and in all.
+
+Backpressure and admission: every ack and "processed" carries the session's lag (protocol.Lag),
+`behind` once its oldest unprocessed frame has waited longer than `max_lag_s`; the drone is
+expected to send fewer frames then (aerotraj.drone.KeepUp). While any session is behind, new
+sessions are refused as "busy" with a time to retry (the drone client waits and retries: a queue
+at the door, rather than one more session slowing every other). Bytes held in memory (frames
+waiting for a pipeline or for a gap) are limited per drone and in all; a frame past a limit is
+refused as "backlog_full", not acked, for the drone to resend (no strike against it).
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from aerotraj.cloud import protocol
-from aerotraj.cloud.protocol import CLOSE_FORBIDDEN, CLOSE_POLICY, CLOSE_UNAUTHENTICATED, CLOSE_UNAVAILABLE
+from aerotraj.cloud.protocol import CLOSE_FORBIDDEN, CLOSE_POLICY, CLOSE_UNAUTHENTICATED, CLOSE_UNAVAILABLE, Overloaded
 from aerotraj.cloud.auth import ID_RULE, DroneRegistry, valid_id
 from aerotraj.cloud.log import LogError
 from aerotraj.cloud.session import FinishedSession, Session, WriteFailed, write_json
@@ -49,6 +57,9 @@ class ServiceConfig:
     max_pending_bytes: int = 64 << 20  # ... and their bytes, per session
     max_open_sessions: int = 16  # sessions with a running pipeline, all drones together
     max_sessions_per_drone: int = 4
+    max_lag_s: float = 2.0  # a session whose oldest unprocessed frame waited longer is behind
+    max_buffered_bytes_per_drone: int = 256 << 20  # frames in memory (waiting for a pipeline or a gap), a drone's sessions together
+    max_buffered_bytes: int = 1 << 30  # ... all drones together
     auth_threads: int = 4  # scrypt checks at once (each ~0.1 s of one core)
     hello_inflight_per_address: int = 2  # token checks at once from one address; more wait
     hello_failures_burst: int = 5  # failed hellos an address may make before it is refused ...
@@ -128,6 +139,27 @@ class CloudService:
         if self.sessions.get(session.id) is session:
             del self.sessions[session.id]
 
+    def check_buffers(self, session: Session, seq: int, size: int) -> None:
+        """Overloaded if frame `seq` (`size` bytes) would take the drone's or the service's buffered
+        bytes past their limit (a frame when nothing is buffered always fits)."""
+        cfg, mib = self.config, lambda n: f"{n / (1 << 20):.1f} MiB" if n >= 1 << 20 else f"{n / 1024:.1f} KiB"
+        mine = sum(s.buffered_bytes for s in self.sessions.values() if s.owner == session.owner)
+        total = sum(s.buffered_bytes for s in self.sessions.values())
+        for held, limit, name, whose in ((mine, cfg.max_buffered_bytes_per_drone, "max_buffered_bytes_per_drone", f"drone {session.owner}'s sessions hold"),
+                                         (total, cfg.max_buffered_bytes, "max_buffered_bytes", "the service holds")):
+            if held and held + size > limit:
+                raise Overloaded(f"frame {seq} not accepted: {whose} {mib(held)} of frames waiting for their pipelines "
+                                 f"(limit {name} = {mib(limit)}); resend it when the lag falls", retry_after_s=cfg.max_lag_s / 2)
+
+    def _behind(self) -> str | None:
+        """Why the service cannot take a new session now (a session behind), or None."""
+        for s in self.sessions.values():
+            lag = s.lag()
+            if lag.behind:
+                return (f"the service is behind: session {s.id} has {lag.frames} frames waiting, the oldest for {lag.age_s:.1f} s "
+                        f"(limit max_lag_s = {self.config.max_lag_s:g} s); retry later")
+        return None
+
     def session_dir(self, session_id: str) -> Path | None:
         """DATA/sessions/<id>, or None if the id is not a plain name or the path leaves that folder
         (a `..`, a separator, a symlink planted inside)."""
@@ -143,12 +175,12 @@ class CloudService:
         path = folder / "session.json"
         return json.loads(path.read_text()) if path.exists() else None
 
-    async def _refuse(self, ws, code: str, message: str, close_code: int, drone: str | None = None) -> None:
-        """Send an error and close; logged once here, with the drone (as claimed) and the address."""
+    async def _refuse(self, ws, code: str, message: str, close_code: int, drone: str | None = None, **extra) -> None:
+        """Send an error (with `extra` fields) and close; logged once here, with the drone (as claimed) and the address."""
         addr = getattr(ws, "remote_address", None)
         log.warning("refused drone %r from %s: %s: %s", drone, addr[0] if addr else "?", code, message)
         try:
-            await ws.send(protocol.pack({"type": "error", "code": code, "message": message}))
+            await ws.send(protocol.pack({"type": "error", "code": code, "message": message, **extra}))
             await ws.close(close_code, code)
         except Exception:
             pass
@@ -244,7 +276,11 @@ class CloudService:
                                f"limit {cfg.max_sessions_per_drone}): end one first", CLOSE_POLICY, drone)
             return None
         if len(running) >= cfg.max_open_sessions:
-            await self._refuse(ws, "busy", f"the service runs {len(running)} sessions (its limit); retry later", CLOSE_UNAVAILABLE, drone)
+            await self._refuse(ws, "busy", f"the service runs {len(running)} sessions (limit max_open_sessions = {cfg.max_open_sessions}); "
+                               "retry later", CLOSE_UNAVAILABLE, drone, retry_after_s=cfg.max_lag_s)
+            return None
+        if (behind := self._behind()) is not None:
+            await self._refuse(ws, "busy", behind, CLOSE_UNAVAILABLE, drone, retry_after_s=cfg.max_lag_s)
             return None
         if record is None:
             kind, mission = msg.get("kind", "collection"), msg.get("mission", {})
@@ -266,6 +302,14 @@ class CloudService:
         self.sessions[session_id] = session
         return session
 
+    @staticmethod
+    async def _ack(ws, session, seqs: list[int]) -> None:
+        """Ack frames now durable, each with the session's lag (none for a finished session)."""
+        for s in seqs:
+            session.overloaded = False
+            lag = session.lag()
+            await ws.send(protocol.pack({"type": "ack", "seq": s, **({"lag": lag.to_wire()} if lag is not None else {})}))
+
     async def _handle(self, ws) -> None:
         session = await self._hello(ws)
         if session is None:
@@ -285,13 +329,11 @@ class CloudService:
                         try:
                             acked = session.accept(raw, msg, timing)
                         except WriteFailed as exc:
-                            for s in exc.acked:
-                                await ws.send(protocol.pack({"type": "ack", "seq": s}))
+                            await self._ack(ws, session, exc.acked)
                             await self._refuse(ws, "unavailable", f"frame {seq} could not be logged ({exc.reason}); reconnect and resend",
                                                CLOSE_UNAVAILABLE, session.owner)
                             return
-                        for s in acked:
-                            await ws.send(protocol.pack({"type": "ack", "seq": s}))
+                        await self._ack(ws, session, acked)
                     elif msg["type"] == "status":
                         await ws.send(protocol.pack(session.status()))
                     elif msg["type"] == "end":
@@ -304,6 +346,12 @@ class CloudService:
                             finished.connection, session = ws, finished
                     else:
                         raise protocol.ProtocolError("unexpected", f"{msg['type']} is not valid after hello")
+                except Overloaded as exc:  # the service's limit, not the drone's fault: no strike
+                    if not session.overloaded:
+                        log.warning("drone %s session %s: %s", session.owner, session.id, exc)
+                    session.overloaded = True
+                    await ws.send(protocol.pack({"type": "error", "code": exc.code, "message": str(exc), "seq": seq,
+                                                 "retry_after_s": exc.retry_after_s}))
                 except protocol.ProtocolError as exc:
                     strikes += 1
                     fatal = exc.code == "finished" or strikes >= self.config.max_strikes

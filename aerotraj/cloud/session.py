@@ -1,13 +1,15 @@
 """One drone session inside the cloud service: its worker process running the session's pipeline
 (aerotraj.cloud.pipeline), the durable log every frame is written to before it is acked, the
-reordering of early frames, the results and commands sent back, and the read-only view of a
-finished session. The service (aerotraj.cloud.server) authenticates and routes; this holds a
-session's state.
+reordering of early frames, the results and commands sent back, the session's lag (frames logged
+but not yet processed: aerotraj.cloud.protocol.Lag, sent with every ack and "processed", sampled
+over the flight for the report), and the read-only view of a finished session. The service
+(aerotraj.cloud.server) authenticates, routes and admits; this holds a session's state.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import importlib
 import json
 import logging
@@ -19,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from aerotraj.cloud import protocol
-from aerotraj.cloud.protocol import CLOSE_UNAVAILABLE
+from aerotraj.cloud.protocol import CLOSE_UNAVAILABLE, Lag
 from aerotraj.cloud.latency import LatencyStats
 from aerotraj.cloud.log import LogError, SessionLog
 
@@ -28,6 +30,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("aerotraj.cloud")
 STOP_GRACE_S = 2.0  # s a closing session's worker gets to finish its frame
+RATE_SMOOTHING = 0.2  # weight of the newest frame in the pipeline's time per frame
 
 
 def _worker(pipeline_path: str, session_dir: str, config: dict, inbox, outbox) -> None:
@@ -84,6 +87,7 @@ def write_json(path: Path, obj) -> None:
 
 class Session:
     finished = False
+    overloaded = False  # its last frame was refused for the buffer limits (logged once per episode)
 
     def __init__(self, service: "CloudService", session_id: str, owner: str, kind: str, mission: dict, folder: Path):
         self.id, self.owner, self.service, self.kind = session_id, owner, service, kind
@@ -100,6 +104,13 @@ class Session:
         self.errors: list[str] = []
         self.commands: list[dict] = []
         self.last_status: dict = {}
+        # Frames on their way through the pipeline, oldest first: seq -> (t, bytes, monotonic time queued).
+        self.backlog: collections.OrderedDict[int, tuple[float, int, float]] = collections.OrderedDict()
+        self.backlog_bytes = 0
+        self.lag_samples: list[tuple[float, int, float]] = []  # (frame t, frames behind, age s) as each frame arrives
+        self._frame_s: float | None = None  # the pipeline's wall time per frame, smoothed
+        self._last_done = time.monotonic()
+        self._behind = False
         self.done: asyncio.Future | None = None
         self.dead: str | None = None
         self._closing = False
@@ -116,8 +127,41 @@ class Session:
         self.worker.start()
         threading.Thread(target=self._drain, daemon=True).start()
         for seq in sorted(logged):
-            self.inbox.put(("frame", logged[seq], True))
+            self._queue(seq, logged[seq], protocol.msgpack.unpackb(logged[seq], raw=False).get("t", 0.0), True)
         self.last_seq = max(logged, default=-1)
+
+    def _queue(self, seq: int, raw: bytes, t: float, replay: bool) -> None:
+        self.backlog[seq] = (float(t), len(raw), time.monotonic())
+        self.backlog_bytes += len(raw)
+        self.inbox.put(("frame", raw, replay))
+
+    @property
+    def buffered_bytes(self) -> int:
+        """Bytes this session holds in memory: frames waiting for the pipeline or for a gap."""
+        return self.backlog_bytes + self.pending_bytes
+
+    def lag(self) -> Lag:
+        """The session's lag now; `behind` from the oldest frame's wait past max_lag_s until it is
+        back under half of it (a drone that slows down is not told at once to speed up again)."""
+        bound = self.service.config.max_lag_s
+        frames, age, flight = len(self.backlog), 0.0, 0.0
+        if frames:
+            (t0, _, queued), (t1, _, _) = next(iter(self.backlog.values())), next(reversed(self.backlog.values()))
+            age, flight = time.monotonic() - queued, max(0.0, t1 - t0)
+        self._behind = age > bound or (self._behind and age > bound / 2)
+        rate = None if not self._frame_s else 1.0 / self._frame_s
+        return Lag(frames, self.backlog_bytes, flight, age, self._behind, rate, bound)
+
+    def _processed_one(self) -> None:
+        """A result came back: the oldest queued frame is done; time it (from when the pipeline
+        could start it: its arrival or the previous result, whichever came later)."""
+        now = time.monotonic()
+        if self.backlog:
+            _, (_, size, queued) = self.backlog.popitem(last=False)
+            self.backlog_bytes -= size
+            took = now - max(queued, self._last_done)
+            self._frame_s = took if self._frame_s is None else (1 - RATE_SMOOTHING) * self._frame_s + RATE_SMOOTHING * took
+        self._last_done = now
 
     def _drain(self) -> None:
         import queue
@@ -145,6 +189,7 @@ class Session:
 
     def _on_result(self, kind: str, result: dict, replay: bool) -> None:
         if kind == "ready":
+            self._last_done = time.monotonic()  # the pipeline's start-up is not a frame's time
             if not self.ready.done():
                 self.ready.set_result(True)
             return
@@ -163,6 +208,7 @@ class Session:
                                                                CLOSE_UNAVAILABLE, self.owner))
             return
         self.processed += 1
+        self._processed_one()
         seq = result.get("seq")
         self.processed_seq = max(self.processed_seq, seq) if isinstance(seq, int) else self.processed_seq
         if "error" in result:
@@ -187,7 +233,7 @@ class Session:
             if "error" in result:
                 reply = {"type": "error", "code": "frame_skipped", "seq": seq, "message": f"frame {seq}: {result['error']}"}
             else:
-                reply = {"type": "processed", "seq": seq}
+                reply = {"type": "processed", "seq": seq, "lag": self.lag().to_wire()}
             asyncio.ensure_future(self._send(protocol.pack(reply)))
         if result.get("command"):
             cmd = {"type": "command", **result["command"], "seq": seq}
@@ -206,7 +252,8 @@ class Session:
 
     def accept(self, raw: bytes, msg: dict, timing: dict) -> list[int]:
         """Log, then queue, a checked frame (and any buffered successors); returns the seqs now
-        durable. A failed write raises WriteFailed with those logged before it."""
+        durable. A failed write raises WriteFailed with those logged before it; a new frame past
+        the service's buffer limits raises Overloaded (aerotraj.cloud.server.CloudService.check_buffers)."""
         seq = msg["seq"]
         stamp = (timing["captured_at"], timing["sent_at"], time.time(), timing["enc_ms"])
         if seq <= self.last_seq:
@@ -215,9 +262,10 @@ class Session:
             raise protocol.ProtocolError("finished", f"session {self.id} is finishing (frames 0..{self.last_seq}); "
                                          "fly again under a new session id")
         cfg = self.service.config
+        if seq in self.pending:
+            return []
+        self.service.check_buffers(self, seq, len(raw))
         if seq > self.last_seq + 1:
-            if seq in self.pending:
-                return []
             if len(self.pending) >= cfg.reorder_window or self.pending_bytes + len(raw) > cfg.max_pending_bytes:
                 raise protocol.ProtocolError("reorder_window", f"frame {seq} is too far ahead of {self.last_seq + 1} "
                                              f"({len(self.pending)} frames, {self.pending_bytes >> 10} KiB buffered; "
@@ -237,7 +285,10 @@ class Session:
                 raise WriteFailed(acked, str(exc)) from None
             self.last_seq = seq
             self.received_at[seq] = stamp
-            self.inbox.put(("frame", raw, False))  # only once it is on disk
+            t = msg["t"] if seq == msg["seq"] else protocol.msgpack.unpackb(raw, raw=False)["t"]
+            self._queue(seq, raw, t, False)  # only once it is on disk
+            lag = self.lag()
+            self.lag_samples.append((float(t), lag.frames, round(lag.age_s, 3)))
             acked.append(seq)
             nxt = self.pending.pop(seq + 1, None)
             if nxt is None:
@@ -256,6 +307,7 @@ class Session:
             "latency_ms": self.stats.summary(),
             "commands": self.commands,
             "finished": False,
+            "lag": self.lag().to_wire(),
             **self.last_status,
         }
 
@@ -271,8 +323,9 @@ class Session:
         self.done = self.loop.create_future()
         self.inbox.put(("finish",))
         summary = await self.done
+        t, frames, age = (list(c) for c in zip(*self.lag_samples)) if self.lag_samples else ([], [], [])
         out = {**summary, "latency_ms": self.stats.summary(), "latency_samples_ms": self.stats.samples(),
-               "commands": self.commands, "skipped": len(self.errors)}
+               "lag_samples": {"t": t, "frames": frames, "age_s": age}, "commands": self.commands, "skipped": len(self.errors)}
         if "error" not in summary:
             write_json(self.dir / "summary.json", out)
             record = json.loads((self.dir / "session.json").read_text())
@@ -300,6 +353,7 @@ class FinishedSession:
     the stored summary. No worker, no log opened for writing."""
 
     finished = True
+    overloaded = False
 
     def __init__(self, session_id: str, owner: str, folder: Path, record: dict):
         self.id, self.owner, self.dir = session_id, owner, folder
@@ -327,6 +381,9 @@ class FinishedSession:
 
     async def finish(self) -> dict:
         return self._summary()
+
+    def lag(self) -> None:
+        return None  # nothing waits: no lag to report
 
     def close(self) -> None:
         pass

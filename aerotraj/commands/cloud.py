@@ -177,11 +177,15 @@ def fly(
     realtime: Annotated[bool, typer.Option("--realtime/--as-fast-as-possible", help="pace frames at the LiDAR's rate")] = True,
     tls_ca: Annotated[Path | None, typer.Option("--tls-ca", help="CA/self-signed certificate to trust for wss://")] = None,
     origin: Annotated[str | None, typer.Option("--origin", help="replay: LAT,LON,ALT of the mission frame (default: the bag's first GPS fix)")] = None,
+    keep_up: Annotated[bool, typer.Option("--keep-up/--every-frame", help="skip frames while the service says it is behind "
+                                          "(at the rate it says it sustains), or send every frame however far behind it falls")] = True,
 ):
     """Fly (or replay), compress and stream each frame to the service; print its commands and summary.
 
-    A return_to_origin command ends the simulated flight there: the frames flown so far are
-    streamed and the session is finished (re-planning is the mission's job)."""
+    The progress line shows the service's lag (how long its oldest unprocessed frame has waited,
+    and how many wait) and the frames skipped to keep up. A return_to_origin command ends the
+    simulated flight there: the frames flown so far are streamed and the session is finished
+    (re-planning is the mission's job)."""
     from rich.console import Console
 
     from aerotraj.cloud.client import ClientError, DroneClient
@@ -202,8 +206,8 @@ def fly(
     client = DroneClient(server, drone, token, session, ssl=ssl_ctx, link=LTE if lte else None, mission=mission).start()
     try:
         if not client.wait_connected(60):
-            raise InputError("server", server, client.failure or "no answer within 60 s")
-        last_seq = _stream_with_progress(client, frames, total, profile, realtime, console)
+            raise InputError("server", server, client.failure or client.waiting or "no answer within 60 s")
+        last_seq, skipped = _stream_with_progress(client, frames, total, profile, realtime, keep_up, console)
         if last_seq < 0:
             raise InputError("replay" if replay else "scene", str(replay or scene), "the flight has no frames")
         console.print(f"flight over after frame {last_seq}; waiting for the model...")
@@ -218,8 +222,10 @@ def fly(
     for text in problems:
         console.print(f"[yellow]warning[/yellow] {text}")
     summary.pop("latency_samples_ms", None)  # per-frame lists: the means and p99s above say it
+    summary.pop("lag_samples", None)
     s = client.stats
-    summary["client"] = {"sent": s.sent, "acked": s.acked, "dropped": s.dropped, "reconnects": s.reconnects, "bytes_sent": s.bytes_sent}
+    summary["client"] = {"sent": s.sent, "acked": s.acked, "dropped": s.dropped, "reconnects": s.reconnects, "bytes_sent": s.bytes_sent,
+                         "skipped_to_keep_up": skipped, "deferred_by_service": s.deferred}
     typer.echo(json.dumps(summary, indent=2, default=str))
 
 
@@ -227,26 +233,36 @@ def _command_line(cmd: dict) -> str:
     return f"[yellow]command[/] {cmd.get('cmd')} at frame {cmd.get('seq')}: {cmd.get('reason', '')}"
 
 
-def _stream_with_progress(client, frames, total, profile: str, realtime: bool, console) -> int:
+def _lag_text(lag) -> str:
+    if lag is None:
+        return "cloud lag ?"
+    return f"cloud lag {lag.age_s:.1f} s ({lag.frames} frames{', behind' if lag.behind else ''})"
+
+
+def _stream_with_progress(client, frames, total, profile: str, realtime: bool, keep_up: bool, console) -> tuple[int, int]:
     """Stream the flight (aerotraj.drone.Streamer) with a progress bar and the cloud's commands
-    printed as they come; a return_to_origin ends it. The last frame's seq (-1: none)."""
+    printed as they come; a return_to_origin ends it. The last frame's seq (-1: none) and the
+    frames skipped to keep up."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from aerotraj.drone import Streamer
 
-    streamer = Streamer(client, profile, realtime=realtime)
+    streamer = Streamer(client, profile, realtime=realtime, keep_up=keep_up)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"), console=console) as bar:
         task = bar.add_task("streaming", total=total, info="")
 
         def shown(frame) -> None:
             s = client.stats
-            bar.update(task, advance=1, info=f"acked {s.acked}, queued {client.backlog}, dropped {s.dropped}")
+            bar.update(task, advance=1, info=f"acked {s.acked}, queued {client.backlog}, dropped {s.dropped}, "
+                                             f"{_lag_text(client.lag)}, skipped {streamer.skipped}")
 
         streamed = streamer.stream(((f, 0) for f in frames), stop_on_return=True, on_command=lambda cmd: bar.console.print(_command_line(cmd)),
                                    on_frame=shown)
         if streamed.command is not None:
             bar.console.print("[yellow]returning to origin: flight ends here[/]")
-    return streamer.last_seq
+    if streamer.skipped:
+        bar.console.print(f"[yellow]skipped {streamer.skipped} frames to keep up with the service[/]")
+    return streamer.last_seq, streamer.skipped
 
 
 def register(app: typer.Typer) -> None:
