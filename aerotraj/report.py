@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aerotraj.report_lag import lag_png, lag_rows
+
 ALIGN_MARGIN = 8.0  # m around the footprint: the model points the rigid fit may use (a turned model lies metres off)
 PAPER = {"accuracy_m": "0.08-0.16", "completeness_m": "0.05-0.09", "uplink_mbps_high": 1.27,
          "latency_ms": {"end_to_end": {"mean": 234.0, "p99": 552.1}}}  # the paper's figures, beside ours
@@ -223,7 +225,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
         "config": json.loads(result.config.model_dump_json()),
         "lidar": result.spec.to_dict(),
         "buildings": buildings,
-        "recon": {"flight_time_s": round(recon_time, 1), **{k: v for k, v in (result.recon_summary or {}).items() if k != "latency_samples_ms"},
+        "recon": {"flight_time_s": round(recon_time, 1), **{k: v for k, v in (result.recon_summary or {}).items() if k not in ("latency_samples_ms", "lag_samples")},
                   "boundaries": _boundaries(result, scene), "true_buildings": len(scene.buildings)},
         "total": {
             "accuracy_m": mean("accuracy_m"),
@@ -241,6 +243,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
             "wall_time_s": round(wall_s, 1),
         },
         "cityjson": cityjson,
+        "cloud_lag": lag_rows(result),
         "paper": PAPER,
         "products": products,
     }
@@ -362,7 +365,7 @@ def _html(result, scene, report, crops: dict) -> str:
     from aerotraj.report_lod2 import lod2_table
 
     figs = {"area": _area_png(result, scene), "drift": _drift_png(result), "latency": _latency_png(result),
-            "bandwidth": _uplink_png(result)}
+            "bandwidth": _uplink_png(result), "lag": lag_png(result, _png)}
     rows = _model_pngs(result, crops)
     t = report["total"]
     table = "".join(
@@ -392,6 +395,7 @@ Paper (AirSim, six buildings): accuracy 0.08-0.16 m, completeness 0.05-0.09 m; e
 <h2>Area and flights</h2><img alt="area" src="{figs['area']}">
 <h2>Drift detection</h2><img alt="drift" src="{figs['drift']}">
 <h2>Latency per stage</h2><img alt="latency" src="{figs['latency']}">
+<h2>Cloud lag</h2><p>How long the oldest frame each cloud session had logged waited for its pipeline, as each frame arrived.</p><img alt="cloud lag" src="{figs['lag']}">
 <h2>Uplink</h2><img alt="bandwidth" src="{figs['bandwidth']}">
 <h2>Models (coloured by height) and ground truth</h2>{views}
 </body></html>"""
