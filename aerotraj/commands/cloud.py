@@ -182,10 +182,9 @@ def fly(
 ):
     """Fly (or replay), compress and stream each frame to the service; print its commands and summary.
 
-    The progress line shows the service's lag (how long its oldest unprocessed frame has waited,
-    and how many wait) and the frames skipped to keep up. A return_to_origin command ends the
-    simulated flight there: the frames flown so far are streamed and the session is finished
-    (re-planning is the mission's job)."""
+    The progress shows the service's lag (its oldest unprocessed frame's wait, how many wait) and
+    the frames skipped to keep up. A return_to_origin command ends the simulated flight there: the
+    frames flown so far are streamed and the session finished (re-planning is the mission's job)."""
     from rich.console import Console
 
     from aerotraj.cloud.client import ClientError, DroneClient
@@ -221,12 +220,15 @@ def fly(
         client.close()
     for text in problems:
         console.print(f"[yellow]warning[/yellow] {text}")
-    summary.pop("latency_samples_ms", None)  # per-frame lists: the means and p99s above say it
-    summary.pop("lag_samples", None)
+    typer.echo(json.dumps(_printed(summary, client, skipped), indent=2, default=str))
+
+
+def _printed(summary: dict, client, skipped: int) -> dict:
+    """The summary `fly` prints: without the per-frame lists (the means and p99s say it), with the drone side's counts."""
     s = client.stats
-    summary["client"] = {"sent": s.sent, "acked": s.acked, "dropped": s.dropped, "reconnects": s.reconnects, "bytes_sent": s.bytes_sent,
-                         "skipped_to_keep_up": skipped, "deferred_by_service": s.deferred}
-    typer.echo(json.dumps(summary, indent=2, default=str))
+    return {**{k: v for k, v in summary.items() if k not in ("latency_samples_ms", "lag_samples")},
+            "client": {"sent": s.sent, "acked": s.acked, "dropped": s.dropped, "reconnects": s.reconnects, "bytes_sent": s.bytes_sent,
+                       "skipped_to_keep_up": skipped, "deferred_by_service": s.deferred}}
 
 
 def _command_line(cmd: dict) -> str:
