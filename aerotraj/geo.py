@@ -4,6 +4,22 @@ Nothing else in aerotraj does projections. ENU is the exact tangent-plane frame 
 origin (through ECEF), not a flat-earth approximation. A mission's frame comes from its input:
 `LocalFrame.at_centroid` / `frame_for_geojson` put the origin at the mean of the input's points in
 ECEF, which needs no special case next to the antimeridian or a pole (a mean of longitudes would).
+
+Swapped coordinates (GeoJSON positions are [lon, lat]; a file written as [lat, lon] reads as another
+place). What is caught, and how reliably:
+
+* a "latitude" beyond +-90 whose "longitude" is a valid latitude: certain, named as swapped;
+* one feature swapped among correct ones (or the other way round): it lies farther than
+  MAX_AREA_RADIUS from the others and among them when swapped back; certain;
+* a file read in a given mission frame (a plan's, a flight's origin) that lies far from it, and
+  near it swapped: certain;
+* a whole file swapped, both numbers within +-90: only from the shapes. Buildings are mostly
+  right-angled, and read in the wrong order their corners are sheared by the two axes' different
+  metres per degree (cos(lat) of one reading against the other's). `check_order` refuses a file
+  whose corners are mostly right angles swapped and mostly not as given. It cannot tell where the
+  two readings shear alike (near the equator with a longitude near 0), for footprints whose sides
+  run north-south and east-west (right-angled both ways), or for shapes without right angles;
+  those are not caught.
 """
 
 from __future__ import annotations
@@ -17,6 +33,9 @@ import numpy as np
 from aerotraj.errors import InputError, require
 
 MAX_AREA_RADIUS = 10_000.0  # m: one mission's input lies within this of its centroid (the plane drops 8 m there)
+SWAPPED = "they look like [lat, lon]; GeoJSON positions are [lon, lat]: swap the two numbers"
+_RIGHT_TOL = 2.0  # degrees: a corner this close to 90 counts as a right angle
+_STRAIGHT = 170.0  # degrees: a vertex this close to straight is no corner
 
 
 @dataclass(frozen=True)
@@ -56,6 +75,21 @@ class LocalFrame:
         require(d <= MAX_AREA_RADIUS, field, f"[{lon[far]:g}, {lat[far]:g}] is {d / 1e3:.1f} km from the centroid ({lat0:.6f}, {lon0:.6f})",
                 f"must lie within {MAX_AREA_RADIUS:g} m of their centroid (one mission area per file)")
         return frame
+
+    def enu_near(self, lon, lat, field: str) -> np.ndarray:
+        """(N, 2) ENU metres of [lon, lat] points at the frame's height, which must lie within
+        MAX_AREA_RADIUS of the origin (the limit says when they would, swapped)."""
+        lon, lat = np.asarray(lon, float), np.asarray(lat, float)
+        xy = self.to_enu(lat, lon, np.full(lon.shape, self.alt0))[:, :2]
+        d = float(np.hypot(xy[:, 0], xy[:, 1]).max())
+        if d > MAX_AREA_RADIUS:
+            limit = f"must lie within {MAX_AREA_RADIUS:g} m of the mission frame's origin"
+            if np.all(np.abs(lon) <= 90):
+                sw = self.to_enu(lon, lat, np.full(lon.shape, self.alt0))[:, :2]
+                if np.hypot(sw[:, 0], sw[:, 1]).max() <= MAX_AREA_RADIUS:
+                    limit += f"; swapped they would lie within it: {SWAPPED}"
+            raise InputError(field, f"{d / 1e3:.1f} km from the mission origin ({self.lat0:.6f}, {self.lon0:.6f})", limit)
+        return xy
 
     def to_dict(self) -> dict:
         """What run folders save (config.json) and `LocalFrame(**d)` reads back."""
@@ -120,24 +154,97 @@ class LocalFrame:
         return np.stack([x, y, alt], axis=-1)
 
 
-def frame_for_geojson(data, field: str = "geojson") -> LocalFrame:
+def position_problem(pos) -> str | None:
+    """Why a GeoJSON position is not WGS84 [lon, lat] degrees (naming a swap when it looks like
+    one), or None."""
+    if len(pos) < 2 or not all(math.isfinite(v) for v in pos) or abs(pos[0]) > 180 or abs(pos[1]) > 90:
+        limit = "must be [lon, lat] in WGS84 degrees: finite, lon in [-180, 180], lat in [-90, 90]"
+        if len(pos) >= 2 and math.isfinite(pos[1]) and abs(pos[1]) > 90 and abs(pos[0]) <= 90:
+            limit += f"; its latitude (2nd number) is not one but its 1st number is: {SWAPPED}"
+        return limit
+    return None
+
+
+def frame_for_geojson(data, field: str = "geojson", ordered: bool = False) -> LocalFrame:
     """The mission frame of a GeoJSON object (FeatureCollection, Feature or geometry): at the
     centroid of its distinct positions (a ring's closing vertex counts once); the altitude is their
     mean third coordinate when every position has one, else 0 m. A bad position raises InputError
-    naming where it is."""
-    lon, lat, alt, seen = [], [], [], set()
-    for path, pos in _positions(data, field):
-        ok = len(pos) >= 2 and all(math.isfinite(v) for v in pos) and abs(pos[0]) <= 180 and abs(pos[1]) <= 90
-        require(ok, path, list(pos), "must be [lon, lat] in WGS84 degrees: finite, lon in [-180, 180], lat in [-90, 90]")
+    naming where it is; so does a file that looks swapped (see the module's docstring), unless
+    `ordered` (positions that came with named lat and lon, as in .osm XML)."""
+    lon, lat, alt, paths, seen = [], [], [], [], set()
+    found = list(_positions(data, field))
+    for path, pos in found:
+        problem = position_problem(pos)
+        require(problem is None, path, list(pos), problem)
         if tuple(pos) in seen:
             continue
         seen.add(tuple(pos))
         lon.append(pos[0])
         lat.append(pos[1])
         alt.append(pos[2] if len(pos) > 2 else None)
+        paths.append(path)
     if not lon:
         raise InputError(field, "no coordinates", "needs at least one geometry with [lon, lat] coordinates")
+    if not ordered:
+        _check_outliers(np.array(lon), np.array(lat), paths)
+        check_order(_rings(found), field)
     return LocalFrame.at_centroid(lon, lat, None if None in alt else alt, field)
+
+
+def _ground_distance(lon1, lat1, lon2, lat2) -> np.ndarray:
+    """Great-circle metres on the mean Earth sphere (for telling places apart, not for surveying)."""
+    p1, p2, dl = np.radians(lat1), np.radians(lat2), np.radians(np.asarray(lon2) - np.asarray(lon1))
+    a = np.sin((p2 - p1) / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
+    return 2 * 6_371_008.8 * np.arcsin(np.sqrt(np.clip(a, 0, 1)))
+
+
+def _check_outliers(lon: np.ndarray, lat: np.ndarray, paths: list[str]) -> None:
+    """A position far from the file's first one that lies near it with its two numbers swapped:
+    one of the two is in the other order."""
+    far = _ground_distance(lon, lat, lon[0], lat[0]) > MAX_AREA_RADIUS
+    back = (np.abs(lon) <= 90) & (_ground_distance(lat, lon, lon[0], lat[0]) <= MAX_AREA_RADIUS)
+    for k in np.flatnonzero(far & back)[:1]:
+        d = float(_ground_distance(lon[k], lat[k], lon[0], lat[0]))
+        raise InputError(paths[k], [float(lon[k]), float(lat[k])],
+                         f"lies {d / 1e3:.0f} km from {paths[0]} and next to it with its two numbers swapped: "
+                         f"one of the two is in the other order; {SWAPPED}")
+
+
+def _rings(found) -> list[np.ndarray]:
+    """The closed rings among `_positions`' output (polygons' rings, closed lines), as (N, 2)."""
+    groups: dict[str, list] = {}
+    for path, pos in found:
+        if path.endswith("]"):
+            groups.setdefault(path.rsplit("[", 1)[0], []).append(pos[:2])
+    return [np.array(g, float) for g in groups.values() if len(g) >= 4 and g[0] == g[-1]]
+
+
+def _corner_angles(lonlat: np.ndarray) -> np.ndarray:
+    """Degrees at each vertex of a ring of (lon, lat) in a local equirectangular plane."""
+    ring = lonlat[:-1] if np.array_equal(lonlat[0], lonlat[-1]) else lonlat
+    ring = ring[np.any(ring != np.roll(ring, -1, axis=0), axis=1)]
+    xy = (ring - ring.mean(axis=0)) * [math.cos(math.radians(float(ring[:, 1].mean()))), 1.0]
+    a, b = np.roll(xy, 1, axis=0) - xy, np.roll(xy, -1, axis=0) - xy
+    cos = np.sum(a * b, axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def check_order(rings: list[np.ndarray], field: str) -> None:
+    """Refuse rings ((N, 2) [lon, lat] each) whose corners are mostly right angles read as [lat, lon]
+    and mostly not as given: a file of buildings written in the wrong order (module docstring)."""
+    if not rings or any(np.abs(r[:, 0]).max() > 90 for r in rings):
+        return  # a first number beyond +-90 is no latitude: the order is right
+    given, swapped = [], []
+    for r in rings:
+        a, b = _corner_angles(r), _corner_angles(r[:, ::-1])
+        corner = a < _STRAIGHT
+        given.append(np.abs(a[corner] - 90) < _RIGHT_TOL)
+        swapped.append(np.abs(b[corner] - 90) < _RIGHT_TOL)
+    given, swapped = np.concatenate(given), np.concatenate(swapped)
+    n = len(given)
+    if n >= 4 and swapped.sum() >= 0.75 * n and given.sum() <= 0.25 * n:
+        raise InputError(field, f"{n} corners: {int(given.sum())} right angles as [lon, lat], {int(swapped.sum())} as [lat, lon]",
+                         f"buildings are mostly right-angled: {SWAPPED}")
 
 
 def _positions(obj, path: str):

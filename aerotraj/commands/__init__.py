@@ -62,8 +62,9 @@ def given(ctx, fn, values: dict) -> dict:
 
 
 def parse_origin(text: str | None) -> list[float] | None:
-    """`--origin LAT,LON,ALT` as three floats (None when not given); range checks are resolve_origin's."""
-    from aerotraj.errors import InputError
+    """`--origin LAT,LON,ALT` as three floats (None when not given); range checks are resolve_origin's,
+    but a latitude beyond +-90 whose longitude is a valid latitude is named as swapped here."""
+    from aerotraj.errors import InputError, require
 
     if text is None:
         return None
@@ -71,4 +72,6 @@ def parse_origin(text: str | None) -> list[float] | None:
         where = [float(v) for v in text.split(",")]
     except ValueError:
         raise InputError("origin", text, "LAT,LON,ALT in degrees and metres") from None
+    require(not (len(where) >= 2 and abs(where[0]) > 90 and abs(where[1]) <= 90), "origin", text,
+            "its latitude (1st number) is not one but its 2nd number is: it looks like LON,LAT; --origin is LAT,LON,ALT")
     return where

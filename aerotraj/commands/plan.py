@@ -23,6 +23,8 @@ import typer
 from aerotraj.commands import friendly_errors
 from aerotraj.defaults import DEFAULT_DENSITY, DEFAULT_LIDAR
 
+PROGRESS_CELLS = 200  # a tour with more cells may take a while to route: `plan` says so before it starts
+
 
 def _is_file(spec: str) -> bool:
     return spec.lower().endswith((".geojson", ".json", ".osm")) or Path(spec).is_file()
@@ -124,6 +126,8 @@ def plan_cmd(
     servo_channel: Annotated[int | None, typer.Option(help="--mount servo: the servo output (default: AUX1, servo 9)")] = None,
     servo_pwm_vertical: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis vertical (sides)")] = None,
     servo_pwm_horizontal: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis horizontal (roof)")] = None,
+    force: Annotated[bool, typer.Option("--force", help="plan a building whose tours exceed the planning-effort limit "
+                                                        "(aerotraj.limits.MAX_TOUR_CELLS cells a tour): may take many minutes")] = False,
     out: Annotated[Path, typer.Option("--out", help="run folder")],
 ):
     """Plan the model-collection flight around a building, or around each building of a file."""
@@ -136,41 +140,66 @@ def plan_cmd(
     rec = recommended(lidar)  # the preset's pre-computed parameters (aerotraj sweep --write-preset)
     distance = rec.distance if distance is None else distance
     speed = rec.speed if speed is None else speed
-    cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty, margin=margin, solver=solver)
+    cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty, margin=margin, solver=solver,
+                        **({"max_cells": None} if force else {}))
     mount_options = {"hover_s": hover, "servo_channel": servo_channel, "servo_pwm_vertical": servo_pwm_vertical,
                      "servo_pwm_horizontal": servo_pwm_horizontal}
     mount_cfg = MountConfig(kind=mount, **{k: v for k, v in mount_options.items() if v is not None})
     common = {"frame": frame.to_dict(), "lidar": spec.to_dict(), "planner": cfg.to_dict(), "recommended": rec.to_dict(), "mount": mount_cfg.to_dict()}
     if len(targets) == 1:
-        _plan_building(targets[0], frame, spec, cfg, mount_cfg, out, {"building": building, **common})
+        _plan_building(targets[0], frame, spec, cfg, mount_cfg, out, {"building": building, **common}, warnings)
     else:
-        others = _obstacles(building, frame, targets, warnings)
-        rows = []
-        for b, folder in zip(targets, _folders(targets)):
-            run = _plan_building(b, frame, spec, cfg, mount_cfg, out / folder, {"building": building, "id": b.osm_id, "name": b.name, **common})
-            near, who = _clearance_from_others(run.plan, b, others, distance)
-            m = run.plan.meta
-            rows.append({"id": b.osm_id, "name": b.name, "folder": folder, "part_of": b.part_of, "top_m": round(b.top, 3),
-                         "roof_shape": b.roof_shape, "length_m": round(m["length_m"], 1), "duration_s": round(m["duration_s"], 1),
-                         "planning_s": round(m["planning_s"], 3), "min_clearance_m": round(m["min_clearance_m"], 3),
-                         "nearest_other": who or None, "clearance_from_others_m": None if who == "" else round(near, 3)})
-            if who and near < distance - margin:
-                warnings.append(f"{b.osm_id or b.name}: its flight passes {near:.1f} m from {who}, inside the stand-off ({distance:g} m "
-                                f"less the {margin:g} m margin): not safe to fly as planned; planning around neighbours is issue 23 item 2")
-        (out / "summary.json").write_text(json.dumps({"building": building, **common, "buildings": rows, "warnings": warnings}, indent=1))
-        typer.echo(_summary_table(rows, out))
+        _plan_each(building, targets, frame, spec, cfg, mount_cfg, out, common, warnings)
     for w in warnings:
         typer.echo(f"warning: {w}", err=True)
 
 
-def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict):
-    """Plan one building into `out` (plan.json, exports, config.json, plan.png); returns the run."""
+def _plan_each(building: str, targets, frame, spec, cfg, mount_cfg, out: Path, common: dict, warnings: list) -> None:
+    """Plan each of a file's buildings into its subfolder (each one's size checked before the first
+    is planned) and write summary.json with each flight's clearance from the others."""
+    from aerotraj.plan.effort import check_effort
+
+    for b in targets:
+        check_effort(b, spec, cfg)
+    others = _obstacles(building, frame, targets, warnings)
+    rows = []
+    for b, folder in zip(targets, _folders(targets)):
+        run = _plan_building(b, frame, spec, cfg, mount_cfg, out / folder, {"building": building, "id": b.osm_id, "name": b.name, **common},
+                             warnings)
+        near, who = _clearance_from_others(run.plan, b, others, cfg.distance)
+        m = run.plan.meta
+        rows.append({"id": b.osm_id, "name": b.name, "folder": folder, "part_of": b.part_of, "top_m": round(b.top, 3),
+                     "roof_shape": b.roof_shape, "length_m": round(m["length_m"], 1), "duration_s": round(m["duration_s"], 1),
+                     "planning_s": round(m["planning_s"], 3), "min_clearance_m": round(m["min_clearance_m"], 3),
+                     "nearest_other": who or None, "clearance_from_others_m": None if who == "" else round(near, 3)})
+        if who and near < cfg.distance - cfg.margin:
+            warnings.append(f"{b.osm_id or b.name}: its flight passes {near:.1f} m from {who}, inside the stand-off ({cfg.distance:g} m "
+                            f"less the {cfg.margin:g} m margin): not safe to fly as planned; planning around neighbours is issue 23 item 2")
+    (out / "summary.json").write_text(json.dumps({"building": building, **common, "buildings": rows, "warnings": warnings}, indent=1))
+    typer.echo(_summary_table(rows, out))
+
+
+def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict, warnings: list):
+    """Plan one building into `out` (plan.json, exports, config.json, plan.png), the size of a tour
+    over PROGRESS_CELLS shown before its route is solved; returns the run. A flight above
+    LEGAL_CEILING adds a warning."""
+    from aerotraj.limits import LEGAL_CEILING
     from aerotraj.plan.clearance import min_clearance
     from aerotraj.plan.collection import run_collection
     from aerotraj.plan.export import export_all
     from aerotraj.plan.figures import plot_collection
 
-    run = run_collection(b, spec, cfg)
+    def progress(surface: str, cells: int) -> None:
+        if cells > PROGRESS_CELLS:
+            typer.echo(f"{b.name} {surface}: {cells} cells, connecting them and solving the route "
+                       f"(TSP time limit {cfg.time_limit:g} s)", err=True)
+
+    run = run_collection(b, spec, cfg, progress=progress)
+    climb = float(run.plan.waypoints[:, 2].max() - b.base)
+    if climb > LEGAL_CEILING:
+        warnings.append(f"{b.osm_id or b.name}: the flight climbs to {climb:.0f} m above the building's ground, above the "
+                        f"{LEGAL_CEILING:g} m ceiling of the EU open category (US Part 107: 400 ft, or 400 ft above a structure "
+                        "within 400 ft of it): check the airspace rules and permits where it flies")
     out.mkdir(parents=True, exist_ok=True)
     run.plan.meta["min_clearance_m"] = min_clearance(run.plan, b)
     run.plan.save(out / "plan.json")

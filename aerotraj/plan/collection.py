@@ -25,9 +25,11 @@ import numpy as np
 
 from aerotraj.defaults import DEFAULT_DENSITY, DEFAULT_DISTANCE, DEFAULT_SPEED
 from aerotraj.errors import InputError, require, require_finite
+from aerotraj.limits import MAX_TOUR_CELLS, check_building
 from aerotraj.lidar import LidarSpec, Orientation, scan_footprint
 from aerotraj.plan.clearance import Clearance, SafeConnector, face_plane, sample_legs
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
+from aerotraj.plan.effort import check_effort
 from aerotraj.plan.graph import CellGraph, Objective, close_graph, neighbour_pairs, non_parallel
 from aerotraj.plan.unfold import (
     Chart,
@@ -58,6 +60,7 @@ class PlannerConfig:
     cell_fraction: float = 0.5  # cell = fraction x (scan length, scan width); the paper's 1/2
     neighbourhood: int = 8
     battery_s: float = 25 * 60.0  # flight time per battery; a longer plan returns for a swap
+    max_cells: int | None = MAX_TOUR_CELLS  # cells a tour may have (plan.effort); None: no limit (plan --force)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -69,6 +72,7 @@ def validate_inputs(building, lidar: LidarSpec, cfg: PlannerConfig):
     """Check the inputs; returns the scan footprint (parallel orientation) at the distance."""
     fp = np.asarray(building.footprint)
     require(fp.ndim == 2 and len(fp) >= 3, "footprint", fp.tolist(), "needs at least 3 points")
+    check_building(building)
     for name in ("density", "distance", "speed", "margin", "parallel_penalty"):
         require_finite(name, getattr(cfg, name))
     require(cfg.density > 0, "density", cfg.density, "target density must be > 0 points/m²")
@@ -78,6 +82,7 @@ def validate_inputs(building, lidar: LidarSpec, cfg: PlannerConfig):
     require(cfg.neighbourhood in (4, 8), "neighbourhood", cfg.neighbourhood, "must be 4 or 8")
     require_finite("battery_s", cfg.battery_s)
     require(cfg.battery_s > 0, "battery_s", cfg.battery_s, "must be > 0 s")
+    require(cfg.max_cells is None or cfg.max_cells >= 1, "max_cells", cfg.max_cells, "must be >= 1 or None (no limit)")
     return scan_footprint(lidar, cfg.distance, cfg.density, Orientation.PARALLEL, cfg.speed)
 
 
@@ -258,10 +263,13 @@ class CollectionRun:
     connector: SafeConnector | None = None  # for re-plans (battery splits of plan_remaining)
 
 
-def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None) -> CollectionRun:
-    """The stages for both sub-graphs (sides, then roof), each a tour from and back to the origin."""
+def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None, progress=None) -> CollectionRun:
+    """The stages for both sub-graphs (sides, then roof), each a tour from and back to the origin,
+    once the tours' size is within `cfg.max_cells` (`plan.effort`). `progress(surface, cells)`, when
+    given, hears each tour's size before its graph is built and its route solved."""
     t0 = time.perf_counter()
     fp = validate_inputs(building, lidar, cfg)
+    check_effort(building, lidar, cfg)
     origin = default_origin(building, cfg.distance) if origin is None else np.asarray(origin, float).reshape(3)
     clearance = Clearance(building)
     limit = cfg.distance - cfg.margin
@@ -274,6 +282,8 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None) 
     waypoints, segments, subtours, graphs, results, meta_tours = [], [], [], [], [], {}
     for surface, charts, axis, zero in [s for s in stages if s[1]]:
         cells, sizes = mesh_stage(charts, axis, lidar, cfg)
+        if progress is not None:
+            progress(surface, len(cells))
         g = graph_stage(surface, charts, cells, axis, origin, cfg, connector, objective)
         tour = route_stage(g, cfg)
         pts, segs = path_stage(g, tour.order)

@@ -14,6 +14,7 @@ import numpy as np
 
 from aerotraj.errors import InputError, require, require_finite
 from aerotraj.lidar import LidarSpec, Orientation, scan_footprint
+from aerotraj.limits import check_area, check_height
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
 
 
@@ -85,11 +86,13 @@ def plan_recon(
     origin=None,
     ground: float = 0.0,
 ) -> FlightPlan:
-    """Lawnmower over `area` (ENU ring or Buildings); raises InputError past the battery limit."""
+    """Lawnmower over `area` (ENU ring or Buildings); raises InputError past the battery limit or
+    the limits on the area's extent and the roof height (`aerotraj.limits`)."""
     for name, v in (("nominal_roof_height", nominal_roof_height), ("altitude_above_roof", altitude_above_roof),
                     ("speed", speed), ("max_duration", max_duration)):
         require_finite(name, v)
     require(altitude_above_roof > 0, "altitude_above_roof", altitude_above_roof, "must be > 0 m")
+    check_height(nominal_roof_height, "nominal_roof_height")
     require(max_duration > 0, "max_duration", max_duration, "must be > 0 s")
     poly = area_polygon(area)
     fp = scan_footprint(lidar, altitude_above_roof, density, Orientation.PERPENDICULAR, speed)
@@ -106,6 +109,7 @@ def plan_recon(
         raise InputError("area", f"{area_m2:.0f} m²",
                          f"the recon flight takes {plan.duration:.0f} s > the battery limit max_duration = {max_duration:.0f} s; "
                          f"split the area into parts of at most {area_m2 * max_duration / plan.duration:.0f} m² or raise max_duration")
+    check_area(np.asarray(poly.exterior.coords), "area")  # after the battery: its message says how to split
     plan.meta = {"kind": "recon", "lidar": lidar.name, "area_m2": poly.area, "altitude_m": z, "line_spacing_m": spacing,
                  "lines": len(lines), "density": density, "speed": speed, "scan": fp.to_dict(),
                  "length_m": plan.length, "duration_s": plan.duration, "max_duration_s": max_duration}

@@ -31,7 +31,8 @@ from typing import NamedTuple
 import numpy as np
 
 from aerotraj.errors import InputError, require
-from aerotraj.geo import MAX_AREA_RADIUS, LocalFrame, frame_for_geojson
+from aerotraj.geo import LocalFrame, frame_for_geojson, position_problem
+from aerotraj.limits import check_footprint, check_height
 from aerotraj.world.mesh import ROOF, WALL, SceneMesh, _plane_basis, faces_to_mesh  # noqa: F401  (scene.py imports them from here)
 from aerotraj.world.roofs import envelope_regions, roof_planes
 
@@ -328,6 +329,7 @@ def buildings_from_feature(feature: dict, frame: LocalFrame, index: int = 0, pre
     for n, (coords, gfield) in enumerate(parts):
         rings = _project_rings(coords, gfield, frame)
         shape = osm.building_shape(tags, _ring(rings[0], f"{gfield}[0]"), field_of)
+        check_height(shape.height + shape.roof_height, field_of("height"))
         notes = [f"{who}: {w}" for w in shape.warnings]
         ridge = None
         if shape.roof_direction is not None:
@@ -359,18 +361,16 @@ def buildings_from_feature(feature: dict, frame: LocalFrame, index: int = 0, pre
 
 
 def _project_rings(coords, gfield: str, frame: LocalFrame) -> list[np.ndarray]:
-    """A polygon's lon/lat rings in ENU metres of `frame`, which they must lie within MAX_AREA_RADIUS of."""
+    """A polygon's lon/lat rings in ENU metres of `frame`, which they must lie within MAX_AREA_RADIUS
+    of, within the footprint limits (`aerotraj.limits`)."""
     require(isinstance(coords, list) and len(coords) >= 1, gfield, _short(coords), "must be a list of rings")
     rings = []
     for k, r in enumerate(coords):
         ll = _ring(r, f"{gfield}[{k}]", dedupe=False)
-        require(np.all(np.abs(ll[:, 0]) <= 180) and np.all(np.abs(ll[:, 1]) <= 90), f"{gfield}[{k}]",
-                _short(r), "must be [lon, lat] in WGS84 degrees")
-        xy = frame.to_enu(ll[:, 1], ll[:, 0], np.full(len(ll), frame.alt0))[:, :2]
-        d = float(np.hypot(xy[:, 0], xy[:, 1]).max())
-        require(d <= MAX_AREA_RADIUS, f"{gfield}[{k}]", f"{d / 1e3:.1f} km from the mission origin ({frame.lat0:.6f}, {frame.lon0:.6f})",
-                f"must lie within {MAX_AREA_RADIUS:g} m of the mission frame's origin")
-        rings.append(xy)
+        problem = next(filter(None, map(position_problem, ll.tolist())), None)
+        require(problem is None, f"{gfield}[{k}]", _short(r), problem)
+        rings.append(frame.enu_near(ll[:, 0], ll[:, 1], f"{gfield}[{k}]"))
+    check_footprint(rings, gfield)
     return rings
 
 
@@ -413,7 +413,7 @@ def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None) -
 
     src = osm.read_source(path_or_dict)
     if frame is None:  # at the buildings' centroid (a street or a shop in the same file does not move it)
-        frame = frame_for_geojson(src.buildings_only(), "osm" if src.xml else "geojson")
+        frame = frame_for_geojson(src.buildings_only(), "osm" if src.xml else "geojson", ordered=src.xml)
     warnings = list(src.warnings)
     if any(osm.is_part(f.tags) for f in src.features):
         warnings += osm.link_parts(src.features, _outer_rings(src.features, frame))
