@@ -51,6 +51,7 @@ class MissionConfig(BaseModel):
     planner: Literal["aerotraj", "rectilinear"] = Field("aerotraj", description="rectilinear: the paper's AeroTraj-st baseline")
     workers: int = Field(1, ge=1, description="buildings planned and reconstructed at once (Ray tasks when > 1)")
     sweep: Literal["rolling", "instant"] = Field("rolling", description="simulation: LiDAR sweeps fired column by column while the drone moves (as the real sensor), or instantaneous (for comparison only)")
+    copc: bool = Field(False, description="the merged model also as COPC (model.copc.laz): viewers stream a big area by region and detail")
     cloud: dict = Field(default_factory=dict, description="further PipelineConfig sections for every cloud session")
 
     def pipeline_settings(self, frame) -> dict:

@@ -4,6 +4,7 @@ cannot use say so and process what they can, with no traceback."""
 
 import json
 
+import laspy
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -92,10 +93,13 @@ def test_bag_without_gps(flight, tmp_path):
     assert res.exit_code == 2 and "Traceback" not in res.output, res.output
     assert text.startswith("error: origin = None") and "no valid GPS fix" in text and "--origin" in text
     # --origin anchors it.
-    res = _cli(["process", str(bag), "--out", str(tmp_path / "run2"), "--lidar", LIDAR, "--origin", "47.37,8.54,400"])
+    res = _cli(["process", str(bag), "--out", str(tmp_path / "run2"), "--lidar", LIDAR, "--origin", "47.37,8.54,400", "--copc"])
     summary = json.loads((tmp_path / "run2" / "process.json").read_text())
     assert res.exit_code == 0 and summary["mission"]["origin"] == [47.37, 8.54, 400.0]
     assert summary["frames"] == 6 and summary["drift_checks"] == 0 and summary["points"] > 10_000
+    # --copc: the model also as COPC, the CRS of model.laz (Zurich: UTM 32N) and every point.
+    with laspy.CopcReader.open(summary["files"]["model_copc"]) as r:
+        assert r.header.parse_crs().to_epsg() == 32632 and len(r.query()) == summary["points"]
     res = _cli(["process", str(bag), "--out", str(tmp_path / "run3"), "--origin", "47.37,east"])
     assert res.exit_code == 2 and res.output.startswith("error: origin = '47.37,east'")
 

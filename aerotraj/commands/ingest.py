@@ -93,6 +93,7 @@ def process(
     density: Annotated[float, typer.Option("--density", help="target points/m² (model thinning)")] = DEFAULT_DENSITY,
     epsg: Annotated[int | None, typer.Option("--epsg", help="CRS of model.laz (default: the origin's UTM zone)")] = None,
     rerun: Annotated[str | None, typer.Option("--rerun", help='live view: "spawn", a viewer URL, or FILE.rrd')] = None,
+    copc: Annotated[bool, typer.Option("--copc", help="the model also as COPC (model.copc.laz) for QGIS, Potree and CesiumJS")] = False,
 ):
     """Detect drift against GPS and assemble the model from a recorded flight, as the cloud would."""
     import logging
@@ -117,7 +118,7 @@ def process(
     try:
         summary = process_bag(bag, out, profile=profile, lidar=lidar, lidar_topic=lidar_topic, gps_topic=gps_topic,
                               imu_topic=imu_topic, base_frame=base_frame, origin=where, density=density, epsg=epsg,
-                              rerun=rerun, progress=progress)
+                              rerun=rerun, copc=copc, progress=progress)
     finally:
         if tasks:
             bar.stop()

@@ -14,7 +14,7 @@ InputError naming the field and the value.
 `aerotraj.drone.frame_message_of` is that drone-side step; `aerotraj fly --replay BAG` streams the same messages.
 
 The run folder holds what the pipeline's `finish` writes (model.laz with the mission's CRS,
-model.ply, model_xyz.npy, slam_trajectory.npy, drift.json) plus trajectory.tum (the SLAM poses in
+model.ply, model_xyz.npy, slam_trajectory.npy, drift.json), model.copc.laz when asked, plus trajectory.tum (the SLAM poses in
 the TUM format evo reads: t x y z qx qy qz qw), model_top.png (the model from above coloured by
 height, with the SLAM trajectory and the GPS fixes) and process.json (the summary: bag, settings,
 frames, drift events, every problem met).
@@ -111,8 +111,9 @@ def resolve_origin(origin, first_fix: GpsFix | None, problems: Problems) -> tupl
 def process_bag(path, out, *, profile: str = DEFAULT_PROFILE, lidar: str | None = None, lidar_topic: str | None = None,
                 gps_topic: str | None = None, imu_topic: str | None = None, base_frame: str = "base_link",
                 origin=None, density: float = DEFAULT_DENSITY, epsg: int | None = None, rerun: str | None = None,
-                progress: Callable[[int, int], None] | None = None) -> dict:
-    """Process a bag into the run folder `out`; returns (and writes to process.json) the summary."""
+                copc: bool = False, progress: Callable[[int, int], None] | None = None) -> dict:
+    """Process a bag into the run folder `out`; returns (and writes to process.json) the summary.
+    `copc`: the model also as model.copc.laz (the same points, CRS and attributes as model.laz)."""
     from aerotraj.cloud.pipeline import ReconstructionPipeline
     from aerotraj.compress.codec import profile as check_profile
     from aerotraj.viz import check_target
@@ -136,6 +137,10 @@ def process_bag(path, out, *, profile: str = DEFAULT_PROFILE, lidar: str | None 
         raise InputError("bag", str(path), "no frame could be processed: " + ("; ".join(problems) or "the LiDAR topic is empty"))
     result = pipeline.finish()
     wall = time.perf_counter() - t0
+    if copc and "model_laz" in result:
+        from aerotraj.model.copc import laz_to_copc
+
+        result["model_copc"] = str(laz_to_copc(result["model_laz"], out / "model.copc.laz"))
     tum = write_tum(out / "trajectory.tum", pipeline.poses)
     picture = plot_top(out / "model_top.png", np.load(result["model_xyz"]), pipeline.poses, list(fixes.values()), pipeline.events)
     summary = {
@@ -146,7 +151,7 @@ def process_bag(path, out, *, profile: str = DEFAULT_PROFILE, lidar: str | None 
         "max_segment_rmse_m": max((d["max_segment_rmse"] for d in pipeline.drift_history), default=None),
         "odometry": result["odometry"], "problems": list(problems), "pipeline_errors": errors[:20],
         "pipeline_skipped": result.get("skipped", {}),
-        "files": {k: result[k] for k in ("model_laz", "model_ply", "model_xyz", "trajectory", "drift") if k in result}
+        "files": {k: result[k] for k in ("model_laz", "model_copc", "model_ply", "model_xyz", "trajectory", "drift") if k in result}
         | {"trajectory_tum": str(tum), "picture": str(picture)},
     }
     (out / "process.json").write_text(json.dumps(summary, indent=2, default=str))

@@ -74,8 +74,9 @@ def projected_crs(frame: LocalFrame, epsg: int | None = None):
     return crs
 
 
-def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False) -> Path:
-    """Write the model (ENU in `frame`) as LAZ in EPSG `epsg` (default: the origin's UTM zone)."""
+def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False):
+    """The laspy.LasData of the model (ENU in `frame`) in EPSG `epsg` (default: the origin's UTM zone),
+    as model.laz holds it (the COPC writer takes the same records)."""
     import laspy
 
     _check_model(model)
@@ -97,6 +98,14 @@ def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = Non
     if color_by_height:
         rgb = height_colours(model.xyz[:, 2]).astype(np.uint16) * 257
         las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    return las
+
+
+def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False) -> Path:
+    """Write the model (ENU in `frame`) as LAZ in EPSG `epsg` (default: the origin's UTM zone)."""
+    import laspy
+
+    las = las_data(model, frame, epsg, color_by_height)
     return _atomic(path, lambda tmp: las.write(tmp, laz_backend=laspy.LazBackend.Lazrs))
 
 
