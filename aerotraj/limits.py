@@ -24,6 +24,11 @@ unit or CRS, a height in centimetres, a city as one building, swapped coordinate
   routes. Up to this size the TSP returns within its time limit; above it the heuristic's first
   local search alone runs past it, for minutes and then for hours (docs/measurements.md, "Planning
   effort"). `plan --force` lifts it.
+- `MAX_FACE_CELLS` 50,000: both tours' cells times the building's faces. Connecting the cells
+  safely measures points along every candidate leg against every face, so a footprint of many short
+  sides (a finely drawn round building) costs minutes at few cells; at this limit the connections
+  take about as long as one route's time limit (docs/measurements.md). `plan --force` lifts it;
+  an outline simplified to fewer, longer sides plans faster.
 - `MAX_AREA_EXTENT` 2000 m: no two points of a recon area of interest farther apart. One recon
   battery at the defaults (4 m/s, 25 min) flies 6 km of lines, a few tenths of a km²; an area 2 km
   across is already several flights, and a larger one is almost always a mistake (a whole town, the
@@ -42,6 +47,7 @@ MAX_FOOTPRINT_EXTENT = 500.0  # m
 MAX_BUILDING_HEIGHT = 850.0  # m, top above the building's ground
 MAX_VERTICES = 2000  # per building, all rings
 MAX_TOUR_CELLS = 1000  # per tour (sides, roof)
+MAX_FACE_CELLS = 50_000  # both tours' cells x the building's faces
 MAX_AREA_EXTENT = 2000.0  # m
 LEGAL_CEILING = 120.0  # m above the ground: the EU open category's ceiling (US: 400 ft); a warning
 

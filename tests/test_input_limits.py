@@ -16,7 +16,7 @@ from aerotraj.commands import parse_origin
 from aerotraj.errors import InputError
 from aerotraj.geo import LocalFrame
 from aerotraj.lidar import preset
-from aerotraj.limits import MAX_TOUR_CELLS
+from aerotraj.limits import MAX_FACE_CELLS, MAX_TOUR_CELLS
 from aerotraj.plan.collection import PlannerConfig, mesh_stage, plan_collection, run_collection
 from aerotraj.plan.effort import estimate_cells
 from aerotraj.plan.recon import plan_recon
@@ -175,6 +175,11 @@ def test_plan_refuses_a_tour_beyond_the_effort_limit_unless_forced(tmp_path, mon
     with pytest.raises(InputError) as e:  # the limit is the config's
         run_collection(building_preset("small-rect"), SPEC, PlannerConfig(max_cells=10))
     assert "max_cells = 10" in e.value.limit
+    # A finely drawn round building: few cells, but each is connected against 200 walls.
+    a = np.linspace(0, 2 * math.pi, 200, endpoint=False)
+    with pytest.raises(InputError) as e:
+        run_collection(Building("gasometer", np.column_stack([60 * np.cos(a), 60 * np.sin(a)]), 15.0), SPEC, PlannerConfig())
+    assert "201 faces" in e.value.value and f"max_face_cells = {MAX_FACE_CELLS}" in e.value.limit and "fewer, longer sides" in e.value.limit
     # --force lifts it (shown on a small building: the limit is saved as none); a big tour's size is
     # shown before it is routed (here every tour's).
     import aerotraj.commands.plan as plan_command

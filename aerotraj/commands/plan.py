@@ -126,8 +126,8 @@ def plan_cmd(
     servo_channel: Annotated[int | None, typer.Option(help="--mount servo: the servo output (default: AUX1, servo 9)")] = None,
     servo_pwm_vertical: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis vertical (sides)")] = None,
     servo_pwm_horizontal: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis horizontal (roof)")] = None,
-    force: Annotated[bool, typer.Option("--force", help="plan a building whose tours exceed the planning-effort limit "
-                                                        "(aerotraj.limits.MAX_TOUR_CELLS cells a tour): may take many minutes")] = False,
+    force: Annotated[bool, typer.Option("--force", help="plan a building past the planning-effort limits (aerotraj.limits: "
+                                                        "MAX_TOUR_CELLS, MAX_FACE_CELLS): may take many minutes")] = False,
     out: Annotated[Path, typer.Option("--out", help="run folder")],
 ):
     """Plan the model-collection flight around a building, or around each building of a file."""
@@ -141,7 +141,7 @@ def plan_cmd(
     distance = rec.distance if distance is None else distance
     speed = rec.speed if speed is None else speed
     cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty, margin=margin, solver=solver,
-                        **({"max_cells": None} if force else {}))
+                        **({"max_cells": None, "max_face_cells": None} if force else {}))
     mount_options = {"hover_s": hover, "servo_channel": servo_channel, "servo_pwm_vertical": servo_pwm_vertical,
                      "servo_pwm_horizontal": servo_pwm_horizontal}
     mount_cfg = MountConfig(kind=mount, **{k: v for k, v in mount_options.items() if v is not None})

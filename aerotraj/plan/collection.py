@@ -25,7 +25,7 @@ import numpy as np
 
 from aerotraj.defaults import DEFAULT_DENSITY, DEFAULT_DISTANCE, DEFAULT_SPEED
 from aerotraj.errors import InputError, require, require_finite
-from aerotraj.limits import MAX_TOUR_CELLS, check_building
+from aerotraj.limits import MAX_FACE_CELLS, MAX_TOUR_CELLS, check_building
 from aerotraj.lidar import LidarSpec, Orientation, scan_footprint
 from aerotraj.plan.clearance import Clearance, SafeConnector, face_plane, sample_legs
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
@@ -61,6 +61,7 @@ class PlannerConfig:
     neighbourhood: int = 8
     battery_s: float = 25 * 60.0  # flight time per battery; a longer plan returns for a swap
     max_cells: int | None = MAX_TOUR_CELLS  # cells a tour may have (plan.effort); None: no limit (plan --force)
+    max_face_cells: int | None = MAX_FACE_CELLS  # both tours' cells x the faces (plan.effort); None: no limit
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -82,7 +83,9 @@ def validate_inputs(building, lidar: LidarSpec, cfg: PlannerConfig):
     require(cfg.neighbourhood in (4, 8), "neighbourhood", cfg.neighbourhood, "must be 4 or 8")
     require_finite("battery_s", cfg.battery_s)
     require(cfg.battery_s > 0, "battery_s", cfg.battery_s, "must be > 0 s")
-    require(cfg.max_cells is None or cfg.max_cells >= 1, "max_cells", cfg.max_cells, "must be >= 1 or None (no limit)")
+    for name in ("max_cells", "max_face_cells"):
+        v = getattr(cfg, name)
+        require(v is None or v >= 1, name, v, "must be >= 1 or None (no limit)")
     return scan_footprint(lidar, cfg.distance, cfg.density, Orientation.PARALLEL, cfg.speed)
 
 
@@ -265,7 +268,7 @@ class CollectionRun:
 
 def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None, progress=None) -> CollectionRun:
     """The stages for both sub-graphs (sides, then roof), each a tour from and back to the origin,
-    once the tours' size is within `cfg.max_cells` (`plan.effort`). `progress(surface, cells)`, when
+    once the tours' size is within `cfg.max_cells` and `cfg.max_face_cells` (`plan.effort`). `progress(surface, cells)`, when
     given, hears each tour's size before its graph is built and its route solved."""
     t0 = time.perf_counter()
     fp = validate_inputs(building, lidar, cfg)

@@ -1,8 +1,9 @@
 """How big a collection plan's problem is before it is solved: the cells of each tour.
 
-The route's cost grows with the cells of a tour (the TSP over them), so `run_collection` refuses
-a building whose tour would have more than `PlannerConfig.max_cells` (`aerotraj.limits.
-MAX_TOUR_CELLS`) before it builds the graph, rather than solve it for minutes. The estimate takes
+The route's cost grows with the cells of a tour (the TSP over them), and the cost of connecting
+them safely with the cells times the faces (every leg is checked against every face), so
+`run_collection` refuses a building past `PlannerConfig.max_cells` or `max_face_cells`
+(`aerotraj.limits`) before it builds the graph, rather than work on it for minutes. The estimate takes
 each face's cell grid as `mesh_chart` lays it (the face's extent over the cell size, the cells a
 face's own outline leaves empty subtracted by its area), with the cell size computed once per
 angle between face and spin axis: a spinning LiDAR's density is the same all around its axis, so
@@ -51,13 +52,21 @@ def estimate_cells(building, lidar: LidarSpec, cfg) -> dict[str, int]:
 
 
 def check_effort(building, lidar: LidarSpec, cfg) -> None:
-    """InputError when a tour would have more than `cfg.max_cells` cells (None: no limit)."""
-    if cfg.max_cells is None:
+    """InputError when a tour would have more than `cfg.max_cells` cells, or both tours' cells times
+    the building's faces exceed `cfg.max_face_cells` (None: no limit)."""
+    if cfg.max_cells is None and cfg.max_face_cells is None:
         return
-    tour, n = max(estimate_cells(building, lidar, cfg).items(), key=lambda kv: kv[1])
-    if n > cfg.max_cells:
-        raise InputError(
-            "building", f"{building.name}: about {n} cells in the {tour} tour at {cfg.density:g} points/m² from {cfg.distance:g} m",
-            f"a tour may have at most max_cells = {cfg.max_cells} cells (beyond, its route takes many minutes to solve); "
-            "lower --density, fly farther (--distance), plan the building in parts, or give --force to plan it anyway",
-        )
+    cells = estimate_cells(building, lidar, cfg)
+    tour, n = max(cells.items(), key=lambda kv: kv[1])
+    at = f"at {cfg.density:g} points/m² from {cfg.distance:g} m"
+    if cfg.max_cells is not None and n > cfg.max_cells:
+        raise InputError("building", f"{building.name}: about {n} cells in the {tour} tour {at}",
+                         f"a tour may have at most max_cells = {cfg.max_cells} cells (beyond, its route takes many minutes "
+                         "to solve); lower --density, fly farther (--distance), plan the building in parts, or give --force "
+                         "to plan it anyway")
+    faces, total = len(building.faces()), sum(cells.values())
+    if cfg.max_face_cells is not None and faces * total > cfg.max_face_cells:
+        raise InputError("building", f"{building.name}: {faces} faces x about {total} cells {at} = {faces * total}",
+                         f"at most max_face_cells = {cfg.max_face_cells} (each cell's connections are checked against every "
+                         "face: beyond, minutes); simplify the outline to fewer, longer sides, lower --density, fly farther "
+                         "(--distance), or give --force to plan it anyway")
