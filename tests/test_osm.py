@@ -59,7 +59,7 @@ WAYS = {
     206: ([21, 22, 23, 24, 25, 26, 21], {"building:part": "yes", "height": "4", "name": "podium"}),
     207: ([22, 23, 24, 25, 22], {"building:part": "yes", "min_height": "4", "height": "10 m", "building:levels": "3", "name": "tower"}),
     208: ([27, 28, 29, 30, 27], {"building": "chapel", "height": "9", "roof:shape": "dome", "name": "chapel"}),
-    209: ([31, 32, 33, 34, 35, 36, 31], {"building": "house", "height": "8", "roof:shape": "hipped", "roof:height": "3", "name": "L house"}),
+    209: ([31, 32, 33, 34, 35, 36, 31], {"building": "house", "height": "8", "roof:shape": "gambrel", "roof:height": "3", "name": "L house"}),
     220: ([37, 38], {"highway": "residential", "name": "Lindenweg"}),
 }
 RELATIONS = {
@@ -190,7 +190,7 @@ def test_osm_xml_and_overpass_geojson_read_the_same_buildings(block):
     for r in (a, b):
         text = "\n".join(r.warnings)
         assert "way/208: roof:shape=dome is not modelled: flat roof at the total height" in text
-        assert "way/209: roof:shape=hipped on this footprint is not modelled" in text
+        assert "way/209: roof:shape=gambrel on this footprint is not modelled" in text
         assert "way/205: an outline of 2 building:parts (way/206, way/207), read in its place" in text
     assert any(w.startswith("relation/302: way/9999 not in the file") for w in a.warnings)
     assert "2 features without a building or building:part tag skipped" in b.warnings

@@ -56,7 +56,7 @@ def test_every_preset_plans_safely_with_a_fixed_mount_per_tour(name):
             assert off_plane
     assert plan.tours[0].spin_axis == (0.0, 0.0, 1.0)
     assert abs(plan.tours[1].spin_axis[2]) < 1e-12 and plan.tours[1].azimuth_zero == (0.0, 0.0, -1.0)
-    # Cells cover every face (the courtyard's inner walls are too close together to be flown at 20 m).
+    # Cells cover every face (the courtyards' and the U's yard walls are too close together to be flown at 20 m).
     charts = sum(len(g.charts) for g in run.graphs)
     assert charts == len(b.faces())
     for g in run.graphs:
@@ -64,7 +64,7 @@ def test_every_preset_plans_safely_with_a_fixed_mount_per_tour(name):
             cells = [c for c in g.cells + g.unreachable if c.chart == k]
             assert cells_cover(chart, cells), (g.surface, k)
     unreachable = sum(len(g.unreachable) for g in run.graphs)
-    assert (unreachable > 0) == (name == "courtyard")
+    assert (unreachable > 0) == (name in ("courtyard", "u-hipped", "courtyard-hipped"))
     # Meta carries the figures the issue asks for, and the TSP proved its tours.
     m = plan.meta
     assert m["scan_width_m"] > 0 and m["scan_length_m"] > m["scan_width_m"]

@@ -227,8 +227,8 @@ def test_geojson_bad_input_names_the_field(case):
         (dict(roof_shape="hipped", roof_height=-1.0), "roof_height"),
         (dict(roof_shape="hipped", roof_height=0.0), "roof_height"),
         (dict(roof_shape="flat", roof_height=2.0), "roof_height"),
-        (dict(roof_shape="gabled", roof_height=3.0, footprint=building_preset("l-shape").footprint), "roof_shape"),
-        (dict(roof_shape="hipped", roof_height=3.0, footprint=rect(60, 60), holes=(rect(10, 10),)), "roof_shape"),
+        (dict(roof_shape="gambrel", roof_height=3.0, footprint=building_preset("l-shape").footprint), "roof_shape"),
+        (dict(roof_shape="pyramidal", roof_height=3.0, footprint=rect(60, 60), holes=(rect(10, 10),)), "roof_shape"),
         (dict(ridge_direction=float("inf"), roof_shape="gabled", roof_height=2.0), "ridge_direction"),
     ],
 )

@@ -10,7 +10,10 @@ directions the sloped planes face and how many slopes each direction has:
   two opposite directions, one slope    gabled      (two slopes each: gambrel)
   three or more directions              hipped, or pyramidal when all faces pass through one
                                         point above the centre, or mansard when there is a flat
-                                        top or a second, shallower slope
+                                        top or a second, shallower slope; on a footprint that is
+                                        not convex (an L, T, U, a courtyard), gabled when gable
+                                        walls put part of the boundary high up (wings' ridges
+                                        meet in valleys, so a gabled L faces four ways too)
   too few sloped cells for that         flat, or mansard when most of the boundary band lies well
                                         below the flat top (steep sides too narrow for planes)
 
@@ -18,7 +21,11 @@ Eave height: for pitched roofs, where the fitted sloped planes meet the boundary
 a low percentile along it); for flat roofs and as a fallback, a low percentile (the 25th) of the
 heights of the cells along the boundary (eaves are the lowest roof edges). Roof height is the top
 minus the eave, the top being where the main planes stand above the footprint's centre (ridge or
-apex) for gabled, hipped and pyramidal roofs, else a high percentile of the cell heights.
+apex) for gabled, hipped and pyramidal roofs, else a high percentile of the cell heights. On a
+footprint that is not convex the centre need not lie under a ridge (an L's centroid lies in its
+valley, a courtyard's in the yard): the top is then a high percentile of the fitted planes' heights
+at their own cells, and a pyramid is told from a hipped roof by how far its highest cells spread
+(round one apex, or along ridges: an L's four big faces meet in one point too, at its corner).
 
 A mansard whose steep sides are too narrow for planes: its eave is read off the sides' cells as
 a face. A cell's height is the mean over its returns, i.e. the face's height at their mean
@@ -59,6 +66,10 @@ class RoofConfig:
     # docs/measurements.md, "Recon").
     mansard_outer_percentile: float = 40.0
     mansard_edge_share: float = 0.25  # of the boundary band's cells that lie that low (between the mansard preset's, whose one flight line barely sees the ends, and flat roofs' none)
+    convex_slack: float = 0.1  # area share a footprint may miss of its convex hull and count as convex (cell outlines jag; an L misses more)
+    gable_share: float = 0.05  # of the boundary band's cells above mid roof height: gable walls (a hipped roof's: none)
+    top_band: float = 0.3  # m under the top: a roof's highest cells (more than cell heights' noise)
+    apex_spread: float = 0.1  # x sqrt(footprint area): the highest cells of a pyramid lie within this of its apex
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -144,6 +155,22 @@ def _steep_side_eave(height: np.ndarray, dist: np.ndarray, low: np.ndarray, cell
     return float(np.percentile(2 * height[outer] - (intercept + slope * cell / 2), cfg.mansard_outer_percentile))
 
 
+def _fitted_top(sloped, xyz: np.ndarray) -> float:
+    """The roof's top where the centre need not lie under it: the 99th percentile of the sloped
+    planes' own heights at their inlier cells (noise-free, and not beyond their ridges)."""
+    z = [-(pl[0] * xyz[m, 0] + pl[1] * xyz[m, 1] + pl[3]) / pl[2] for pl, m in sloped]
+    return float(np.percentile(np.concatenate(z), 99))
+
+
+def _top_spread(xyz: np.ndarray, top: float, cfg: RoofConfig) -> float:
+    """How far (m, 90th percentile from their median) the cells within `cfg.top_band` of `top` lie
+    apart: round an apex for a pyramid, along the ridges for a hipped roof."""
+    near = xyz[xyz[:, 2] >= top - cfg.top_band, :2]
+    if len(near) < 3:
+        return 0.0
+    return float(np.percentile(np.linalg.norm(near - np.median(near, axis=0), axis=1), 90))
+
+
 # long: the roof types are tried and scored side by side; apart, each would repeat the fit's inputs
 def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig = RoofConfig(), cell: float = 0.5) -> RoofEstimate:
     """`xy`: the building's roof cell centres on a grid of `cell` metres; `height`: their heights."""
@@ -202,6 +229,10 @@ def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig =
     eave = _eave_from_planes(sloped, xy, dist, polygon, cfg) or eave
     roof_height = max(0.0, top - eave)
     centre_z = [g[0][3] for g in groups]
+    convex = not polygon.interiors and polygon.convex_hull.area <= (1 + cfg.convex_slack) * polygon.area
+    if not convex:  # the centre's heights mean nothing here (the module docstring)
+        top = _fitted_top(sloped, xyz)
+        centre_z = [top] * len(groups)
     if len(groups) == 1:
         # Building convention: a skillion falls towards the right of its ridge direction.
         return RoofEstimate("skillion", eave, roof_height, (main + math.pi / 2) % (2 * math.pi), plane_info)
@@ -209,11 +240,16 @@ def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig =
         if any(two_slopes(g) for g in groups):
             return RoofEstimate("gambrel", eave, roof_height, ridge, plane_info)
         return RoofEstimate("gabled", eave, max(0.0, min(centre_z) - eave), ridge, plane_info)
+    if not convex and np.mean(band > eave + 0.5 * (top - eave)) >= cfg.gable_share:
+        return RoofEstimate("gabled", eave, max(0.0, top - eave), ridge, plane_info)
     if flat_share >= 0.1 or any(two_slopes(g) for g in groups):
         return RoofEstimate("mansard", eave, roof_height, axis, plane_info)
     # A pyramid's faces all pass through the apex above the centre; a hipped roof's end faces
     # would meet higher than its ridge there.
     apex = min(centre_z)
-    spread = (max(centre_z) - apex) / max(apex - eave, 1e-6)
-    shape = "pyramidal" if spread < cfg.pyramid_spread else "hipped"
+    if convex:
+        pyramid = (max(centre_z) - apex) / max(apex - eave, 1e-6) < cfg.pyramid_spread
+    else:
+        pyramid = not polygon.interiors and _top_spread(xyz, top, cfg) < cfg.apex_spread * math.sqrt(polygon.area)
+    shape = "pyramidal" if pyramid else "hipped"
     return RoofEstimate(shape, eave, max(0.0, apex - eave), axis, plane_info)

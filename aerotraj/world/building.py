@@ -1,8 +1,8 @@
 """`Building`: a footprint, an eave height and an OpenStreetMap roof shape -> planar faces, a watertight mesh.
 
-Uses shapely (validity, convexity), pyproj through `LocalFrame` (GeoJSON lon/lat <-> ENU) and the
-hand-written roof envelope in `roofs.py`. The surface is a set of planar polygons (walls, roof
-faces, the bottom); `mesh.faces_to_mesh` triangulates them into a watertight mesh.
+Uses shapely, pyproj through `LocalFrame` (GeoJSON lon/lat <-> ENU), the roof envelope in `roofs.py`
+(convex footprints) and the straight skeleton in `skeleton.py` (L, T, U shapes, courtyards). The
+surface is planar polygons (walls, roof faces, the bottom); `mesh.faces_to_mesh` triangulates them.
 
 Files follow OSM tagging, read by `aerotraj.world.osm` (units, levels, roof shapes and their
 fallbacks, .osm XML, overpass-turbo GeoJSON, building parts): `height` is the total height from the
@@ -35,6 +35,7 @@ from aerotraj.geo import LocalFrame, frame_for_geojson, position_problem
 from aerotraj.limits import check_footprint, check_height
 from aerotraj.world.mesh import ROOF, WALL, SceneMesh, _plane_basis, faces_to_mesh  # noqa: F401  (scene.py imports them from here)
 from aerotraj.world.roofs import envelope_regions, roof_planes
+from aerotraj.world.skeleton import RoofFace, free_roof, roof_height_at, vertex_heights
 
 ROOF_SHAPES = ("flat", "gabled", "hipped", "pyramidal", "skillion", "gambrel", "mansard")  # OSM roof:shape
 _SYMMETRIC = ("gabled", "gambrel")  # ridge direction only matters modulo pi
@@ -99,7 +100,7 @@ class Building:
     roof_height: float = 0.0  # ridge/apex height above the eave (0 for flat)
     ridge_direction: float | None = None  # rad from east CCW; None = along the min. rotated rectangle's long side
     base: float = 0.0  # ground elevation under the building
-    holes: tuple = ()  # courtyards: (H,2) rings, flat roofs only; stored clockwise
+    holes: tuple = ()  # courtyards: (H,2) rings, stored clockwise
     osm_id: str = ""  # the OpenStreetMap object it was read from ("way/123"), "" when none
     part_of: str | None = None  # a building:part: the id of the outline holding it ("" if none); None: a building
 
@@ -131,16 +132,13 @@ class Building:
             require(self.roof_height == 0, "roof_height", self.roof_height, "must be 0 for a flat roof")
         else:
             require(self.roof_height > 0, "roof_height", self.roof_height, f"must be > 0 m for a {self.roof_shape} roof")
-            convex = poly.convex_hull.area - poly.area <= 1e-6 * poly.area
-            require(
-                convex and not self.holes, "roof_shape", self.roof_shape,
-                "pitched roofs need a convex footprint without holes; use 'flat' for this footprint",
-            )
         if self.ridge_direction is not None:
             r = self.ridge_direction
             require(isinstance(r, (int, float, np.number)) and math.isfinite(r), "ridge_direction", r, "must be a finite angle in radians or None")
             period = math.pi if self.roof_shape in _SYMMETRIC else 2 * math.pi
             set_("ridge_direction", float(r) % period)
+        free = self.roof_shape not in ("flat", "skillion") and (bool(self.holes) or poly.convex_hull.area - poly.area > 1e-6 * poly.area)
+        set_("free_faces", free_roof(self.roof_shape, self.footprint, self.holes, self.eave, self.roof_height, self.ridge_direction) if free else None)
 
     # --- geometry -------------------------------------------------------------------------
     @property
@@ -167,13 +165,17 @@ class Building:
 
     @cached_property
     def planes(self) -> np.ndarray:
-        """(P,3) planes z = a*x + b*y + c whose lower envelope over the footprint is the roof."""
+        """(P,3) planes z = a*x + b*y + c whose lower envelope is the roof; for `free_faces` one per face (not their envelope)."""
         if self.roof_shape == "flat":
             return np.array([[0.0, 0.0, self.eave]])
+        if self.free_faces is not None:
+            return np.array([f.plane for f in self.free_faces])
         return roof_planes(self.roof_shape, self.footprint, self.eave, self.roof_height, self.ridge)
 
     def roof_z(self, x, y) -> np.ndarray:
-        """Height of the roof surface above (x, y) (the envelope, also valid outside the footprint)."""
+        """Height of the roof above (x, y), also outside the footprint (the envelope; or the nearest of `free_faces`)."""
+        if self.free_faces is not None:
+            return roof_height_at(self.free_faces, x, y)
         x, y = np.asarray(x, float), np.asarray(y, float)
         p = self.planes
         z = p[:, 0] * x[..., None] + p[:, 1] * y[..., None] + p[:, 2]
@@ -182,7 +184,7 @@ class Building:
 
     @cached_property
     def _faces(self) -> tuple[list[Face], list[Face]]:
-        return solid_faces(self.footprint, self.holes, self.base, self.planes)
+        return solid_faces(self.footprint, self.holes, self.base, self.planes, self.free_faces)
 
     def wall_faces(self) -> list[Face]:
         return list(self._faces[0])
@@ -246,14 +248,18 @@ class Building:
         }
 
 
-def solid_faces(footprint: np.ndarray, holes: tuple, base: float, planes: np.ndarray) -> tuple[list[Face], list[Face]]:
+def solid_faces(footprint: np.ndarray, holes: tuple, base: float, planes: np.ndarray,
+                free: list[RoofFace] | None = None) -> tuple[list[Face], list[Face]]:
     """(walls, roof faces) of the solid on `footprint` (CCW; holes CW) whose walls stand on `base`
     and whose roof is the lower envelope of `planes` (P,3: z = a*x + b*y + c; one plane for a flat
-    or skillion roof, which may have holes; several need a convex footprint without holes)."""
+    or skillion roof, which may have holes; several need a convex footprint without holes); `free`: its faces instead."""
     planes = np.asarray(planes, float).reshape(-1, 3)
     roof_z = lambda xy: (planes[:, :2] @ xy.T + planes[:, 2:]).min(axis=0)  # noqa: E731
     roofs = []
-    if len(planes) == 1:
+    if free is not None:
+        roofs = [Face(f.ring, f.normal, "roof", f.holes) for f in free]
+        roof_z = vertex_heights(free)
+    elif len(planes) == 1:
         lift = lambda r: np.column_stack([r, roof_z(r)])  # noqa: E731
         top = lift(footprint)
         normal = np.array([0.0, 0.0, 1.0]) if not planes[0, :2].any() else newell_normal(top)

@@ -14,13 +14,15 @@
   (Key:roof:levels, "Default height of a level is 3 meters"); renderers differ (OSM2World 2.5 m,
   osm2pgsql's 3D buildings example 4 m), so a measured `height` always wins.
 * `roof:shape`: flat, gabled, hipped, pyramidal, skillion, gambrel and mansard are modelled
-  (`aerotraj.world.roofs`). half-hipped, side_hipped and side_half-hipped are read as gabled, whose
-  surface lies above theirs everywhere (they cut the gable's top corners). Every other value (dome,
-  onion, round, cone, saltbox, gabled_height_moved, crosspitched, sawtooth, butterfly, zakomar, many,
-  or one OSM does not know), and a modelled pitched roof on a footprint the roof model does not take
-  (so far: not convex, or with a courtyard), becomes a flat roof at the total height: a box around
-  the real roof, so a flight planned around it keeps its stand-off from the real one (the roof is
-  then scanned from farther than planned). Each such fallback is a warning in the result.
+  (`aerotraj.world.roofs`; on L, T, U footprints and courtyards `aerotraj.world.skeleton`).
+  half-hipped, side_hipped and side_half-hipped are read as gabled, whose surface lies above
+  theirs everywhere (they cut the gable's top corners). Every other value (dome, onion, round,
+  cone, saltbox, gabled_height_moved, crosspitched, sawtooth, butterfly, zakomar, many, or one OSM
+  does not know), and a modelled pitched roof on a footprint the roof model does not take (gambrel
+  off convex ones, pyramidal where no apex sees every side, gabled without a wing end), becomes a
+  flat roof at the total height: a box around the real roof, so a flight planned around it keeps
+  its stand-off from the real one (the roof is then scanned from farther than planned). Each such
+  fallback is a warning in the result.
 * `min_height` may be negative: aerotraj's own GeoJSON (`Building.to_geojson_feature`, recon's
   buildings.geojson) writes the ground's elevation in the mission frame there, and `height` as the
   top in that frame.

@@ -1,4 +1,5 @@
-"""Named buildings and scenes: the paper's six test buildings, two non-convex ones, one per roof shape.
+"""Named buildings and scenes: the paper's six test buildings, two non-convex ones, one per roof
+shape, and pitched roofs on the footprints OpenStreetMap is full of (L, T, U, courtyard).
 
 All footprints are centred on the ENU origin; sizes in metres (footprint x-extent by y-extent,
 eave height, roof height above the eave):
@@ -12,10 +13,15 @@ eave height, roof height above the eave):
   hipped      30 x 20 house, eave 8, roof 5          pyramidal  20 x 20 pavilion, eave 10, roof 6
   skillion    40 x 25 warehouse, eave 10, roof 4 (high edge on the north side)
   gambrel     30 x 18 barn, eave 6, roof 7           mansard    40 x 30, eave 15, roof 5
+  l-hipped    30 x 24 L house, wings 12 wide, eave 7, roof 4 (hips and a valley: skeleton.py)
+  t-gabled    32 x 26 T house, wings 10 wide, eave 6, roof 4 (a gable at each of the three wing ends)
+  u-hipped    40 x 30 U block, wings 12 wide around a 16 x 18 yard open to the north, eave 12, roof 5
+  courtyard-hipped  40 x 40 with a 16 x 16 central courtyard, eave 10, roof 4 (hipped all round it)
 
 Scenes: every building name gives that building in textured surroundings (seed 0); `campus`
 puts l-shape (-135, 0), gabled (0, 0), hipped (120, 0) and pentagon (0, 130) >= 80 m
-apart, so trees fit between them; `flat-wall` is
+apart, so trees fit between them; `neighbourhood` puts l-hipped (-60, 0), t-gabled (0, 0) and
+u-hipped (70, 0) with trees between them; `flat-wall` is
 one 200 m long, 2 m thick, 40 m high wall on flat ground without detail, trees or relief (LiDAR
 density tests).
 """
@@ -59,7 +65,14 @@ _BUILDINGS = {
     "skillion": lambda: Building("skillion", rect(40, 25), 10.0, "skillion", 4.0, 0.0),
     "gambrel": lambda: Building("gambrel", rect(30, 18), 6.0, "gambrel", 7.0),
     "mansard": lambda: Building("mansard", rect(40, 30), 15.0, "mansard", 5.0),
+    "l-hipped": lambda: Building("l-hipped", np.array([[-15, -12], [15, -12], [15, 0], [-3, 0], [-3, 12], [-15, 12]], float), 7.0, "hipped", 4.0),
+    "t-gabled": lambda: Building("t-gabled", np.array([[-5, -13], [5, -13], [5, 3], [16, 3], [16, 13], [-16, 13], [-16, 3], [-5, 3]], float),
+                                 6.0, "gabled", 4.0),
+    "u-hipped": lambda: Building("u-hipped", np.array([[-20, -15], [20, -15], [20, 15], [8, 15], [8, -3], [-8, -3], [-8, 15], [-20, 15]], float),
+                                 12.0, "hipped", 5.0),
+    "courtyard-hipped": lambda: Building("courtyard-hipped", rect(40, 40), 10.0, "hipped", 4.0, holes=(rect(16, 16)[::-1],)),
 }
+PITCHED_SHAPE_PRESETS = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped")  # pitched roofs off convex footprints
 BUILDING_PRESETS = tuple(_BUILDINGS)
 
 
@@ -88,9 +101,16 @@ def _demo_campus() -> Scene:
     return make_scene([_moved(office, -105.0, 0.0), hall, _moved(house, 100.0, 0.0)], "demo-campus")
 
 
+def _neighbourhood() -> Scene:
+    """Three houses with pitched roofs on L, T and U footprints, far enough apart for trees."""
+    bs = [_moved(building_preset("l-hipped"), -60.0, 0.0), building_preset("t-gabled"), _moved(building_preset("u-hipped"), 70.0, 0.0)]
+    return make_scene(bs, "neighbourhood")
+
+
 _SCENES = {name: (lambda n=name: make_scene([building_preset(n)], n)) for name in BUILDING_PRESETS}
 _SCENES["campus"] = _campus
 _SCENES["demo-campus"] = _demo_campus
+_SCENES["neighbourhood"] = _neighbourhood
 _SCENES["flat-wall"] = lambda: make_scene([Building("flat-wall", rect(200, 2), 40.0)], "flat-wall",
                                           terrain=False, trees=False, detail=False)
 SCENE_PRESETS = tuple(_SCENES)
