@@ -71,6 +71,17 @@ def test_only_names_tables_and_refuses_unknown_ones():
         select(plan_tables(True), [" , "])
 
 
+def test_shapes_table_flies_the_pitched_roof_presets_only_when_named():
+    from aerotraj.eval.experiments import OSM_SHAPES
+    from aerotraj.world.presets import building_preset
+
+    assert "shapes" not in [t.name for t in select(plan_tables(False), None)]
+    (shapes,) = select(plan_tables(False), ["shapes"])
+    assert [r.label for r in shapes.rows] == list(OSM_SHAPES) and all(r.case.method == "mission" for r in shapes.rows)
+    assert [building_preset(r.case.building).roof_shape for r in shapes.rows] == ["hipped", "gabled", "hipped", "hipped"]
+    assert "not run yet" in shapes.verdict({})
+
+
 @pytest.mark.slow
 def test_rerun_skips_saved_cases_and_rebuilds_the_tables(tiny_run):
     out, _, _ = tiny_run
@@ -96,12 +107,12 @@ def test_equal_runs_share_one_case_across_tables():
                 for t in ("buildings", "recalibration", "baselines", "planner", "compression", "speed")}
     keys = {k for v in aerotraj.values() for k in v}
     assert len(keys) == 1, aerotraj
-    full = {r.case.key for t in plan_tables(False) for r in t.rows if r.case}
+    full = {r.case.key for t in select(plan_tables(False), None) for r in t.rows if r.case}  # a run's default tables
     # 6 buildings each add AeroTraj's first HEAD_S seconds, which the baselines are compared with, and an unrefined run (50);
     # the speed table 3 m/s and four runs without deskew, one of them the sweeps table's (+5); the sweeps table's
     # not deskewed, instantaneous and true-pose runs of each building (+18, one shared with the speed table).
     assert len(full) == 72
-    quick = {r.case.key for t in tables.values() for r in t.rows if r.case}
+    quick = {r.case.key for t in select(list(tables.values()), None) for r in t.rows if r.case}
     assert len(quick) == 25
     not_deskewed = lambda t, label: next(r.case.key for r in tables[t].rows if r.label == label)  # noqa: E731
     assert not_deskewed("speed", "1 m/s, no deskew") == not_deskewed("sweeps", "small-rect not deskewed")
@@ -123,7 +134,7 @@ def test_quick_tables_say_what_they_leave_out():
     assert "Note: --quick does not run this table" in density and "**Verdict:** not run in this mode (see the note)" in density
     assert "| 1 points/m² | — (0.180) | — (0.240) | — (31 % of 7.5's) | — (—) | not run in --quick |" in density
     assert md.count(f"first {HEAD_S:g} s of the flight only") == 3 and "10 m pass along the wall" in md  # the baselines and ours on their piece
-    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True, True]
+    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True, True, False]
 
 
 def test_a_run_without_recalibration_is_the_recalibrating_run_only_when_nothing_drifted():

@@ -45,11 +45,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from aerotraj.defaults import DEFAULT_STRIDE
 from aerotraj.eval.verdicts import (CEILING, DESKEWED, HEAD_ROW, HEAD_S, INSTANT, NO_DESKEW, NO_RECAL_ROW, RAW, UNREFINED_ROW, fmt,
                                     verdict_baselines, verdict_buildings, verdict_compression, verdict_density, verdict_distance,
-                                    verdict_orientation, verdict_planner, verdict_recalibration, verdict_speed, verdict_sweeps)
+                                    verdict_orientation, verdict_planner, verdict_recalibration, verdict_shapes, verdict_speed, verdict_sweeps)
 from aerotraj.errors import InputError
 from aerotraj.eval.runs import SEEN_RADIUS, run_replay, run_mission, run_sweep
 
 BUILDINGS = ("tall-rect", "large-rect", "pentagon", "small-rect", "gabled", "plus")  # the paper's order
+OSM_SHAPES = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped")  # issue 23: pitched roofs on OSM's footprints
+OPT_IN = ("shapes",)  # tables a run has only when --only names them
 FULL_STRIDE = DEFAULT_STRIDE  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
 QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
 NOT_DESKEWED = {"odometry": {"deskew": False}}  # the cloud setting of the rows without deskewing
@@ -116,7 +118,7 @@ def _paper_buildings() -> dict[str, dict]:
             for b, v in rows.items()}
 
 
-TABLE_NAMES = ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "sweeps", "density", "distance", "orientation")
+TABLE_NAMES = ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "sweeps", "density", "distance", "orientation", "shapes")
 
 
 # long: one block per table of the paper, in its order, so each reads beside the paper's
@@ -204,6 +206,8 @@ def plan_tables(quick: bool) -> list[Table]:
               "plans are the same flight; a full run flies the paper's tall rectangle at both densities." if quick else ""),
     ]
     tables += _sweep_tables(quick)
+    tables.append(Table("shapes", "Pitched roofs on L, T, U and courtyard footprints", "issue 23 (no paper table; opt-in: --only shapes)",
+                        (FLIGHT, ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL), [Row(b, mission(b)) for b in OSM_SHAPES], verdict_shapes))
     return tables
 
 
@@ -259,9 +263,9 @@ def run_case(case: Case, work: Path, progress=None) -> dict:
 # ------------------------------------------------------------------------------------ the whole run
 
 def select(tables: list[Table], only: list[str] | None, known=TABLE_NAMES) -> list[Table]:
-    """The tables named in `only` (names, or comma-separated lists of them); all when empty."""
+    """The tables named in `only` (names, or comma-separated lists of them); all but OPT_IN when empty."""
     if not only:
-        return tables
+        return [t for t in tables if t.name not in OPT_IN]
     names = [n.strip() for part in only for n in part.split(",") if n.strip()]
     unknown = [n for n in names if n not in known]
     if unknown or not names:

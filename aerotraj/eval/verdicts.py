@@ -40,6 +40,16 @@ def verdict_buildings(res: dict[str, dict]) -> str:
             f"{len(goal)} of {len(got)} meet the issue's goal (≤ 0.08 / ≤ 0.05 m)" + (f"; short of the goal: {misses}" if misses else ""))
 
 
+def verdict_shapes(res: dict[str, dict]) -> str:
+    got = {k: v for k, v in res.items() if v.get("accuracy_m") is not None}
+    if not got:
+        return "not run yet"
+    goal = [k for k, v in got.items() if v["accuracy_m"] <= 0.05 and v["completeness_m"] <= 0.04]
+    misses = ", ".join(f"{k} {qa(v)}" for k, v in got.items() if k not in goal)
+    return (f"{len(goal)} of {len(got)} pitched-roof presets meet issue 23's goal (accuracy ≤ 0.05 m, completeness ≤ 0.04 m)"
+            + (f"; short of it: {misses}" if misses else ""))
+
+
 QA = ("accuracy_m", "completeness_m")
 
 
