@@ -164,3 +164,16 @@ def test_recon_names_the_roof_from_its_cells(name, shape):
     est = estimate_roof(g, heights, b.polygon)
     assert est.shape == shape
     assert est.eave == pytest.approx(b.height, abs=0.1) and est.roof_height == pytest.approx(b.roof_height, abs=0.3)
+
+
+def test_neighbourhood_scene_has_the_three_houses_with_trees_between_them():
+    from aerotraj.world.presets import scene_preset
+    from aerotraj.world.scene import TREE_CLEARANCE
+
+    s = scene_preset("neighbourhood")
+    assert [(b.name, b.roof_shape, b.free_faces is not None) for b in s.buildings] == [
+        ("l-hipped", "hipped", True), ("t-gabled", "gabled", True), ("u-hipped", "hipped", True)]
+    walls = shapely.union_all([b.polygon for b in s.buildings]).boundary
+    trees = s.tree_positions
+    assert all(walls.distance(shapely.Point(x, y)) - 1.25 * r >= TREE_CLEARANCE for x, y, _, r, _ in trees)
+    assert any(-91 < x < -16 or 16 < x < 91 for x, y, *_ in trees if abs(y) < 15), "trees stand between the houses"

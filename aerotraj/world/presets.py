@@ -20,8 +20,8 @@ eave height, roof height above the eave):
 
 Scenes: every building name gives that building in textured surroundings (seed 0); `campus`
 puts l-shape (-135, 0), gabled (0, 0), hipped (120, 0) and pentagon (0, 130) >= 80 m
-apart, so trees fit between them; `neighbourhood` puts l-hipped (-60, 0), t-gabled (0, 0) and
-u-hipped (70, 0) with trees between them; `flat-wall` is
+apart, so trees fit between them; `neighbourhood` puts l-hipped (-106, 0), t-gabled (0, 0) and
+u-hipped (111, 0), 75 m apart, with trees between them; `flat-wall` is
 one 200 m long, 2 m thick, 40 m high wall on flat ground without detail, trees or relief (LiDAR
 density tests).
 """
@@ -103,7 +103,7 @@ def _demo_campus() -> Scene:
 
 def _neighbourhood() -> Scene:
     """Three houses with pitched roofs on L, T and U footprints, far enough apart for trees."""
-    bs = [_moved(building_preset("l-hipped"), -60.0, 0.0), building_preset("t-gabled"), _moved(building_preset("u-hipped"), 70.0, 0.0)]
+    bs = [_moved(building_preset("l-hipped"), -106.0, 0.0), building_preset("t-gabled"), _moved(building_preset("u-hipped"), 111.0, 0.0)]
     return make_scene(bs, "neighbourhood")
 
 
