@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from aerotraj.errors import InputError
 from aerotraj.frame import GpsFix
-from aerotraj.eval.bench_drift import run_online, synthetic_flight
+from aerotraj.eval.bench_drift import Fault, run_online, synthetic_flight
 from aerotraj.slam.drift import DriftConfig, DriftDetector, detect_excessive_drift, umeyama_alignment
 
 EVO = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "evo"
@@ -76,11 +76,12 @@ def test_clean_flight_does_not_fire_and_drifted_one_does():
     _, clean = run_online(synthetic_flight(3))
     assert clean[-1].segments and not any(c.excessive for c in clean)
     assert max(s.rmse for s in clean[-1].segments) < DriftConfig().rho_m
-    _, drifted = run_online(synthetic_flight(3, yaw_bias_deg_s=0.05))
+    _, drifted = run_online(synthetic_flight(3, Fault("yaw", 0.05)))
     fired = [c for c in drifted if c.excessive]
     assert fired, "0.05 deg/s yaw bias (~25 deg by the end) must be detected"
     region = fired[0].imperfect[0]
-    assert region.rmse > DriftConfig().rho_m and region.gps.shape[1] == 3 and region.t_end > region.t_start
+    assert region.gps.shape[1] == 3 and region.t_end > region.t_start and fired[0].reason
+    assert any(r.rmse > c.rho_m for c in fired for r in c.imperfect if r.kind == "segment")
 
 
 def test_mercator_without_scale_fires_on_clean_flight_and_correction_fixes_it():
@@ -95,7 +96,7 @@ def test_mercator_without_scale_fires_on_clean_flight_and_correction_fixes_it():
 
 
 def test_gps_outage_and_50m_jump_are_survived_and_not_taken_as_drift():
-    fl = synthetic_flight(3, outage=(100.0, 130.0), jump=(300.0, 303.0, 50.0))
+    fl = synthetic_flight(3, outage=(100.0, 130.0), gps_jump=(300.0, 303.0, 50.0))
     assert not any(100 <= f.t < 130 for f in fl.fixes)
     det, checks = run_online(fl)
     last = checks[-1]

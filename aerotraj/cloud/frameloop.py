@@ -26,6 +26,7 @@ from aerotraj.frame import Frame
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.slam.backends import Context, PositioningConfig, make_positioning, positioning_names
 from aerotraj.slam.drift import DriftConfig
+from aerotraj.slam.revisit import RevisitConfig
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,7 @@ class PipelineConfig(PositioningConfig):
     gps_bias_tau_s: float = Field(120.0, gt=0, description="correlation time of the receiver's bias: fixes count as independent once per this")
     recalibrate: bool = True
     drift: DriftConfig = Field(default_factory=DriftConfig)
+    revisit: RevisitConfig = Field(default_factory=RevisitConfig, description="the SLAM-side drift trigger (aerotraj.slam.revisit)")
     write_model: bool = True
     epsg: int | None = None  # model CRS; default: the origin's UTM zone
     rerun: str | None = None  # live view (aerotraj.viz.view_target): "spawn", a viewer URL or FILE.rrd ({session} = session folder)
@@ -83,6 +85,7 @@ class FrameLoop:
         self.slam_session = -1
         self.drifted_from: float | None = None  # the model drops this session's frames from here on
         self.detector = None
+        self.revisit = None  # the SLAM-side trigger of this session
         self._dropped_after: dict[int, float] = {}  # stored frames: session -> drift onset
         self._last_check = (None, 0.0)  # the detector's latest report (handled once) and its worst RMSE
         self._last_fix_t = -np.inf
@@ -130,6 +133,7 @@ class FrameLoop:
         the pose found by registering its first scan against the origin map."""
         from aerotraj.slam.drift import DriftDetector
         from aerotraj.slam.recalibration import session_start_pose
+        from aerotraj.slam.revisit import RevisitMonitor
 
         if not self.anchor.known:
             # The take-off pose defines the map frame.
@@ -146,6 +150,7 @@ class FrameLoop:
                                 "relocalized_shift_m": float(shift)})
         self.slam_session, self.drifted_from = index, None
         self.detector = DriftDetector(self.config.drift, self.frame) if self.config.detect_drift else None
+        self.revisit = RevisitMonitor(self.config.revisit) if self.config.revisit.enabled else None
 
     # ---- the frame step --------------------------------------------------------------------
     def step(self, frame: Frame, index: int = 0, start_pose: np.ndarray | None = None) -> tuple[dict, np.ndarray | None]:
@@ -178,6 +183,8 @@ class FrameLoop:
         fixes = self._new_fixes(frame)
         if self.detector is not None:
             out.update(self._check_drift(frame, pose, fixes))
+        if self.revisit is not None and len(frame.points):
+            out.update(self._check_revisit(frame, pose))
         return out, pose
 
     def _new_fixes(self, frame: Frame) -> list:
@@ -214,17 +221,32 @@ class FrameLoop:
         onset = drift_onset(report)
         if onset is None or self.drifted_from is not None or not self.positioning.drift_recalibrates:
             return {"drift": {"max_segment_rmse": worst}}
+        return self._excessive(frame, onset, {"drift": {"max_segment_rmse": worst, "excessive": True}}, report.reason, trigger="gps")
+
+    def _check_revisit(self, frame: Frame, pose: np.ndarray) -> dict:
+        """The SLAM-side trigger (aerotraj.slam.revisit): the scan against the walls mapped a while ago."""
+        check = self.revisit.update(frame.t, frame.points, pose)
+        if check is None:
+            return {}
+        result = {"revisit": {"residual_m": check.residual_m, "residual_rad": check.residual_rad}}
+        if not check.excessive or self.drifted_from is not None or not self.positioning.drift_recalibrates:
+            return result
+        result["revisit"]["excessive"] = True
+        return self._excessive(frame, check.onset_t, result, f"revisit residual {check.residual_m:.2f} m / {check.residual_rad or 0.0:.4f} rad",
+                               trigger="revisit", residual_m=check.residual_m)
+
+    def _excessive(self, frame: Frame, onset: float, result: dict, reason: str, **event) -> dict:
+        """Either trigger: drop the session's frames from `onset` on and call the drone back."""
         self.drifted_from = onset
         if self.store is not None:
             self._dropped_after[self.slam_session] = onset
         else:
             self.assembler.drop_session_after(self.slam_session, onset)
         dropped = sum(1 for ft, s, _ in self.poses if s == self.slam_session and ft > onset)
-        self.events.append({"t": frame.t, "event": "excessive_drift", "session": self.slam_session, "onset_t": onset, "rmse": worst,
-                            "frames_dropped": dropped})
-        result = {"drift": {"max_segment_rmse": worst, "excessive": True}}
+        self.events.append({"t": frame.t, "event": "excessive_drift", "session": self.slam_session, "onset_t": onset, "rmse": self._last_check[1],
+                            "frames_dropped": dropped, **event})
         if self.config.recalibrate:
-            result["command"] = {"cmd": "return_to_origin", "reason": f"segment RMSE {worst:.2f} m > {self.config.drift.rho_m:g} m", "last_good_t": onset}
+            result["command"] = {"cmd": "return_to_origin", "reason": reason, "last_good_t": onset}
         return result
 
     # ---- the end ---------------------------------------------------------------------------

@@ -1,21 +1,54 @@
-"""`aerotraj bench drift`: ms per drift check (paper: 11.2 ms) and which projection detects drift best.
+"""`aerotraj bench drift`: the drift detector's operating curve, its cost, and the projections.
 
 The flights here are synthetic trajectories (positions only, no LiDAR), so the detector is measured
 alone and fast: a 70 m square flown twice at 1 m/s (10 m then 20 m up), SLAM at 10 Hz, GPS at 5 Hz
 with a first-order Gauss-Markov bias plus white noise, the figures of aerotraj.sim's GPS model
-(bias 1.5 m per horizontal axis and 3.0 m vertical, correlation time 120 s; white 0.3 m / 0.5 m). Drift is injected into the odometry increments as a yaw-rate bias or a growing scale error.
-The tests use `synthetic_flight` too.
+(bias 1.5 m per horizontal axis and 3.0 m vertical, correlation time 120 s; white 0.3 m / 0.5 m),
+each fix reporting the model's total 1-sigma as std_h / std_v as the simulator's do.
+
+Faults (`Fault`) enter the odometry from `start_t` on: a yaw-rate bias or a growing scale error on
+its increments, a constant velocity error (the odometry runs ahead in one horizontal direction),
+or a sudden jump. The operating curve: seeded clean flights give the false-alarm rate; each seed's
+faulty flights share its clean flight up to the fault (same noise), so the detector runs the clean
+part once and each fault from a copy of its state there. Time to detect is from the fault's start
+to the first check that fires. The checks' worst segment RMSE is recorded, so every threshold of
+the curve is judged from the same runs.
+
+The SLAM-side trigger needs LiDAR frames: aerotraj.eval.bench_drift_slam flies a short simulated
+loop for it. The tests use `synthetic_flight` too.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+from scipy.signal import lfilter
 
 from aerotraj.frame import GpsFix
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
+
+
+@dataclass(frozen=True)
+class Fault:
+    """An odometry fault from start_t on. size: deg/s (yaw), 1/s (scale: the scale error grows by
+    size per second), m/s (velocity), m (jump); direction: rad, east = 0 (velocity, jump)."""
+
+    kind: Literal["yaw", "scale", "velocity", "jump"]
+    size: float
+    start_t: float = 0.0
+    direction: float = 0.0
+
+    @property
+    def label(self) -> str:
+        unit = {"yaw": f"{self.size:g} deg/s", "scale": f"{100 * self.size:g} %/s", "velocity": f"{self.size:g} m/s", "jump": f"{self.size:g} m"}
+        return f"{self.kind} {unit[self.kind]}"
+
+
+SLAM_FRAME = np.radians(35.0)  # SLAM's own frame: its first pose, rotated against ENU
 
 
 @dataclass
@@ -25,6 +58,14 @@ class SyntheticFlight:
     truth: np.ndarray  # (n, 3) true ENU positions at slam_t
     fixes: list[GpsFix]
     frame: LocalFrame
+    slam_noise: np.ndarray  # (n, 3) the SLAM positions' noise
+
+    def with_fault(self, fault: Fault | None) -> "SyntheticFlight":
+        """The same flight (same GPS, same noise) with the odometry fault `fault`."""
+        c, s = np.cos(SLAM_FRAME), np.sin(SLAM_FRAME)
+        Rs = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        slam = _odometry(self.slam_t, self.truth, fault) @ Rs.T + self.slam_noise
+        return SyntheticFlight(self.slam_t, slam, self.truth, self.fixes, self.frame, self.slam_noise)
 
 
 def _square_path(side: float, heights: tuple[float, ...], speed: float, rate_hz: float):
@@ -41,71 +82,113 @@ def _square_path(side: float, heights: tuple[float, ...], speed: float, rate_hz:
     return t, pos
 
 
+def _odometry(t: np.ndarray, truth: np.ndarray, fault: Fault | None) -> np.ndarray:
+    """The odometry's positions (its start at the origin, ENU axes) with the fault in its increments."""
+    d = np.diff(truth, axis=0)
+    if fault is not None and fault.kind in ("yaw", "scale"):
+        tau = np.maximum(t[1:] - fault.start_t, 0.0)
+        yaw = np.radians(fault.size) * tau if fault.kind == "yaw" else 0.0 * tau
+        k = 1.0 + fault.size * tau if fault.kind == "scale" else 1.0 + 0.0 * tau
+        c, s = np.cos(yaw), np.sin(yaw)
+        d = np.column_stack([k * (c * d[:, 0] - s * d[:, 1]), k * (s * d[:, 0] + c * d[:, 1]), k * d[:, 2]])
+    odo = np.vstack([np.zeros(3), np.cumsum(d, axis=0)])
+    if fault is not None and fault.kind in ("velocity", "jump"):
+        tau = np.maximum(t - fault.start_t, 0.0)
+        grow = fault.size * tau if fault.kind == "velocity" else fault.size * (t >= fault.start_t)
+        odo[:, :2] += np.outer(grow, [np.cos(fault.direction), np.sin(fault.direction)])
+    return odo
+
+
 def synthetic_flight(
     seed: int = 0,
-    yaw_bias_deg_s: float = 0.0,
-    scale_rate_per_s: float = 0.0,
+    fault: Fault | None = None,
     gps_bias_m: tuple[float, float] = (1.5, 3.0),
     gps_bias_tau_s: float = 120.0,
     gps_white_m: tuple[float, float] = (0.3, 0.5),
     gps_rate_hz: float = 5.0,
     outage: tuple[float, float] | None = None,
-    jump: tuple[float, float, float] | None = None,
+    gps_jump: tuple[float, float, float] | None = None,
     side_m: float = 70.0,
     heights: tuple[float, ...] = (10.0, 20.0),
     frame: LocalFrame = DEFAULT_ORIGIN,
 ) -> SyntheticFlight:
-    """A flight with SLAM = rigid transform of truth + 1 cm noise + injected drift.
+    """A flight with SLAM = rigid transform of truth + 1 cm noise + the fault.
 
-    outage = (t0, t1): no fixes in between; jump = (t0, t1, metres): fixes displaced east by metres.
+    outage = (t0, t1): no fixes in between; gps_jump = (t0, t1, metres): fixes displaced east by metres.
+    The random draws do not depend on the fault: a seed's flights with and without one share their noise.
     """
     rng = np.random.default_rng(seed)
     t, truth = _square_path(side_m, heights, 1.0, 10.0)
-    d = np.diff(truth, axis=0)
-    tm = t[1:]
-    yaw = np.radians(yaw_bias_deg_s) * tm
-    c, s = np.cos(yaw), np.sin(yaw)
-    k = 1.0 + scale_rate_per_s * tm
-    d_slam = np.column_stack([k * (c * d[:, 0] - s * d[:, 1]), k * (s * d[:, 0] + c * d[:, 1]), k * d[:, 2]])
-    odo = np.vstack([np.zeros(3), np.cumsum(d_slam, axis=0)])
-    a = np.radians(35.0)  # SLAM's own frame: its first pose, rotated against ENU
-    Rs = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-    slam = odo @ Rs.T + 0.01 * rng.standard_normal(odo.shape)
-
+    noise = 0.01 * rng.standard_normal(truth.shape)
     tg = np.arange(0.0, t[-1], 1.0 / gps_rate_hz)
     alpha = np.exp(-1.0 / (gps_rate_hz * gps_bias_tau_s))
-    bias = np.empty((len(tg), 3))
     sig_b = np.array([gps_bias_m[0], gps_bias_m[0], gps_bias_m[1]])
     sig_w = np.array([gps_white_m[0], gps_white_m[0], gps_white_m[1]])
-    bias[0] = sig_b * rng.standard_normal(3)
+    b0 = sig_b * rng.standard_normal(3)
     w = sig_b * np.sqrt(1 - alpha**2) * rng.standard_normal((len(tg), 3))
-    for i in range(1, len(tg)):
-        bias[i] = alpha * bias[i - 1] + w[i]
+    w[0] = b0  # the bias starts stationary: b[i] = alpha b[i-1] + w[i]
+    bias = lfilter([1.0], [1.0, -alpha], w, axis=0)
     g = np.column_stack([np.interp(tg, t, truth[:, j]) for j in range(3)]) + bias + sig_w * rng.standard_normal((len(tg), 3))
-    if jump is not None:
-        g[(tg >= jump[0]) & (tg < jump[1]), 0] += jump[2]
+    if gps_jump is not None:
+        g[(tg >= gps_jump[0]) & (tg < gps_jump[1]), 0] += gps_jump[2]
     keep = np.ones(len(tg), bool) if outage is None else ~((tg >= outage[0]) & (tg < outage[1]))
     lat, lon, alt = frame.to_wgs84(g)
-    fixes = [GpsFix(float(tg[i]), float(lat[i]), float(lon[i]), float(alt[i])) for i in np.flatnonzero(keep)]
-    return SyntheticFlight(t, slam, truth, fixes, frame)
+    std_h, std_v = float(np.hypot(sig_b[0], sig_w[0])), float(np.hypot(sig_b[2], sig_w[2]))
+    fixes = [GpsFix(float(tg[i]), float(lat[i]), float(lon[i]), float(alt[i]), std_h, std_v) for i in np.flatnonzero(keep)]
+    return SyntheticFlight(t, np.zeros_like(truth), truth, fixes, frame, noise).with_fault(fault)
+
+
+class OnlineRun:
+    """Feeds a detector as the cloud would, one check period of samples and fixes at a time."""
+
+    def __init__(self, flight: SyntheticFlight, config=None, detector=None):
+        from aerotraj.slam.drift import DriftDetector
+
+        self.flight = flight
+        self.detector = detector if detector is not None else DriftDetector(config, flight.frame)
+        self._gt = np.array([f.t for f in flight.fixes])
+        self.i = 0  # next SLAM sample
+
+    def until(self, t_end: float) -> list:
+        """Feed everything up to t_end; the reports of the checks that ran."""
+        fl, det = self.flight, self.detector
+        step = max(int(round(det.config.check_period_s * 10.0)), 1)  # SLAM samples per check (10 Hz)
+        stop = int(np.searchsorted(fl.slam_t, t_end, side="right"))
+        checks = []
+        while self.i < stop:
+            i2 = min(self.i + step, stop)
+            j, j2 = np.searchsorted(self._gt, [fl.slam_t[self.i - 1] if self.i else -np.inf, fl.slam_t[i2 - 1]], side="right")
+            before = det.last_report
+            rep = det.update(fl.slam_t[self.i : i2], fl.slam[self.i : i2], fl.fixes[j:j2])
+            if rep is not before:
+                checks.append(rep)
+            self.i = i2
+        return checks
+
+    def fork(self, flight: SyntheticFlight) -> "OnlineRun":
+        """A run of `flight` (same samples so far) from a copy of this run's detector state."""
+        run = OnlineRun(flight, detector=copy.deepcopy(self.detector))
+        run.i = self.i
+        return run
 
 
 def run_online(flight: SyntheticFlight, config=None):
-    """Feed the detector frame by frame as the cloud would; returns (detector, reports of checks)."""
-    from aerotraj.slam.drift import DriftDetector
+    """The whole flight through a detector; (detector, reports of the checks)."""
+    run = OnlineRun(flight, config)
+    return run.detector, run.until(np.inf)
 
-    det = DriftDetector(config, flight.frame)
-    gt = np.array([f.t for f in flight.fixes])
-    j = 0
-    checks = []
-    for i, ti in enumerate(flight.slam_t):
-        j2 = np.searchsorted(gt, ti, side="right")
-        before = det.last_report
-        rep = det.update(flight.slam_t[i : i + 1], flight.slam[i : i + 1], flight.fixes[j:j2])
-        j = j2
-        if rep is not before:
-            checks.append(rep)
-    return det, checks
+
+def statistics(checks) -> np.ndarray:
+    """(t, largest segment RMSE, rate test's residual change) of each check that judged a segment
+    (NaN: no rate verdict), so that any thresholds can be applied afterwards."""
+    rows = [(c.t, max(s.rmse for s in c.segments), c.rate_m) for c in checks if c.segments]
+    return np.array(rows, float).reshape(-1, 3)
+
+
+def alarms(stats: np.ndarray, rho: float, kappa: float | None) -> np.ndarray:
+    """Which of the checks (rows of `statistics`) fire under (rho, kappa)."""
+    fire = stats[:, 1] > rho
+    return fire | (stats[:, 2] > kappa) if kappa is not None else fire
 
 
 VARIANTS = {
@@ -116,21 +199,23 @@ VARIANTS = {
     "mercator scaled": dict(projection="mercator", with_scale=True),
     "mercator cos(lat)": dict(projection="mercator", with_scale=False, mercator_scale_correction=True),
 }
-DRIFTS = {"clean": {}, "yaw 0.03 deg/s": dict(yaw_bias_deg_s=0.03), "scale to 12%": dict(scale_rate_per_s=2e-4)}
+DRIFTS = {"clean": None, "yaw 0.03 deg/s": Fault("yaw", 0.03), "scale to 12%": Fault("scale", 2e-4)}
 
 
 def compare_projections(seeds=range(8)) -> dict:
-    """Max segment RMSE (m) per variant and case: worst over seeds for clean, weakest for drifted."""
+    """Max segment RMSE (m) per variant and case: worst over seeds for clean, weakest for drifted;
+    each variant judged by its own rho (from the GPS model, for the bench flights' length)."""
     from aerotraj.slam.drift import DriftConfig, detect_excessive_drift
 
+    duration = float(synthetic_flight(0).slam_t[-1])
     out = {}
     for name, kw in VARIANTS.items():
-        cfg = DriftConfig(**kw)
-        row = {}
-        for case, dkw in DRIFTS.items():
+        cfg = DriftConfig(flight_duration_s=duration, **kw)
+        row = {"rho_m": round(cfg.rho_m, 2)}
+        for case, fault in DRIFTS.items():
             peaks = []
             for seed in seeds:
-                fl = synthetic_flight(seed, **dkw)
+                fl = synthetic_flight(seed, fault)
                 rep = detect_excessive_drift(fl.slam_t, fl.slam, fl.fixes, cfg, fl.frame)
                 peaks.append(max(s.rmse for s in rep.segments))
             row[case] = round(max(peaks) if case == "clean" else min(peaks), 2)
@@ -140,27 +225,28 @@ def compare_projections(seeds=range(8)) -> dict:
     return out
 
 
-def run() -> dict:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+def cost() -> dict:
+    """ms per check over one clean flight, wall and this thread's CPU."""
     fl = synthetic_flight(0)
     _, checks = run_online(fl)
     ms = np.array([c.check_ms for c in checks])
     cpu = np.array([c.check_cpu_ms for c in checks])
-    fl_d = synthetic_flight(0, yaw_bias_deg_s=0.03)
-    _, checks_d = run_online(fl_d)
-    first = next((c.t for c in checks_d if c.excessive), None)
     return {
         "flight_s": round(float(fl.slam_t[-1]), 1),
         "checks": len(checks),
         "fixes_at_last_check": checks[-1].fixes_used,
         "ms_per_check_mean": round(float(ms.mean()), 3),
         "ms_per_check_p99": round(float(np.percentile(ms, 99)), 3),
-        "ms_per_check_last": round(float(ms[-1]), 3),
         "cpu_ms_per_check_mean": round(float(cpu.mean()), 3),
         "cpu_ms_per_check_p99": round(float(np.percentile(cpu, 99)), 3),
         "paper_ms_per_check": 11.2,
         "goal_met": bool(ms.mean() <= 11.2),  # the paper's figure is an average
-        "clean_flight_fired": any(c.excessive for c in checks),
-        "yaw_drift_first_detected_s": first,
-        "projections_max_segment_rmse_m": compare_projections(),
     }
+
+
+def run() -> dict:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from aerotraj.eval.bench_drift_curve import operating_curve
+    from aerotraj.eval.bench_drift_slam import slam_trigger
+
+    return {**operating_curve(), "slam_trigger": slam_trigger(), "cost": cost(), "projections_max_segment_rmse_m": compare_projections()}

@@ -23,6 +23,14 @@ Choices (the paper does not state them):
   by the GPS's vertical error. The detector sees drift only above the GPS error: metres, not
   centimetres. `aerotraj bench drift` compares the variants (docs/measurements.md, "Drift
   detection").
+- Thresholds: not tuned on flights. rho is the quantile of the largest segment RMSE that any check
+  of a clean flight of `flight_duration_s` shows under the GPS error model `gps`, at which at most
+  `false_alarm_rate` of clean flights ever alarm (derived in aerotraj.slam.drift_threshold); the
+  model is scaled to the std_h the fixes report. `rho_m` overrides it.
+- Rate test (beyond Algorithm 1): the mean residual over the last `rate_window_s` against the same
+  `rate_lag_s` earlier, against kappa (derived alike; the two tests share the false-alarm rate).
+  The bias wanders over minutes, so its change over half a minute is a fraction of its excursion
+  over a flight: a drift that grows shows there before the segment RMSE passes rho.
 - Robustness: fixes without a valid status or with NaN are skipped; fixes whose SLAM neighbours are
   more than `max_interp_gap_s` apart (SLAM outage) are not synchronised; a fix that disagrees with
   the short-term SLAM motion is rejected: the GPS displacement from the last accepted fix must match
@@ -39,16 +47,19 @@ in a few ms and validate degenerate input with InputError; tests compare it with
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, model_validator
 
+from aerotraj.defaults import DEFAULT_SPEED
 from aerotraj.errors import InputError, require
 from aerotraj.frame import GpsFix
 from aerotraj.geo import LocalFrame
+from aerotraj.slam.drift_threshold import GpsErrorModel
 
 
 def umeyama_alignment(x, y, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
@@ -82,13 +93,21 @@ def umeyama_alignment(x, y, with_scale: bool = False) -> tuple[np.ndarray, np.nd
 
 
 class DriftConfig(BaseModel):
-    """Algorithm 1's parameters (JSON via model_dump_json). rho sits above the clean-flight segment
-    RMSE under the simulator's GPS (up to 5.1 m over the bench's 8 seeds); scale it with the GPS."""
+    """Algorithm 1's parameters (JSON via model_dump_json). rho and kappa follow from the GPS error
+    model at the false-alarm rate asked for (aerotraj.slam.drift_threshold) unless given."""
 
     model_config = ConfigDict(extra="forbid")
 
     segment_length_m: float = Field(20.0, gt=0, description="segment length in metres of SLAM path")
-    rho_m: float = Field(6.0, gt=0, description="segment RMSE above which drift is excessive")
+    rho_m: float | None = Field(None, gt=0, description="segment RMSE above which drift is excessive; None: from `gps` at `false_alarm_rate`")
+    rate_lag_s: float = Field(30.0, ge=0, description="the rate test compares the mean residual now with the one this long ago; 0: no rate test")
+    rate_window_s: float = Field(5.0, gt=0, description="the rate test's window at either end")
+    kappa_m: float | None = Field(None, gt=0, description="residual change above which drift is excessive; None: from `gps` at `false_alarm_rate`")
+    false_alarm_rate: float = Field(0.01, gt=0, lt=1, description="share of clean flights of `flight_duration_s` that may alarm at least once (both tests together)")
+    flight_duration_s: float = Field(1500.0, gt=0, description="the longest session the rate must hold over (the mission's battery)")
+    nominal_speed_m_s: float = Field(DEFAULT_SPEED, gt=0, description="the fastest collection speed: segments are shortest in time then (the conservative case)")
+    gps: GpsErrorModel = Field(default_factory=GpsErrorModel, description="the receiver's error model the thresholds are derived from")
+    thresholds_from_reported_std: bool = Field(True, description="scale `gps` to the std_h the fixes report (median of the first `min_align_points`)")
     check_period_s: float = Field(1.0, ge=0, description="run a check at most this often (SLAM time)")
     min_segment_points: int = Field(10, ge=3)
     min_align_points: int = Field(30, ge=3, description="no verdict before this many synchronised fixes")
@@ -101,6 +120,49 @@ class DriftConfig(BaseModel):
     jump_gate_m: float = Field(5.0, gt=0)
     jump_gate_rate: float = Field(0.1, ge=0, description="gate growth in m per second since the last accepted fix")
     jump_reset_s: float = Field(10.0, gt=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _none_is_unset(cls, data):
+        return {k: v for k, v in data.items() if not (k in ("rho_m", "kappa_m") and v is None)} if isinstance(data, dict) else data
+
+    @model_validator(mode="after")
+    def _calibrate(self) -> "DriftConfig":
+        # Filled in place, not through the field setter, so that `given` still tells an override.
+        if self.rho_m is None or (self.kappa_m is None and self.rate_lag_s > 0):
+            rho, kappa = self.thresholds()
+            self.__dict__.update(rho_m=rho, kappa_m=kappa)
+        return self
+
+    @field_serializer("rho_m", "kappa_m")
+    def _dump_threshold(self, value: float | None, info) -> float | None:
+        return value if self.given(info.field_name) else None
+
+    def given(self, name: str) -> bool:
+        """The threshold `name` (rho_m, kappa_m) was set (an override), not derived from the GPS error model."""
+        return name in self.model_fields_set
+
+    def thresholds(self, std_h: float | None = None, std_v: float | None = None) -> tuple[float, float | None]:
+        """(rho, kappa): the given ones, the others from `gps` (scaled to the reported std_h / std_v
+        when given) at this config's false-alarm rate, segments and checks."""
+        from aerotraj.slam.drift_threshold import Schedule, calibrated_thresholds
+
+        gps, k = self.gps, 1.0
+        if std_h is not None and self.thresholds_from_reported_std and std_h > 0 and math.isfinite(std_h):
+            if self.rmse_axes == "xyz":
+                gps = gps.scaled_to(std_h, std_v)
+            else:  # the thresholds are proportional to the horizontal sigmas: no new Monte Carlo
+                k = std_h / gps.std_h if gps.std_h > 0 else 1.0
+        rho = self.rho_m if self.given("rho_m") else None
+        kappa = self.kappa_m if self.given("kappa_m") or self.rate_lag_s == 0 else None
+        if rho is None or kappa is None and self.rate_lag_s > 0:
+            schedule = Schedule(self.segment_length_m / self.nominal_speed_m_s, self.check_period_s, self.flight_duration_s,
+                                self.min_segment_points, self.min_align_points, self.rmse_axes == "xyz", self.rate_lag_s, self.rate_window_s)
+            each = self.false_alarm_rate / (2 if self.rate_lag_s > 0 else 1)
+            r, q = calibrated_thresholds(gps, schedule, self.false_alarm_rate, flights=max(4000, math.ceil(20 / each)))
+            rho = r * k if rho is None else rho
+            kappa = q * k if kappa is None and q is not None else kappa
+        return float(rho), None if kappa is None else float(kappa)
 
 
 @dataclass
@@ -116,12 +178,15 @@ class SegmentResult:
 
 @dataclass
 class ImperfectRegion:
-    """A segment whose aligned RMSE exceeds rho; gps are its fixes in the projection frame (n, 3)."""
+    """A segment whose aligned RMSE exceeds rho (kind "segment"), or the span over which the
+    residual changed by more than kappa (kind "rate"); rmse is the aligned RMSE over it, gps its
+    fixes in the projection frame (n, 3)."""
 
     t_start: float
     t_end: float
     rmse: float
     gps: np.ndarray
+    kind: Literal["segment", "rate"] = "segment"
 
 
 @dataclass
@@ -134,6 +199,9 @@ class DriftReport:
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
     scale: float = 1.0
+    rho_m: float = float("nan")  # the thresholds this check judged by
+    kappa_m: float | None = None
+    rate_m: float = float("nan")  # the rate test's residual change (NaN: no verdict)
     fixes_used: int = 0
     fixes_invalid: int = 0
     fixes_rejected: int = 0
@@ -145,6 +213,15 @@ class DriftReport:
     @property
     def excessive(self) -> bool:
         return bool(self.imperfect)
+
+    @property
+    def reason(self) -> str:
+        """Why the drift is excessive, in words ("" when it is not)."""
+        seg = [r.rmse for r in self.imperfect if r.kind == "segment"]
+        parts = [f"segment RMSE {max(seg):.2f} m > {self.rho_m:.2f} m"] if seg else []
+        if any(r.kind == "rate" for r in self.imperfect):
+            parts.append(f"residual change {self.rate_m:.2f} m > {self.kappa_m:.2f} m")
+        return "; ".join(parts)
 
 
 class _Buffer:
@@ -181,6 +258,9 @@ class DriftDetector:
         self._rejected_since: float | None = None
         self._counts = dict(fixes_invalid=0, fixes_rejected=0, fixes_unsynced=0, slam_out_of_order=0)
         self._last_check_t = -np.inf
+        self._reported_std: list[tuple[float, float]] = []  # std_h, std_v of the first synchronised fixes
+        self.rho_m: float | None = None  # the thresholds, set once the first verdict is due
+        self.kappa_m: float | None = None
         self.last_report = DriftReport(t=float("nan"), checked=False)
 
     def _project(self, fixes: list[GpsFix]) -> np.ndarray:
@@ -254,9 +334,20 @@ class DriftDetector:
             self._rejected_since = None
         self._counts["fixes_rejected"] += int((~accept).sum())
         self._pairs.extend(np.column_stack([tg, slam_at, gps])[accept])
+        if self.rho_m is None:
+            self._reported_std += [(ready[j].std_h, ready[j].std_v) for j in idx[accept]]
+
+    def _thresholds(self) -> float:
+        """rho (and kappa) for this session: the config's, with the GPS error model scaled to the
+        std_h the receiver reports (the median of the first synchronised fixes); fixed from the first verdict on."""
+        if self.rho_m is None:
+            std = np.array(self._reported_std, float).reshape(-1, 2)
+            std_h, std_v = (float(np.median(std[:, k])) for k in (0, 1)) if len(std) else (None, None)
+            self.rho_m, self.kappa_m = self.config.thresholds(std_h, std_v)
+        return self.rho_m
 
     def check(self) -> DriftReport:
-        """Run Algorithm 1 on everything synchronised so far."""
+        """Run Algorithm 1 (and the rate test) on everything synchronised so far."""
         t0, c0 = time.perf_counter(), time.thread_time()
         c = self.config
         self._synchronise()
@@ -266,14 +357,25 @@ class DriftDetector:
         report = DriftReport(t=now, checked=True, fixes_used=len(pairs), **self._counts)
         if len(pairs) < max(c.min_align_points, 3):
             return self._done(report, t0, c0)
+        report.rho_m, report.kappa_m = self._thresholds(), self.kappa_m
         ts, S, G = pairs[:, 0], pairs[:, 1:4], pairs[:, 4:7]
         try:
             R, tr, sc = umeyama_alignment(S.T, G.T, with_scale=c.with_scale)
         except InputError:  # e.g. a hover or a straight climb so far: no shape to compare yet
             return self._done(report, t0, c0)
-        Sa = sc * S @ R.T + tr  # TransformTrajectory
-        res = Sa - G
-        sq = (res[:, :2] ** 2).sum(axis=1) if c.rmse_axes == "xy" else (res**2).sum(axis=1)
+        res = (sc * S @ R.T + tr) - G  # TransformTrajectory, then the residual
+        res = res[:, :2] if c.rmse_axes == "xy" else res
+        sq = (res**2).sum(axis=1)
+        report.rmse_all = float(np.sqrt(sq.mean()))
+        report.R, report.translation, report.scale = R, tr, sc
+        self._segments(report, ts, S, G, sq)
+        if self.kappa_m is not None:
+            self._rate(report, ts, res, G, sq)
+        return self._done(report, t0, c0)
+
+    def _segments(self, report: DriftReport, ts: np.ndarray, S: np.ndarray, G: np.ndarray, sq: np.ndarray) -> None:
+        """Per-segment RMSE (segments of SLAM path) against rho: IsExcessive."""
+        c = self.config
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(S, axis=0), axis=1))])
         seg = (cum // c.segment_length_m).astype(int)
         nseg = seg[-1] + 1
@@ -282,17 +384,26 @@ class DriftDetector:
         starts = np.searchsorted(seg, np.arange(nseg))
         ends = np.searchsorted(seg, np.arange(nseg), side="right") - 1
         length = cum[ends] - cum[starts]
-        report.rmse_all = float(np.sqrt(sq.mean()))
-        report.R, report.translation, report.scale = R, tr, sc
         for k in range(nseg):
             complete = k < nseg - 1 or length[k] >= 0.5 * c.segment_length_m
             if count[k] < c.min_segment_points or not complete:
                 continue
-            bad = bool(rmse[k] > c.rho_m)  # IsExcessive
+            bad = bool(rmse[k] > self.rho_m)
             report.segments.append(SegmentResult(k, float(ts[starts[k]]), float(ts[ends[k]]), float(rmse[k]), int(count[k]), float(length[k]), bad))
             if bad:
                 report.imperfect.append(ImperfectRegion(float(ts[starts[k]]), float(ts[ends[k]]), float(rmse[k]), G[starts[k] : ends[k] + 1].copy()))
-        return self._done(report, t0, c0)
+
+    def _rate(self, report: DriftReport, ts: np.ndarray, res: np.ndarray, G: np.ndarray, sq: np.ndarray) -> None:
+        """The rate test: the mean residual over the last `rate_window_s` against the same a lag
+        earlier; over kappa, the span from the earlier window on is an imperfect region."""
+        c = self.config
+        t1 = ts[-1]
+        a, b, d = np.searchsorted(ts, [t1 - c.rate_lag_s - c.rate_window_s, t1 - c.rate_lag_s, t1 - c.rate_window_s], side="right")
+        if b - a < c.min_segment_points or len(ts) - d < c.min_segment_points:
+            return
+        report.rate_m = float(np.linalg.norm(res[d:].mean(axis=0) - res[a:b].mean(axis=0)))
+        if report.rate_m > self.kappa_m:
+            report.imperfect.append(ImperfectRegion(float(ts[a]), float(t1), float(np.sqrt(sq[a:].mean())), G[a:].copy(), "rate"))
 
     def _done(self, report: DriftReport, t0: float, c0: float) -> DriftReport:
         report.check_ms = (time.perf_counter() - t0) * 1e3

@@ -1,0 +1,70 @@
+"""The drift detector's thresholds from the GPS error model, checked on seeded synthetic flights
+(aerotraj.slam.drift_threshold; the flights: aerotraj.eval.bench_drift)."""
+
+import numpy as np
+import pytest
+
+from aerotraj.errors import InputError
+from aerotraj.eval.bench_drift import Fault, OnlineRun, alarms, statistics, synthetic_flight
+from aerotraj.slam.drift import DriftConfig, DriftDetector
+from aerotraj.slam.drift_threshold import GpsErrorModel, Schedule, calibrated_thresholds
+
+SHORT = dict(flight_duration_s=300.0)  # a cheap Monte Carlo
+
+
+def test_thresholds_follow_the_gps_error_model():
+    base = DriftConfig(**SHORT)
+    noisier = DriftConfig(gps=GpsErrorModel(bias=2.5), **SHORT)
+    assert noisier.rho_m > base.rho_m + 0.5 and noisier.kappa_m > base.kappa_m + 0.3
+    doubled = DriftConfig(gps=GpsErrorModel(bias=3.0, noise=0.6), **SHORT)  # every horizontal sigma x2: thresholds x2
+    assert doubled.rho_m == pytest.approx(2 * base.rho_m, rel=1e-3) and doubled.kappa_m == pytest.approx(2 * base.kappa_m, rel=1e-3)
+    longer = DriftConfig(flight_duration_s=900.0)
+    stricter = DriftConfig(false_alarm_rate=0.001, **SHORT)
+    assert longer.rho_m > base.rho_m and stricter.rho_m > base.rho_m and stricter.kappa_m > base.kappa_m
+    # Deterministic, and an override stays what it was given.
+    assert DriftConfig(**SHORT).rho_m == base.rho_m
+    given = DriftConfig(rho_m=7.5, **SHORT)
+    assert given.rho_m == 7.5 and given.given("rho_m") and not base.given("rho_m")
+    assert DriftConfig.model_validate_json(given.model_dump_json()) == given
+    assert DriftConfig.model_validate_json(base.model_dump_json()) == base
+    assert DriftConfig(rate_lag_s=0, **SHORT).kappa_m is None
+    with pytest.raises(InputError, match="false_alarm_rate"):
+        calibrated_thresholds(GpsErrorModel(), Schedule(20.0, 1.0, 300.0, 10, 30, False), 1.5)
+    with pytest.raises(ValueError):
+        DriftConfig(false_alarm_rate=0.0)
+
+
+def test_detector_scales_the_model_to_the_reported_std():
+    config = DriftConfig(**SHORT)
+    flight = synthetic_flight(0, gps_bias_m=(3.0, 6.0), gps_white_m=(0.6, 1.0))  # fixes report twice the model's std_h
+    run = OnlineRun(flight, config)
+    run.until(60.0)
+    assert run.detector.rho_m == pytest.approx(2 * config.rho_m, rel=1e-6)
+    assert run.detector.kappa_m == pytest.approx(2 * config.kappa_m, rel=1e-6)
+    fixed = DriftDetector(DriftConfig(rho_m=6.0, kappa_m=4.0, **SHORT), flight.frame)
+    fixed.update(flight.slam_t[:600], flight.slam[:600], [f for f in flight.fixes if f.t <= flight.slam_t[599]])
+    assert (fixed.rho_m, fixed.kappa_m) == (6.0, 4.0)  # overrides are not rescaled
+
+
+def test_false_alarm_rate_asked_for_holds_on_seeded_clean_flights():
+    """At a 50 % rate about half the clean flights alarm (the derivation leaves the rotation's
+    absorption out, so somewhat fewer); at 5 %, almost none."""
+    one_lap = dict(heights=(10.0,))
+    duration = float(synthetic_flight(0, **one_lap).slam_t[-1])
+    kw = dict(flight_duration_s=duration, check_period_s=5.0)  # the detector checks as the derivation assumed
+    half, few = DriftConfig(false_alarm_rate=0.5, **kw), DriftConfig(false_alarm_rate=0.05, **kw)
+    stats = [statistics(OnlineRun(synthetic_flight(seed, **one_lap), half).until(np.inf)) for seed in range(20)]
+    at_half = np.mean([alarms(s, half.rho_m, half.kappa_m).any() for s in stats])
+    at_few = np.mean([alarms(s, few.rho_m, few.kappa_m).any() for s in stats])
+    assert 0.2 <= at_half <= 0.6
+    assert at_few <= 0.1
+
+
+def test_a_03_m_s_fault_is_detected_within_30_s():
+    config = DriftConfig()  # the default: calibrated for 25-minute sessions
+    for seed in range(5):
+        start = 150.0 + 40 * seed
+        fault = Fault("velocity", 0.3, start, direction=1.3 * seed)
+        checks = OnlineRun(synthetic_flight(seed, fault), config).until(start + 30.0)
+        fired = [c.t for c in checks if c.excessive]
+        assert fired and start <= fired[0] <= start + 30.0, f"seed {seed}: first alarm {fired[:1]}, fault from {start}"
