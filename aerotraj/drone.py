@@ -47,16 +47,16 @@ def frame_message_of(frame: Frame, profile: str, slam_session: int = 0, codec: s
 
 
 class KeepUp:
-    """Which frames to send once the cloud is behind: every k-th, k = ceil(frame rate / share of
-    the rate the cloud says it sustains): half of it while `behind` (so its backlog drains), then
-    90 % (so it stays drained), until that share takes every frame again. A cloud that keeps up
-    gets every frame, whatever rate it reports. Never silent: `skipped` counts the frames left
-    out and each change of k is logged. A skipped frame's IMU
-    samples (and take-off, if it had one) travel with the next frame sent, so the cloud's
-    odometry still sees every sample; sent frames are numbered on without gaps from the first
-    frame's seq (the service wants consecutive seqs)."""
+    """Which frames to send once the cloud is behind: every k-th, k from the frame rate the cloud
+    can take now (90 % of the rate it says it sustains, less what works off the frames waiting
+    within DRAIN_S), and at least a frame every MAX_GAP_S (a gap the cloud's odometry bridges on
+    the IMU), until that takes every frame again. A cloud that keeps up gets every frame, whatever
+    rate it reports. Never silent: `skipped` counts the frames left out, and starting and stopping
+    to skip are logged. A skipped frame's IMU samples (and take-off, if it had one) travel with
+    the next frame sent, so the cloud's odometry still sees every sample; sent frames are numbered
+    on without gaps from the first frame's seq (the service wants consecutive seqs)."""
 
-    DRAIN, STEADY = 0.5, 0.9
+    STEADY, DRAIN_S, MAX_GAP_S = 0.9, 2.0, 1.0
 
     def __init__(self):
         self.skipped, self.stride = 0, 1
@@ -85,18 +85,16 @@ class KeepUp:
         return replace(frame, seq=seq, imu=np.vstack([imu for imu, _ in held] + [frame.imu]), take_off=take_off)
 
     def _set_stride(self, lag) -> None:
-        if lag is None or not lag.rate_hz or self._period is None:
+        if lag is None or not lag.rate_hz or self._period is None or (self.stride == 1 and not lag.behind):
             return
-
-        def need(share: float) -> int:
-            return max(1, math.ceil(1.0 / (self._period * share * lag.rate_hz) - 1e-9))
-
-        stride = max(self.stride, need(self.DRAIN)) if lag.behind else need(self.STEADY) if self.stride > 1 else 1
-        if stride != self.stride:
+        can_take = self.STEADY * lag.rate_hz - lag.frames / self.DRAIN_S  # frames per second
+        most = max(1, int(self.MAX_GAP_S / self._period + 1e-9))
+        stride = most if can_take <= 0 else min(most, max(1, math.ceil(1.0 / (self._period * can_take) - 1e-9)))
+        if (stride == 1) != (self.stride == 1):
             log.warning("cloud %s (%.1f s, %d frames waiting, it sustains %.1f Hz): sending %s (%d skipped so far)",
                         "behind" if lag.behind else "keeping up", lag.age_s, lag.frames, lag.rate_hz,
                         "every frame" if stride == 1 else f"1 frame in {stride}", self.skipped)
-            self.stride = stride
+        self.stride = stride
 
 
 @dataclass

@@ -95,19 +95,21 @@ def payload() -> bytes:
 
 
 def test_keep_up_policy():
-    """Every frame while the cloud keeps up (whatever rate it reports); once behind, 1 in
-    ceil(50 Hz / (0.5 x 10 Hz)) = 10, then 1 in ceil(50 / (0.9 x 10)) = 6 once it is not; the
-    skipped frames' IMU and take-off ride on the next frame sent, seqs stay consecutive."""
+    """Every frame while the cloud keeps up (whatever rate it reports); once behind with 9 frames
+    waiting, 1 in ceil(50 Hz / (0.9 x 10 Hz - 9 / 2 s)) = 12, then 1 in ceil(50 / 9) = 6 once
+    they are worked off; the skipped frames' IMU and take-off ride on the next frame sent, seqs
+    stay consecutive."""
     keep, fs = KeepUp(), frames(40)
     fs[7].take_off = TakeOff((0.0, 0.0, 1.0), 0.5)
     lags = [Lag(rate_hz=12.0)] * 5 + [Lag(frames=9, age_s=1.0, behind=True, rate_hz=10.0)] * 20 + [Lag(rate_hz=10.0)] * 15
     sent = [keep.admit(f, lag) for f, lag in zip(fs, lags)]
     kept = [s for s in sent if s is not None]
-    assert all(s is not None for s in sent[:5]) and sent[5:14] == [None] * 9 and sent[14] is not None and keep.stride == 6
+    assert all(s is not None for s in sent[:5]) and sent[5:16] == [None] * 11 and sent[16] is not None and keep.stride == 6
     assert [s.seq for s in kept] == list(range(len(kept))) and keep.skipped == 40 - len(kept)
-    assert kept[5].take_off == fs[7].take_off and len(kept[5].imu) == 2 * 10
+    assert kept[5].take_off == fs[7].take_off and len(kept[5].imu) == 2 * 12
     last = next(k for k in range(39, -1, -1) if sent[k] is not None)
     assert np.array_equal(np.vstack([s.imu for s in kept]), np.vstack([f.imu for f in fs[: last + 1]]))
+    assert keep.admit(fs[0], Lag(frames=40, behind=True, rate_hz=10.0)) is None and keep.stride == round(KeepUp.MAX_GAP_S / PERIOD_S)  # a frame a second
 
 
 def test_slow_pipeline_reports_behind_streamer_skips_nothing_acked_lost(running):

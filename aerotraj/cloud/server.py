@@ -57,7 +57,7 @@ class ServiceConfig:
     max_pending_bytes: int = 64 << 20  # ... and their bytes, per session
     max_open_sessions: int = 16  # sessions with a running pipeline, all drones together
     max_sessions_per_drone: int = 4
-    max_lag_s: float = 2.0  # a session whose oldest unprocessed frame waited longer is behind
+    max_lag_s: float = 1.0  # a session whose oldest unprocessed frame waited longer is behind
     max_buffered_bytes_per_drone: int = 256 << 20  # frames in memory (waiting for a pipeline or a gap), a drone's sessions together
     max_buffered_bytes: int = 1 << 30  # ... all drones together
     auth_threads: int = 4  # scrypt checks at once (each ~0.1 s of one core)
