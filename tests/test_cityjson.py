@@ -44,6 +44,12 @@ def _shell_is_closed(shell) -> bool:
     return all(n == 1 and edges.get((b, a)) == 1 for (a, b), n in edges.items())
 
 
+def _off_plane(face, v) -> float:
+    """Largest distance (m) of a surface's vertices from their least-squares plane."""
+    p = v[np.concatenate(face)]
+    return float(np.abs((p - p.mean(axis=0)) @ np.linalg.svd(p - p.mean(axis=0))[2][2]).max())
+
+
 def _volume(shell, v) -> float:
     """Divergence theorem over planar polygons: 1/3 sum of (point . area vector), holes included."""
     total = 0.0
@@ -86,6 +92,7 @@ def test_buildings_read_back_with_cjio_as_closed_semantic_solids(tmp_path):
             kinds = [g["semantics"]["surfaces"][i]["type"] for i in g["semantics"]["values"][0]]
             assert len(kinds) == len(shell) and set(kinds) == {"WallSurface", "RoofSurface", "GroundSurface"}
             assert _shell_is_closed(shell), (b.name, g["lod"])
+            assert max(_off_plane(face, crs) for face in shell) < 0.01  # val3dity's planarity tolerance, in the file's CRS
             # Both solids hold the building's volume (LOD1 by construction), read back in ENU.
             assert _volume(shell, enu) == pytest.approx(truth.volume, rel=2e-4), (b.name, g["lod"])
         lod2 = o["geometry"][1]
