@@ -1,4 +1,5 @@
-"""The mission's products: the merged model (LAZ with CRS, PLY), the plans in every export format,
+"""The mission's products: the merged model (LAZ with CRS, PLY; COPC when the config asks), each
+building's mesh (aerotraj.report_mesh), the plans in every export format,
 report.json with the figures per building and in total, and report.html, one self-contained page
 (pictures embedded as PNG data URIs) a person opens in a browser.
 
@@ -162,10 +163,9 @@ def _latency(results) -> dict:
     return out
 
 
-def _building_rows(result, scene, recon_share: float, rate: float) -> tuple[list[dict], dict]:
+def _building_rows(result, scene, recon_share: float, rate: float, truth_all: np.ndarray) -> tuple[list[dict], dict]:
     """Per building: its report row (quality against the truth it matches, flight, uplink,
     latency) and its crop (for the pictures)."""
-    truth_all = scene.truth_points(TRUTH_SPACING)
     rows, crops = [], {}
     for r, found in zip(result.results, result.buildings):
         truth = truth_match(scene, found)
@@ -180,6 +180,30 @@ def _building_rows(result, scene, recon_share: float, rate: float) -> tuple[list
                      "latency_ms": _latency([r]), "planned_length_m": round(r.plans[0].length, 1),
                      "slam_events": r.summary.get("events", [])})
     return rows, crops
+
+
+def _as_model(scene, truth_all: np.ndarray):
+    """measure(truth name, points): the point model's figures for other points (a mesh's samples)."""
+    def measure(truth: str | None, points: np.ndarray) -> dict:
+        shape = shape_quality(scene, truth, points, truth_all)
+        return {**quality(crop_to_building(scene, truth, points, truth_all)),
+                **{k: shape[k] for k in ("shape_accuracy_m", "shape_completeness_m")}}
+    return measure
+
+
+def _model_files(result, out: Path) -> dict:
+    """The merged model as out/model.laz, model.ply and (when the config asks) model.copc.laz: {product: file name}."""
+    from aerotraj.model.copc import write_copc
+    from aerotraj.model.io import las_data, write_laz, write_ply
+
+    model = merged_model(result)
+    if model is None:
+        return {}
+    files = {"model_laz": write_laz(out / "model.laz", model, result.frame).name,
+             "model_ply": write_ply(out / "model.ply", model, color_by_height=True).name}
+    if result.config.copc:
+        files["model_copc"] = write_copc(out / "model.copc.laz", las_data(model, result.frame)).name
+    return files
 
 
 def _export_plans(result, plans_dir: Path) -> None:
@@ -198,21 +222,19 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
-    from aerotraj.model.io import write_laz, write_ply
     from aerotraj.report_lod2 import lod2_row
+    from aerotraj.report_mesh import mesh_row
 
     out = Path(out)
-    frame = result.frame
     _export_plans(result, out / "plans")
     recon_time = sum(s.t1 - s.t0 for s in result.segments if s.kind == "recon")
     rate = result.spec.rate_hz / result.config.frame_stride
-    buildings, crops = _building_rows(result, scene, recon_time / max(1, len(result.results)), rate)
+    truth_all = scene.truth_points(TRUTH_SPACING)
+    buildings, crops = _building_rows(result, scene, recon_time / max(1, len(result.results)), rate, truth_all)
     tot_frames, tot_bytes = sum(r.frames for r in result.results), sum(r.bytes for r in result.results)
-    model = merged_model(result)
-    products = {}
-    if model is not None:
-        products["model_laz"] = write_laz(out / "model.laz", model, frame).name
-        products["model_ply"] = write_ply(out / "model.ply", model, color_by_height=True).name
+    products = _model_files(result, out)
+    mesh = mesh_row(result, buildings, out, _as_model(scene, truth_all))
+    products["meshes"] = mesh["folder"]
     cityjson = lod2_row(result, scene, buildings, out, model_points)
     products["cityjson"] = cityjson["file"]
     def mean(key):
@@ -243,6 +265,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
             "wall_time_s": round(wall_s, 1),
         },
         "cityjson": cityjson,
+        "mesh": mesh,
         "cloud_lag": lag_rows(result),
         "paper": PAPER,
         "products": products,
@@ -363,6 +386,7 @@ def _model_pngs(result, crops: dict) -> list[str]:
 
 def _html(result, scene, report, crops: dict) -> str:
     from aerotraj.report_lod2 import lod2_table
+    from aerotraj.report_mesh import mesh_table
 
     figs = {"area": _area_png(result, scene), "drift": _drift_png(result), "latency": _latency_png(result),
             "bandwidth": _uplink_png(result), "lag": lag_png(result, _png)}
@@ -392,6 +416,7 @@ the truth); the shape figures come after a rigid fit of the model onto the truth
 take-off heading and pad errors that turn and move the whole model are taken out).
 Paper (AirSim, six buildings): accuracy 0.08-0.16 m, completeness 0.05-0.09 m; end-to-end latency 234 ms mean, 552 ms p99 over LTE.</p>
 {lod2_table(report['cityjson'])}
+{mesh_table(report['mesh'])}
 <h2>Area and flights</h2><img alt="area" src="{figs['area']}">
 <h2>Drift detection</h2><img alt="drift" src="{figs['drift']}">
 <h2>Latency per stage</h2><img alt="latency" src="{figs['latency']}">
