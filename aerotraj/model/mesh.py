@@ -34,7 +34,7 @@ ENU_TO_GLTF = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [0, -1.0, 0, 0], [0, 0, 
 class MeshConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    cell_m: float = Field(0.2, gt=0, description="the largest finest Poisson cell (m): sets the octree depth from the points' extent; a 40 m building meshes at depth 8, a 100 m one at 9 (depth 10 cost 55 s against 18 s at 9: docs/measurements.md)")
+    cell_m: float = Field(0.2, gt=0, description="the largest finest Poisson cell (m): sets the octree depth from the points' extent; a 40 m building meshes at depth 8, a 100 m one at 9 (the time per depth: docs/measurements.md)")
     max_depth: int = Field(9, ge=5, le=12, description="deepest Poisson octree (memory grows 8x per level)")
     normal_neighbours: int = Field(16, ge=5, description="points in each normal's plane fit")
     density_quantile: float = Field(0.03, ge=0, lt=1, description="share of the lowest-density Poisson vertices trimmed")
