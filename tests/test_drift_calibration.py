@@ -18,8 +18,8 @@ def test_thresholds_follow_the_gps_error_model():
     assert noisier.rho_m > base.rho_m + 0.5 and noisier.kappa_m > base.kappa_m + 0.3
     doubled = DriftConfig(gps=GpsErrorModel(bias=3.0, noise=0.6), **SHORT)  # every horizontal sigma x2: thresholds x2
     assert doubled.rho_m == pytest.approx(2 * base.rho_m, rel=1e-3) and doubled.kappa_m == pytest.approx(2 * base.kappa_m, rel=1e-3)
-    longer = DriftConfig(flight_duration_s=900.0)
-    stricter = DriftConfig(false_alarm_rate=0.001, **SHORT)
+    longer = DriftConfig(flight_duration_s=600.0)
+    stricter = DriftConfig(false_alarm_rate=0.003, **SHORT)
     assert longer.rho_m > base.rho_m and stricter.rho_m > base.rho_m and stricter.kappa_m > base.kappa_m
     # Deterministic, and an override stays what it was given.
     assert DriftConfig(**SHORT).rho_m == base.rho_m

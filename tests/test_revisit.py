@@ -82,7 +82,7 @@ def test_revisit_catches_a_5_cm_per_s_fault_that_gps_misses_and_not_a_clean_flig
     assert max(c.residual_m for c in clean.checks) < 0.5 * RevisitConfig().threshold_m
     faulty = _fly(scene, flight.truth[frames], flight.slam_t[frames], _velocity(0.05, direction, t0))
     assert faulty.fired is not None and t0 < faulty.fired.t <= t0 + 12.0, faulty.fired
-    assert t0 - 30.0 <= faulty.fired.onset_t <= t0  # the map is trusted up to before the fault
+    assert t0 - 5.0 <= faulty.fired.onset_t <= t0 + 3.0  # extrapolated back along the residual's growth
     # GPS: the same fault on the same flight, followed for a minute, never alarms.
     fault = Fault("velocity", 0.05, t0, direction)
     checks = OnlineRun(synthetic_flight(0, fault), DriftConfig()).until(t0 + 60.0)
@@ -115,5 +115,5 @@ def test_frame_loop_returns_the_drone_on_the_slam_trigger_and_not_on_a_clean_fli
     assert clean["fired_by"] is None and clean["revisit_checks"] > 10
     faulty = run_loop(scene, frames, (0.05 * np.cos(0.6), 0.05 * np.sin(0.6), 0.0))
     assert faulty["fired_by"] == "revisit" and 0 < faulty["seconds_after_fault"] <= 12.0
-    assert faulty["onset_after_fault_s"] <= 0 and faulty["max_gps_segment_rmse_m"] < 3.0
+    assert -5.0 <= faulty["onset_after_fault_s"] <= 3.0 and faulty["max_gps_segment_rmse_m"] < 3.0
     assert FAULT_T + faulty["seconds_after_fault"] < 60.0

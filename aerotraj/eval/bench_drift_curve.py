@@ -80,7 +80,7 @@ def _segment_only_rho(duration: float, rate: float) -> float:
     return DriftConfig(flight_duration_s=duration, false_alarm_rate=rate, rate_lag_s=0).rho_m
 
 
-def operating_curve(clean_seeds: int = 100, fault_seeds: int = 50, follow_s: float = 60.0) -> dict:
+def operating_curve(clean_seeds: int = 200, fault_seeds: int = 50, follow_s: float = 60.0) -> dict:
     from aerotraj.slam.drift import DriftConfig
 
     duration = float(synthetic_flight(0).slam_t[-1])

@@ -15,7 +15,10 @@ Choices (the paper does not state them):
   segments are numbered from the session start so they stay put as the trajectory grows. A trailing
   segment counts once it holds half a segment length and `min_segment_points` fixes.
 - Projection: "enu" (exact local tangent frame, aerotraj.geo.LocalFrame) is the default, rigid
-  (the paper's "rigid transformation"), RMSE over the horizontal axes. Web Mercator (the paper's
+  (the paper's "rigid transformation"), RMSE over the horizontal axes, and with it the alignment
+  in the horizontal plane (a turn about the vertical, as SLAM's z is gravity's: a 3D rotation
+  would tilt the track to fit the GPS's vertical error, twice the horizontal, and so move the
+  horizontal positions of the parts flown at other heights). Web Mercator (the paper's
   GPSToMercator) stretches x and y by 1/cos(lat) but not the altitude, so a rigid alignment leaves
   a residual that fires on a clean flight; estimating a scale (with_scale) absorbs the horizontal
   stretch but not the anisotropy, and also hides any SLAM scale error. "mercator" with
@@ -360,7 +363,7 @@ class DriftDetector:
         report.rho_m, report.kappa_m = self._thresholds(), self.kappa_m
         ts, S, G = pairs[:, 0], pairs[:, 1:4], pairs[:, 4:7]
         try:
-            R, tr, sc = umeyama_alignment(S.T, G.T, with_scale=c.with_scale)
+            R, tr, sc = self._align(S, G)
         except InputError:  # e.g. a hover or a straight climb so far: no shape to compare yet
             return self._done(report, t0, c0)
         res = (sc * S @ R.T + tr) - G  # TransformTrajectory, then the residual
@@ -372,6 +375,18 @@ class DriftDetector:
         if self.kappa_m is not None:
             self._rate(report, ts, res, G, sq)
         return self._done(report, t0, c0)
+
+    def _align(self, S: np.ndarray, G: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """UmeyamaAlignment of SLAM onto GPS: in 3D for the 3D RMSE; for the horizontal one, a turn
+        about the vertical and a translation (SLAM's z is gravity's, from the IMU), so that the
+        GPS's vertical error cannot tilt the track and move it horizontally."""
+        c = self.config
+        if c.rmse_axes == "xyz":
+            return umeyama_alignment(S.T, G.T, with_scale=c.with_scale)
+        R2, t2, sc = umeyama_alignment(S[:, :2].T, G[:, :2].T, with_scale=c.with_scale)
+        R = np.eye(3)
+        R[:2, :2] = R2
+        return R, np.array([t2[0], t2[1], float(np.mean(G[:, 2] - sc * S[:, 2]))]), sc
 
     def _segments(self, report: DriftReport, ts: np.ndarray, S: np.ndarray, G: np.ndarray, sq: np.ndarray) -> None:
         """Per-segment RMSE (segments of SLAM path) against rho: IsExcessive."""
@@ -395,15 +410,25 @@ class DriftDetector:
 
     def _rate(self, report: DriftReport, ts: np.ndarray, res: np.ndarray, G: np.ndarray, sq: np.ndarray) -> None:
         """The rate test: the mean residual over the last `rate_window_s` against the same a lag
-        earlier; over kappa, the span from the earlier window on is an imperfect region."""
+        earlier. Over kappa, the imperfect region starts where the residual's window mean first
+        departed from the earlier one by half of kappa (the window's start): an estimate of the
+        drift's onset that a bias wander of the clean flight seldom reaches."""
         c = self.config
         t1 = ts[-1]
         a, b, d = np.searchsorted(ts, [t1 - c.rate_lag_s - c.rate_window_s, t1 - c.rate_lag_s, t1 - c.rate_window_s], side="right")
         if b - a < c.min_segment_points or len(ts) - d < c.min_segment_points:
             return
-        report.rate_m = float(np.linalg.norm(res[d:].mean(axis=0) - res[a:b].mean(axis=0)))
-        if report.rate_m > self.kappa_m:
-            report.imperfect.append(ImperfectRegion(float(ts[a]), float(t1), float(np.sqrt(sq[a:].mean())), G[a:].copy(), "rate"))
+        ref = res[a:b].mean(axis=0)
+        report.rate_m = float(np.linalg.norm(res[d:].mean(axis=0) - ref))
+        if report.rate_m <= self.kappa_m:
+            return
+        cum = np.concatenate([np.zeros((1, res.shape[1])), np.cumsum(res[a:] - ref, axis=0)])
+        i = np.arange(b - a, len(ts) - a)  # the fixes after the earlier window, from a
+        j = np.searchsorted(ts[a:], ts[a:][i] - c.rate_window_s, side="right")
+        departure = np.linalg.norm((cum[i + 1] - cum[j]) / (i + 1 - j)[:, None], axis=1)
+        start = float(ts[a + i[np.argmax(departure > 0.5 * self.kappa_m)]] - c.rate_window_s)
+        k = int(np.searchsorted(ts, start))
+        report.imperfect.append(ImperfectRegion(start, float(t1), float(np.sqrt(sq[k:].mean())), G[k:].copy(), "rate"))
 
     def _done(self, report: DriftReport, t0: float, c0: float) -> DriftReport:
         report.check_ms = (time.perf_counter() - t0) * 1e3

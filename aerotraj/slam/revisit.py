@@ -20,8 +20,12 @@ moves decimetres.
   the rotation is the correction's angle when the rotational block is that well conditioned too.
   A registration matching too little of the scan is no verdict.
 * **Verdict**: `confirm` consecutive checks over `threshold_m` or `threshold_rad` fire. The onset
-  is the newest reference keyframe's time of the first of them: the map is known good up to
-  there, not after.
+  is extrapolated back along the translation residual's growth over those checks (a drift that
+  grows linearly started where it would be zero), never earlier than the first one's newest
+  reference keyframe (the map is known good up to there) nor later than that check.
+* **Reach**: a registration captures offsets up to about a map voxel, so the trigger is for drift
+  that grows by less than that between checks (decimetres per second); faster faults are seen by
+  the GPS tests within seconds anyway.
 
 Fed by the frame loop beside the GPS check; both lead to the same return-to-origin.
 Written here: small_gicp registers; the keyframe window and the degeneracy-aware verdict are ours.
@@ -46,7 +50,7 @@ class RevisitConfig(BaseModel):
     enabled: bool = Field(False, description="run the trigger in the frame loop (its verdict recalibrates as the GPS one does)")
     check_period_s: float = Field(2.0, gt=0, description="register against the reference at most this often (SLAM time)")
     min_age_s: float = Field(15.0, gt=0, description="reference keyframes are at least this old: the drift over this long is what is measured")
-    max_age_s: float = Field(60.0, gt=0, description="keyframes older than this are dropped")
+    max_age_s: float = Field(40.0, gt=0, description="keyframes older than this are dropped (the reference is at most min_age_s plus a few keyframes old)")
     submap_keyframes: int = Field(5, ge=1, description="keyframes in the reference submap")
     keyframe_distance: float = Field(2.0, gt=0)
     keyframe_angle: float = Field(0.1, gt=0)
@@ -101,7 +105,8 @@ class RevisitMonitor:
         self.cpu_s = 0.0  # this thread's CPU time in `update`
 
     def update(self, t: float, points: np.ndarray, pose: np.ndarray) -> RevisitCheck | None:
-        """The frame at time t (sensor-frame points, world <- sensor pose); a check when one is due."""
+        """The frame at time t (sensor-frame points, world <- sensor pose); a check when it is a
+        keyframe and one is due."""
         c0 = time.thread_time()
         c = self.config
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -158,6 +163,15 @@ class RevisitMonitor:
         check = RevisitCheck(float(t), float(reference_t), residual_m, residual_rad, int(pinned.sum()), float(inliers), False)
         self._over = self._over + [check] if over else []
         if len(self._over) >= c.confirm and self.fired is None:
-            check.excessive, check.onset_t = True, self._over[0].reference_t
+            check.excessive, check.onset_t = True, self._onset(self._over)
             self.fired = check
         return check
+
+    @staticmethod
+    def _onset(over: list[RevisitCheck]) -> float:
+        """Where the residual, extrapolated back linearly from the checks over the threshold, is zero;
+        within [the first one's reference time, the first one's time]."""
+        first, last = over[0], over[-1]
+        rate = (last.residual_m - first.residual_m) / max(last.t - first.t, 1e-9)
+        back = last.t - last.residual_m / rate if rate > 0 else -np.inf
+        return float(np.clip(back, first.reference_t, first.t))
