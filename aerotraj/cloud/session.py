@@ -108,7 +108,8 @@ class Session:
         self.backlog: collections.OrderedDict[int, tuple[float, int, float]] = collections.OrderedDict()
         self.backlog_bytes = 0
         self.lag_samples: list[tuple[float, int, float]] = []  # (frame t, frames behind, age s) as each frame arrives
-        self._frame_s: float | None = None  # the pipeline's wall time per frame, smoothed
+        self._frame_s: float | None = None  # the pipeline's wall time per frame, smoothed (the first frame, its warm-up, left out)
+        self._warm = False
         self._last_done = time.monotonic()
         self._behind = False
         self.done: asyncio.Future | None = None
@@ -154,13 +155,16 @@ class Session:
 
     def _processed_one(self) -> None:
         """A result came back: the oldest queued frame is done; time it (from when the pipeline
-        could start it: its arrival or the previous result, whichever came later)."""
+        could start it: its arrival or the previous result, whichever came later). A worker's
+        first frame also loads what the pipeline loads lazily: not a frame's time."""
         now = time.monotonic()
         if self.backlog:
             _, (_, size, queued) = self.backlog.popitem(last=False)
             self.backlog_bytes -= size
             took = now - max(queued, self._last_done)
-            self._frame_s = took if self._frame_s is None else (1 - RATE_SMOOTHING) * self._frame_s + RATE_SMOOTHING * took
+            if self._warm:
+                self._frame_s = took if self._frame_s is None else (1 - RATE_SMOOTHING) * self._frame_s + RATE_SMOOTHING * took
+            self._warm = True
         self._last_done = now
 
     def _drain(self) -> None:
