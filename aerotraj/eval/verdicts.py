@@ -51,6 +51,7 @@ def verdict_shapes(res: dict[str, dict]) -> str:
 
 
 QA = ("accuracy_m", "completeness_m")
+SHAPE = ("shape_accuracy_m", "shape_completeness_m")
 
 
 def pairs(res: dict[str, dict], a: str, b: str, keys=QA) -> list[tuple[str, dict, dict]]:
@@ -119,13 +120,14 @@ def verdict_compression(res):
             else "does NOT hold: accuracy is not monotone in the compression level: ") + text + " m"
 
 
-def verdict_best(res, labels, best: str, what: str):
-    got = {lab: res[lab] for lab in labels if res.get(lab, {}).get("accuracy_m") is not None}
+def verdict_best(res, labels, best: str, what: str, keys=QA):
+    got = {lab: res[lab] for lab in labels if res.get(lab, {}).get(keys[0]) is not None}
     if best not in got or len(got) < 2:
         return "not run yet"
-    text = ", ".join(f"{lab} {v['accuracy_m']:.3f}/{v['completeness_m']:.3f} m" for lab, v in got.items())
-    wins = all(better(got[best], v) for lab, v in got.items() if lab != best)
-    return (f"holds: {what} is best on accuracy and completeness: " if wins else f"does NOT hold: {what} is not best on both: ") + text
+    text = ", ".join(f"{lab} {figures(v, keys)}" for lab, v in got.items())
+    wins = all(better(got[best], v, keys) for lab, v in got.items() if lab != best)
+    side = "" if tuple(keys) == QA else " (shape figures)"
+    return (f"holds: {what} is best on accuracy and completeness{side}: " if wins else f"does NOT hold: {what} is not best on both{side}: ") + text
 
 
 NO_DESKEW = "no deskew"
@@ -133,12 +135,12 @@ DESKEWED, RAW, INSTANT, CEILING = "deskewed", "not deskewed", "instantaneous swe
 
 
 def verdict_speed(res):
-    v = verdict_best(res, [lab for lab in res if not lab.endswith(NO_DESKEW)], "1 m/s", "1 m/s")
-    gains = [f"{name} m/s {qa(a)} vs {qa(b)}" for name, a, b in pairs(res, "m/s", f"m/s, {NO_DESKEW}")]
+    """On the shape figures where the runs have them: the georeferenced ones carry the take-off
+    heading's error, which differs from flight to flight by more than speed changes the model."""
+    keys = SHAPE if any(r.get(SHAPE[0]) is not None for r in res.values()) else QA
+    v = verdict_best(res, [lab for lab in res if not lab.endswith(NO_DESKEW)], "1 m/s", "1 m/s", keys)
+    gains = [f"{name} m/s {figures(a, keys)} vs {figures(b, keys)}" for name, a, b in pairs(res, "m/s", f"m/s, {NO_DESKEW}", keys)]
     return v + (f"; deskewed vs not: {', '.join(gains)}" if gains else "")
-
-
-SHAPE = ("shape_accuracy_m", "shape_completeness_m")
 
 
 def verdict_sweeps(res):
