@@ -24,6 +24,7 @@ ROOF_SPACING = 0.25  # m between the roof samples that are measured
 def lod2_row(result, scene, rows: list[dict], out: Path, points_of) -> dict:
     """Write out/buildings.city.json; the `cityjson` row. `rows`: the report's building rows
     (their truth and alignment); `points_of(summary)`: a session's model points (N,3) or None."""
+    from aerotraj.errors import InputError
     from aerotraj.model.cityjson import write_cityjson
     from aerotraj.model.lod2 import from_building
     from aerotraj.model.lod2_fit import refine
@@ -31,7 +32,11 @@ def lod2_row(result, scene, rows: list[dict], out: Path, points_of) -> dict:
     models, out_rows = [], []
     for r, found, row in zip(result.results, result.buildings, rows):
         pts = points_of(r.summary)
-        first = from_building(found, {"source": "recon" if result.config.recon else "given"})
+        try:
+            first = from_building(found, {"source": "recon" if result.config.recon else "given"})
+        except InputError as exc:  # a roof the LOD2 solid cannot hold yet (a pitched roof around a courtyard)
+            out_rows.append({"name": found.name, "truth": row.get("truth"), "skipped": str(exc)})
+            continue
         m = refine(first, pts)
         models.append(m)
         out_rows.append({"name": m.name, "truth": row.get("truth"), **_distances(m, first, pts, scene, row),
@@ -62,6 +67,8 @@ def _distances(m, first, pts, scene, row: dict) -> dict:
 def lod2_table(row: dict) -> str:
     """The report.html section of the `cityjson` row."""
     cells = "".join(
+        f"<tr><td>{html.escape(b['name'])}</td><td>{html.escape(str(b['truth']))}</td><td colspan=4>not modelled: {html.escape(b['skipped'])}</td></tr>"
+        if "skipped" in b else
         f"<tr><td>{html.escape(b['name'])}</td><td>{html.escape(str(b['truth']))}</td><td>{b['model_to_lod2_rms_m']}</td>"
         f"<td>{b.get('roof_rms_m')} / {b.get('roof_shape_rms_m')}</td><td>{b.get('recon_roof_rms_m')} / {b.get('recon_roof_shape_rms_m')}</td>"
         f"<td>{b['lod2FittedWalls']}, {b['lod2FittedRoofFaces']}</td></tr>" for b in row["buildings"])

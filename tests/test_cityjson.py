@@ -198,3 +198,23 @@ def test_the_report_row_fits_the_collected_model_and_scores_it_against_the_truth
     assert b["roof_shape_rms_m"] < 0.03 and b["roof_rms_m"] == pytest.approx(0.5 * math.sin(slope), abs=0.04)
     assert b["recon_roof_shape_rms_m"] > 0.3 and b["model_to_lod2_rms_m"] < 0.5 and b["model_points"] > 1000
     assert b["lod2FittedRoofFaces"] == "2/2" and "recon-1" in lod2_table(row)
+
+
+def test_a_roof_the_lod2_solid_cannot_hold_is_reported_not_fatal(tmp_path):
+    """A pitched roof around a courtyard (issue 23's presets) has no LOD2 solid yet: the demo's
+    cityjson row says why for that building instead of failing the whole report."""
+    from types import SimpleNamespace
+
+    from aerotraj.geo import DEFAULT_ORIGIN
+    from aerotraj.report_lod2 import lod2_row
+    from aerotraj.world.presets import building_preset
+
+    b = building_preset("courtyard-hipped")
+    result = SimpleNamespace(results=[SimpleNamespace(summary={})], buildings=[b], config=SimpleNamespace(recon=False),
+                             frame=DEFAULT_ORIGIN)
+    row = lod2_row(result, SimpleNamespace(buildings=[]), [{}], tmp_path, lambda summary: None)
+    assert row["buildings"][0]["name"] == b.name and "courtyard" in row["buildings"][0]["skipped"]
+    assert (tmp_path / "buildings.city.json").exists()
+    from aerotraj.report_lod2 import lod2_table
+
+    assert "not modelled" in lod2_table(row)
