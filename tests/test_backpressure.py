@@ -150,7 +150,7 @@ def test_slow_pipeline_reports_behind_streamer_skips_nothing_acked_lost(running)
 
 
 def test_new_sessions_wait_while_one_is_behind(running, payload):
-    r = service(running, pipeline_config={"delay_s": 0.1})
+    r = service(running, pipeline_config={"delay_s": 0.1}, busy_retry_s=0.3)
     t1, t2 = r.add("d1"), r.add("d2")
     with connect(r.url) as ws:
         assert hello(ws, "d1", t1, "a")["type"] == "welcome"

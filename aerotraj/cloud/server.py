@@ -58,6 +58,7 @@ class ServiceConfig:
     max_open_sessions: int = 16  # sessions with a running pipeline, all drones together
     max_sessions_per_drone: int = 4
     max_lag_s: float = 1.0  # a session whose oldest unprocessed frame waited longer is behind
+    busy_retry_s: float = 5.0  # a drone refused as busy hellos again after this (each hello costs a token check)
     max_buffered_bytes_per_drone: int = 256 << 20  # frames in memory (waiting for a pipeline or a gap), a drone's sessions together
     max_buffered_bytes: int = 1 << 30  # ... all drones together
     auth_threads: int = 4  # scrypt checks at once (each ~0.1 s of one core)
@@ -277,10 +278,10 @@ class CloudService:
             return None
         if len(running) >= cfg.max_open_sessions:
             await self._refuse(ws, "busy", f"the service runs {len(running)} sessions (limit max_open_sessions = {cfg.max_open_sessions}); "
-                               "retry later", CLOSE_UNAVAILABLE, drone, retry_after_s=cfg.max_lag_s)
+                               "retry later", CLOSE_UNAVAILABLE, drone, retry_after_s=cfg.busy_retry_s)
             return None
         if (behind := self._behind()) is not None:
-            await self._refuse(ws, "busy", behind, CLOSE_UNAVAILABLE, drone, retry_after_s=cfg.max_lag_s)
+            await self._refuse(ws, "busy", behind, CLOSE_UNAVAILABLE, drone, retry_after_s=cfg.busy_retry_s)
             return None
         if record is None:
             kind, mission = msg.get("kind", "collection"), msg.get("mission", {})
