@@ -191,11 +191,11 @@ def alarms(stats: np.ndarray, rho: float, kappa: float | None) -> np.ndarray:
     return fire | (stats[:, 2] > kappa) if kappa is not None else fire
 
 
-VARIANTS = {
-    "enu rigid": dict(projection="enu", with_scale=False),
-    "enu rigid, 3D rmse": dict(projection="enu", with_scale=False, rmse_axes="xyz"),
+VARIANTS = {  # with the horizontal RMSE the alignment is in the horizontal plane, with the 3D one in 3D
+    "enu": dict(projection="enu", with_scale=False),
+    "enu, 3D rmse": dict(projection="enu", with_scale=False, rmse_axes="xyz"),
     "enu scaled": dict(projection="enu", with_scale=True),
-    "mercator rigid": dict(projection="mercator", with_scale=False),
+    "mercator": dict(projection="mercator", with_scale=False),
     "mercator scaled": dict(projection="mercator", with_scale=True),
     "mercator cos(lat)": dict(projection="mercator", with_scale=False, mercator_scale_correction=True),
 }

@@ -105,6 +105,7 @@ class DriftConfig(BaseModel):
     rho_m: float | None = Field(None, gt=0, description="segment RMSE above which drift is excessive; None: from `gps` at `false_alarm_rate`")
     rate_lag_s: float = Field(30.0, ge=0, description="the rate test compares the mean residual now with the one this long ago; 0: no rate test")
     rate_window_s: float = Field(5.0, gt=0, description="the rate test's window at either end")
+    rate_min_points: int = Field(3, ge=1, description="fixes in either window for a rate verdict (a stream of every 8th frame carries 1.25 fixes a second)")
     kappa_m: float | None = Field(None, gt=0, description="residual change above which drift is excessive; None: from `gps` at `false_alarm_rate`")
     false_alarm_rate: float = Field(0.01, gt=0, lt=1, description="share of clean flights of `flight_duration_s` that may alarm at least once (both tests together)")
     flight_duration_s: float = Field(1500.0, gt=0, description="the longest session the rate must hold over (the mission's battery)")
@@ -157,7 +158,7 @@ class DriftConfig(BaseModel):
             else:  # the thresholds are proportional to the horizontal sigmas: no new Monte Carlo
                 k = std_h / gps.std_h if gps.std_h > 0 else 1.0
         rho = self.rho_m if self.given("rho_m") else None
-        kappa = self.kappa_m if self.given("kappa_m") or self.rate_lag_s == 0 else None
+        kappa = self.kappa_m if self.given("kappa_m") and self.rate_lag_s > 0 else None
         if rho is None or kappa is None and self.rate_lag_s > 0:
             schedule = Schedule(self.segment_length_m / self.nominal_speed_m_s, self.check_period_s, self.flight_duration_s,
                                 self.min_segment_points, self.min_align_points, self.rmse_axes == "xyz", self.rate_lag_s, self.rate_window_s)
@@ -416,7 +417,7 @@ class DriftDetector:
         c = self.config
         t1 = ts[-1]
         a, b, d = np.searchsorted(ts, [t1 - c.rate_lag_s - c.rate_window_s, t1 - c.rate_lag_s, t1 - c.rate_window_s], side="right")
-        if b - a < c.min_segment_points or len(ts) - d < c.min_segment_points:
+        if b - a < c.rate_min_points or len(ts) - d < c.rate_min_points:
             return
         ref = res[a:b].mean(axis=0)
         report.rate_m = float(np.linalg.norm(res[d:].mean(axis=0) - ref))
