@@ -32,7 +32,7 @@ def demo_run(tmp_path_factory):
 @pytest.mark.slow
 def test_demo_on_one_building_writes_every_product(demo_run):
     out, report = demo_run
-    for name in ("report.json", "report.html", "model.laz", "model.ply"):
+    for name in ("report.json", "report.html", "model.laz", "model.ply", "buildings.city.json"):
         assert (out / name).exists(), name
     assert not (out / ".work").exists()
     assert MissionConfig.load(out / "config.json") == CONFIG  # the run says how it was made
@@ -61,6 +61,9 @@ def test_demo_on_one_building_writes_every_product(demo_run):
     assert any(p.endswith(".plan") for p in plans) and any(p.endswith(".waypoints") for p in plans)
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 5
+    # The LOD2 fitted to the model: its roof closer to the true roof (after the model's rigid fit) than the recon's was.
+    (lod2,) = saved["cityjson"]["buildings"]
+    assert lod2["truth"] == "pyramidal" and lod2["roof_shape_rms_m"] < lod2["recon_roof_shape_rms_m"] and "Building models" in html
 
 
 def test_bad_scene_file_is_refused_before_anything_is_written(tmp_path):
