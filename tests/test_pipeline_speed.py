@@ -30,7 +30,9 @@ def run(tmp_path_factory):
     from aerotraj.world.presets import scene_preset
 
     scene = scene_preset("demo-campus")
-    fl = fly(scene, standin_plan(scene), preset("ouster-os1-64"), seed=3, config=SimConfig(duration=30.0, nthreads=1))
+    # Instantaneous sweeps: the model's points are then the decoded ones exactly (rolling sweeps
+    # are deskewed on the way, tests/test_deskew.py).
+    fl = fly(scene, standin_plan(scene), preset("ouster-os1-64"), seed=3, config=SimConfig(duration=30.0, nthreads=1, sweep="instant"))
     msgs = flight_messages(fl, STRIDE)
     f = scene.frame
     pipe = ReconstructionPipeline(tmp_path_factory.mktemp("pipe"), {"origin": [f.lat0, f.lon0, f.alt0], "density": 7.5, "write_model": False})

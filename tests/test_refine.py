@@ -30,8 +30,9 @@ def keyframes():
     for _, f in flight.strided(5):
         p = f.pose_true[:3, 3]
         if last is None or np.linalg.norm(p - last) >= 2.0:
-            r = np.linalg.norm(f.points, axis=1)
-            cloud = sg.voxelgrid_sampling(f.points[(r > 1.0) & (r < 100.0)], 0.6).points()[:, :3]
+            pts = flight.true_points(f)  # deskewed as the odometry's keyframes are (here by the true motion)
+            r = np.linalg.norm(pts, axis=1)
+            cloud = sg.voxelgrid_sampling(pts[(r > 1.0) & (r < 100.0)], 0.6).points()[:, :3]
             out.append(Keyframe(f.t, f.pose_true.copy(), cloud.astype(np.float32)))
             last = p
     return out

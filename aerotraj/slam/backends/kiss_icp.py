@@ -24,8 +24,9 @@ class KissIcpPositioning(Positioning):
 
     def pose(self, frame: Frame) -> np.ndarray:
         pose = self.odometry.register_frame(frame)
-        if frame.point_time is not None:  # KISS-ICP deskewed it (aerotraj.slam.baselines)
+        if frame.point_time is not None:  # KISS-ICP deskewed it (aerotraj.slam.baselines), dropping what is out of its range
             frame.points, frame.point_time = self.odometry.last_points, None
+            frame.ring = frame.column = frame.intensity = None  # no longer one per point
         return pose
 
     @property
