@@ -193,6 +193,7 @@ class ReconPipeline:
         self._take_off_sigma: float | None = None  # the take-off heading's 1-sigma (rad), odometry placement
         self.gyro = PadGyroBias() if self.config.pad_gyro_calibration else None
         self._fed = False
+        self._last_position: tuple[float, np.ndarray] | None = None  # "true"/"gps": the last frame's (t, position)
 
     def pose(self, frame: Frame) -> np.ndarray | None:
         """World ENU <- sensor pose of a frame as `config.position` says; odometry sees every frame
@@ -245,10 +246,26 @@ class ReconPipeline:
         self.tree_patches += s.tree_patches
         return s
 
+    def _deskew_placed(self, frame: Frame, T: np.ndarray) -> None:
+        """A rolling sweep placed by "true" or "gps": its points moved to the stamp by the gyro
+        across the sweep and the velocity between the frames' positions (the odometry deskews its own)."""
+        last, self._last_position = self._last_position, (float(frame.t), T[:3, 3].copy())
+        if frame.point_time is None:
+            return
+        from aerotraj.slam.deskew import SweepState, deskew
+        from aerotraj.slam.odometry import GRAVITY
+
+        v = (T[:3, 3] - last[1]) / (frame.t - last[0]) if last is not None and 0 < frame.t - last[0] <= 2.0 else np.zeros(3)
+        R = T[:3, :3]
+        frame.points = deskew(frame.points, frame.point_time, frame.imu, frame.t, frame.mount[:3, :3], SweepState(R.T @ v, R.T @ GRAVITY))
+        frame.point_time = None
+
     def feed(self, frame: Frame, extract: bool = True) -> FrameSurfaces | None:
         """Place a frame and (when `extract`: frames on the recon lines) extract its rooftops.
         Transit frames (take-off, climb, turns) are fed with extract=False: odometry needs them."""
         T = self.pose(frame)
+        if T is not None and self.config.position != "odometry":
+            self._deskew_placed(frame, T)
         if not extract:
             return None
         if T is None:
