@@ -144,12 +144,17 @@ class Streamer:
         self._pace(frame)
         return size
 
+    def _wait_processed(self, seq: int) -> None:
+        """Until frame `seq` went through the cloud's pipeline (or was refused, so never will)."""
+        rejected = getattr(getattr(self.client, "stats", None), "rejected", {})
+        while self.client.processed_seq < seq and seq not in rejected:
+            if self.client.failure:
+                raise InputError("cloud", self.client.failure, "the service refused the drone")
+            time.sleep(0.002)
+
     def _pace(self, frame: Frame) -> None:
         if self.max_lag_frames is not None:
-            while self.last_seq - self.client.processed_seq > self.max_lag_frames:
-                if self.client.failure:
-                    raise InputError("cloud", self.client.failure, "the service refused the drone")
-                time.sleep(0.002)
+            self._wait_processed(self.last_seq - self.max_lag_frames)
         if self.realtime:
             if self._t_start is None:
                 self._t_start = time.monotonic() - frame.t
@@ -161,7 +166,7 @@ class Streamer:
                on_command: Callable[[dict], None] | None = None, on_frame: Callable[[Frame], None] | None = None) -> Streamed:
         """Send every (frame, SLAM session); commands go to `on_command` as they arrive; with
         `stop_on_return` a return_to_origin command ends the flight there."""
-        out = Streamed()
+        out, pending = Streamed(), []
         for frame, session in frames:
             size = self.send(frame, session)
             if size is not None:
@@ -170,11 +175,25 @@ class Streamer:
             out.skipped = self.skipped
             if on_frame is not None:
                 on_frame(frame)
-            for cmd in self.client.poll_commands():
-                if on_command is not None:
-                    on_command(cmd)
-                if cmd.get("cmd") == "return_to_origin" and out.command is None:
-                    out.command = cmd
+            pending = self._take_commands(pending + self.client.poll_commands(), out, on_command)
             if stop_on_return and out.command is not None:
                 break
+        else:
+            if self.max_lag_frames is not None:  # paced: every frame's result (and command) before the flight ends
+                self._wait_processed(self.last_seq)
+                pending = self._take_commands(pending + self.client.poll_commands(), out, on_command, every=True)
         return out
+
+    def _take_commands(self, pending: list[dict], out: Streamed, on_command, every: bool = False) -> list[dict]:
+        """Act on the commands that are due; the rest stay pending. Paced (`max_lag_frames`), a
+        command is due once the drone has sent `max_lag_frames` frames after the frame it came
+        with, whenever it arrived: the drone then turns at the same frame however loaded the
+        machine is (the cloud sends a frame's command before its "processed", which the pacing
+        waits for)."""
+        due = lambda c: every or self.max_lag_frames is None or c.get("seq", -1) <= self.last_seq - self.max_lag_frames  # noqa: E731
+        for cmd in [c for c in pending if due(c)]:
+            if on_command is not None:
+                on_command(cmd)
+            if cmd.get("cmd") == "return_to_origin" and out.command is None:
+                out.command = cmd
+        return [c for c in pending if not due(c)]

@@ -218,7 +218,10 @@ def test_cli_bad_lists_exit_2(tmp_path):
 
 
 @pytest.mark.slow
-def test_buildings_reconstructed_in_parallel_on_ray_match_the_sequential_mission(tmp_path):
+def test_buildings_reconstructed_in_parallel_on_ray_under_load_match_the_sequential_mission(tmp_path):
+    import subprocess
+    import sys
+
     import ray
 
     from aerotraj.mission import Mission, MissionConfig
@@ -230,9 +233,17 @@ def test_buildings_reconstructed_in_parallel_on_ray_match_the_sequential_mission
     runs = {}
     for w in (1, 2):
         m = Mission(scene, MissionConfig(frame_stride=16, recon=False, workers=w), tmp_path / f"w{w}", known_buildings=scene.buildings)
-        t0 = time.perf_counter()
-        result = m.run()
-        runs[w] = (result, time.perf_counter() - t0)
+        # The parallel run also shares the machine with a CPU hog (issue 24: results must not
+        # depend on the machine's load): the models must still be the same, point for point.
+        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if w == 2 else None
+        try:
+            t0 = time.perf_counter()
+            result = m.run()
+            runs[w] = (result, time.perf_counter() - t0)
+        finally:
+            if hog is not None:
+                hog.kill()
+                hog.wait()
     assert not ray.is_initialized()
     (seq, t_seq), (par, t_par) = runs[1], runs[2]
     assert [r.name for r in par.results] == ["west", "east"]

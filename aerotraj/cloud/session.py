@@ -231,6 +231,11 @@ class Session:
         for stage in ("decompression", "reconstruction"):
             if f"{stage}_ms" in result:
                 self.stats.add(stage, result[f"{stage}_ms"])
+        if result.get("command"):  # sent before the frame's "processed": a drone that has seen that has the command
+            cmd = {"type": "command", **result["command"], "seq": seq}
+            self.commands.append(cmd)
+            if self.connection is not None:
+                asyncio.ensure_future(self._send(protocol.pack(cmd)))
         if self.connection is not None:
             # Lets the drone see how far behind the cloud is (its flight loop paces on this); a
             # frame the pipeline could not use (an undecodable payload) is an error, not "processed".
@@ -239,11 +244,6 @@ class Session:
             else:
                 reply = {"type": "processed", "seq": seq, "lag": self.lag().to_wire()}
             asyncio.ensure_future(self._send(protocol.pack(reply)))
-        if result.get("command"):
-            cmd = {"type": "command", **result["command"], "seq": seq}
-            self.commands.append(cmd)
-            if self.connection is not None:
-                asyncio.ensure_future(self._send(protocol.pack(cmd)))
 
     async def _send(self, data: bytes) -> None:
         ws = self.connection
