@@ -25,6 +25,7 @@ place). What is caught, and how reliably:
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -36,6 +37,20 @@ MAX_AREA_RADIUS = 10_000.0  # m: one mission's input lies within this of its cen
 SWAPPED = "they look like [lat, lon]; GeoJSON positions are [lon, lat]: swap the two numbers"
 _RIGHT_TOL = 2.0  # degrees: a corner this close to 90 counts as a right angle
 _STRAIGHT = 170.0  # degrees: a vertex this close to straight is no corner
+
+
+_PER_THREAD = threading.local()
+
+
+def _ecef_transformer():
+    """WGS84 -> ECEF, one pyproj Transformer per thread: a Transformer is not safe to share
+    across threads (the service's threads and the tests' would otherwise use one)."""
+    t = getattr(_PER_THREAD, "to_ecef", None)
+    if t is None:
+        from pyproj import Transformer
+
+        t = _PER_THREAD.to_ecef = Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+    return t
 
 
 @dataclass(frozen=True)
@@ -95,11 +110,9 @@ class LocalFrame:
         """What run folders save (config.json) and `LocalFrame(**d)` reads back."""
         return {"lat0": self.lat0, "lon0": self.lon0, "alt0": self.alt0}
 
-    @cached_property
+    @property
     def _to_ecef(self):
-        from pyproj import Transformer
-
-        return Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
+        return _ecef_transformer()
 
     @cached_property
     def _rot(self) -> np.ndarray:

@@ -17,6 +17,27 @@ from aerotraj.plan.flightplan import FlightPlan
 from aerotraj.trajectory import Trajectory
 
 
+def _import_cjio_keeping_json_intact() -> None:
+    """cjio.cityjson replaces the json module's float encoder when imported (it rounds floats),
+    which would cut every GeoJSON, plan export and recording written after it in the same test
+    process to a few decimals. Import it once here and put the encoder back; test_cityjson reads
+    with cjio, nothing in aerotraj imports it."""
+    import json.encoder
+
+    saved = json.encoder.c_make_encoder
+    try:
+        import cjio.cityjson  # noqa: F401
+    except ImportError:
+        pass
+    finally:
+        json.encoder.c_make_encoder = saved
+        if hasattr(json.encoder, "float"):
+            del json.encoder.float  # cjio's FloatEncoder; the module's own float is the builtin
+
+
+_import_cjio_keeping_json_intact()
+
+
 @dataclass
 class SimulatedFlight:
     """Frames of a simulated flight plus what the estimators are judged against."""
