@@ -252,13 +252,10 @@ class ReconPipeline:
         last, self._last_position = self._last_position, (float(frame.t), T[:3, 3].copy())
         if frame.point_time is None:
             return
-        from aerotraj.slam.deskew import SweepState, deskew
-        from aerotraj.slam.odometry import GRAVITY
+        from aerotraj.slam.deskew import deskew_placed
 
         v = (T[:3, 3] - last[1]) / (frame.t - last[0]) if last is not None and 0 < frame.t - last[0] <= 2.0 else np.zeros(3)
-        R = T[:3, :3]
-        frame.points = deskew(frame.points, frame.point_time, frame.imu, frame.t, frame.mount[:3, :3], SweepState(R.T @ v, R.T @ GRAVITY))
-        frame.point_time = None
+        deskew_placed(frame, T, v, frame.imu)
 
     def feed(self, frame: Frame, extract: bool = True) -> FrameSurfaces | None:
         """Place a frame and (when `extract`: frames on the recon lines) extract its rooftops.

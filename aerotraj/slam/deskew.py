@@ -29,6 +29,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 
+GRAVITY = np.array([0.0, 0.0, -9.80665])  # m/s², world ENU
+
 # Motion nodes across a sweep: 3 ms apart over 100 ms, where linear interpolation of the rotation
 # is exact to 1e-6 rad at 1 rad/s.
 GRID_NODES = 33
@@ -141,3 +143,13 @@ def deskew(points: np.ndarray, point_time: np.ndarray, imu: np.ndarray, t_ref: f
     R, p = sweep_motion(grid, imu, t_ref, np.asarray(mount_R, float), state)
     table = np.hstack([R.reshape(-1, 9), p])  # (nodes, 12): row-major R, then p
     return _apply(points, tau, lo, (GRID_NODES - 1) / (hi - lo) if hi > lo else 0.0, table)
+
+
+def deskew_placed(frame, pose: np.ndarray, velocity: np.ndarray, imu: np.ndarray) -> None:
+    """Deskew `frame` in place for a backend that placed it at `pose` (world <- sensor at its stamp)
+    moving at `velocity` (world, m/s) with no IMU state of its own: biases taken as zero, the
+    rotation from the gyro in `imu` (none: no rotation). Its point times are cleared."""
+    R = np.asarray(pose, float)[:3, :3]
+    state = SweepState(R.T @ np.asarray(velocity, float), R.T @ GRAVITY)
+    frame.points = deskew(frame.points, frame.point_time, imu, float(frame.t), np.asarray(frame.mount, float)[:3, :3], state)
+    frame.point_time = None

@@ -48,11 +48,11 @@ from scipy.spatial.transform import Rotation
 
 from aerotraj.errors import InputError
 from aerotraj.frame import Frame
+from aerotraj.slam.deskew import GRAVITY
 from aerotraj.slam.refine import Keyframe
 from aerotraj.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
-GRAVITY = np.array([0.0, 0.0, -9.80665])
 
 
 class OdometryConfig(BaseModel):

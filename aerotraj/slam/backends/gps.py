@@ -45,13 +45,10 @@ class GpsPositioning(Positioning):
         if not self._fixes or frame.gps.t > self._fixes[-1][0]:
             self._fixes = (*self._fixes[-1:], (frame.gps.t, pose[:3, 3].copy()))
         if frame.point_time is not None:
-            from aerotraj.slam.deskew import SweepState, deskew
+            from aerotraj.slam.deskew import deskew_placed
 
             velocity = np.zeros(3)
             if len(self._fixes) == 2 and 0 < self._fixes[1][0] - self._fixes[0][0] <= 2 * FIX_MAX_AGE_S:
                 velocity = (self._fixes[1][1] - self._fixes[0][1]) / (self._fixes[1][0] - self._fixes[0][0])
-            R = pose[:3, :3]
-            state = SweepState(R.T @ velocity, R.T @ np.array([0.0, 0.0, -9.80665]))
-            frame.points = deskew(frame.points, frame.point_time, np.zeros((0, 7)), frame.t, np.eye(3), state)
-            frame.point_time = None
+            deskew_placed(frame, pose, velocity, np.zeros((0, 7)))  # the attitude is the mount's: nothing turns
         return pose
