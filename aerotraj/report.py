@@ -1,7 +1,8 @@
 """The mission's products: the merged model (LAZ with CRS, PLY; COPC when the config asks), each
 building's mesh (aerotraj.report_mesh), the plans in every export format,
 report.json with the figures per building and in total, and report.html, one self-contained page
-(pictures embedded as PNG data URIs) a person opens in a browser.
+(pictures embedded as PNG data URIs, the 3D view of aerotraj.report_view3d) a person opens in a
+browser, offline.
 
 Quality is measured as the paper defines it (aerotraj.model.metrics): accuracy = RMSE model ->
 truth, completeness = RMSE truth -> model, both inside each building's region (the truth holds
@@ -191,19 +192,20 @@ def _as_model(scene, truth_all: np.ndarray):
     return measure
 
 
-def _model_files(result, out: Path) -> dict:
-    """The merged model as out/model.laz, model.ply and (when the config asks) model.copc.laz: {product: file name}."""
+def _model_files(result, out: Path) -> tuple[dict, object]:
+    """The merged model as out/model.laz, model.ply and (when the config asks) model.copc.laz:
+    ({product: file name}, the model; None when the mission made none)."""
     from aerotraj.model.copc import write_copc
     from aerotraj.model.io import las_data, write_laz, write_ply
 
     model = merged_model(result)
     if model is None:
-        return {}
+        return {}, None
     files = {"model_laz": write_laz(out / "model.laz", model, result.frame).name,
              "model_ply": write_ply(out / "model.ply", model, color_by_height=True).name}
     if result.config.copc:
         files["model_copc"] = write_copc(out / "model.copc.laz", las_data(model, result.frame)).name
-    return files
+    return files, model
 
 
 def _export_plans(result, plans_dir: Path) -> None:
@@ -224,6 +226,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
     matplotlib.use("Agg")
     from aerotraj.report_lod2 import lod2_row
     from aerotraj.report_mesh import mesh_row
+    from aerotraj.report_view3d import mission_view3d
 
     out = Path(out)
     _export_plans(result, out / "plans")
@@ -232,7 +235,9 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
     truth_all = scene.truth_points(TRUTH_SPACING)
     buildings, crops = _building_rows(result, scene, recon_time / max(1, len(result.results)), rate, truth_all)
     tot_frames, tot_bytes = sum(r.frames for r in result.results), sum(r.bytes for r in result.results)
-    products = _model_files(result, out)
+    products, model = _model_files(result, out)
+    view3d = mission_view3d(result, scene, None if model is None else model.xyz)
+    del model  # the view keeps a sample; the whole model is not held through the meshes
     mesh = mesh_row(result, buildings, out, _as_model(scene, truth_all))
     products["meshes"] = mesh["folder"]
     cityjson = lod2_row(result, scene, buildings, out, model_points)
@@ -271,7 +276,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
         "products": products,
     }
     report["html"] = "report.html"
-    (out / "report.html").write_text(_html(result, scene, report, crops))
+    (out / "report.html").write_text(_html(result, scene, report, crops, view3d))
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=1, default=float))
     tmp.replace(out / "report.json")
@@ -384,7 +389,7 @@ def _model_pngs(result, crops: dict) -> list[str]:
     return rows
 
 
-def _html(result, scene, report, crops: dict) -> str:
+def _html(result, scene, report, crops: dict, view3d: str) -> str:
     from aerotraj.report_lod2 import lod2_table
     from aerotraj.report_mesh import mesh_table
 
@@ -418,6 +423,7 @@ Paper (AirSim, six buildings): accuracy 0.08-0.16 m, completeness 0.05-0.09 m; e
 {lod2_table(report['cityjson'])}
 {mesh_table(report['mesh'])}
 <h2>Area and flights</h2><img alt="area" src="{figs['area']}">
+{view3d}
 <h2>Drift detection</h2><img alt="drift" src="{figs['drift']}">
 <h2>Latency per stage</h2><img alt="latency" src="{figs['latency']}">
 <h2>Cloud lag</h2><p>How long the oldest frame each cloud session had logged waited for its pipeline, as each frame arrived.</p><img alt="cloud lag" src="{figs['lag']}">

@@ -69,3 +69,12 @@ def test_points_nearest_a_tree_are_not_counted_as_building():
     pts = np.array([[0.05, 0, 5], [-0.1, 2, 1], [4, 0, 8.1], [3.2, 0.5, 7.9], [1.2, 0, 8]])
     np.testing.assert_array_equal(nearest_surface_labels(pts, mesh), [WALL, WALL, TREE, TREE, WALL])
     np.testing.assert_array_equal(on_buildings(pts, mesh), [True, True, False, False, True])
+
+
+def test_surface_distance_is_to_the_triangles_not_their_corners():
+    from aerotraj.model.metrics import surface_distance
+    from aerotraj.world.mesh import WALL, SceneMesh
+
+    wall = SceneMesh([[0, -5, 0], [0, 5, 0], [0, 5, 10], [0, -5, 10]], [[0, 1, 2], [0, 2, 3]], [WALL] * 2)
+    pts = np.array([[0.3, 0, 5], [-2, 1, 1], [3, 0, 14], [0, 2, 2]])
+    np.testing.assert_allclose(surface_distance(pts, wall), [0.3, 2, 5, 0], atol=1e-5)

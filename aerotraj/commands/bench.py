@@ -20,6 +20,7 @@ BENCHMARKS: dict[str, str] = {
     "plan": "aerotraj.eval.bench_plan:run",
     "posegraph": "aerotraj.eval.bench_posegraph:run",
     "recon": "aerotraj.eval.bench_recon:run",
+    "report": "aerotraj.eval.bench_report:run",
     "sim": "aerotraj.eval.bench_sim:run",
     "service": "aerotraj.eval.bench_cloud:run",
     "slam": "aerotraj.eval.bench_odometry:run",

@@ -93,16 +93,32 @@ def building_region(points, buildings, margin: float = 2.0, ground_clearance: fl
     return keep
 
 
+def _raycasting(mesh):
+    """Open3D's raycasting scene of a SceneMesh (closest-point and distance queries)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    return scene
+
+
 def nearest_surface_labels(points, mesh) -> np.ndarray:
     """Label (aerotraj.world.mesh) of the scene surface nearest each point (Open3D's closest-point
     query on the scene mesh)."""
     import open3d as o3d
 
     pts = _points("points", points)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
-    ids = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))["primitive_ids"].numpy()
+    ids = _raycasting(mesh).compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))["primitive_ids"].numpy()
     return mesh.labels[ids.astype(np.int64)]
+
+
+def surface_distance(points, mesh) -> np.ndarray:
+    """Each point's distance (m) to the nearest surface of the mesh (point to triangle, not to
+    samples of it)."""
+    import open3d as o3d
+
+    pts = _points("points", points)
+    return _raycasting(mesh).compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy().astype(float)
 
 
 def on_buildings(points, mesh) -> np.ndarray:
