@@ -39,13 +39,15 @@ def lod2_row(result, scene, rows: list[dict], out: Path, points_of) -> dict:
             continue
         m = refine(first, pts)
         models.append(m)
-        out_rows.append({"name": m.name, "truth": row.get("truth"), **_distances(m, first, pts, scene, row),
+        out_rows.append({"name": m.name, "truth": row.get("truth"), **lod2_distances(m, first, pts, scene, row),
                          **{k: m.figures[k] for k in ("lod2FittedWalls", "lod2FittedRoofFaces")}})
     path = write_cityjson(Path(out) / "buildings.city.json", models, result.frame)
     return {"file": path.name, "goal_roof_rms_m": GOAL_ROOF_RMS_M, "buildings": out_rows}
 
 
-def _distances(m, first, pts, scene, row: dict) -> dict:
+def lod2_distances(m, first, pts, scene, row: dict) -> dict:
+    """The row's figures for the fitted LOD2 `m` (started from `first`) against the model points and, when `row`
+    names its true building (and the shape alignment), the true roofs."""
     from aerotraj.model.lod2 import moved_faces, rms, sample_faces, surface_distances
     from aerotraj.model.metrics import building_region
 

@@ -110,10 +110,11 @@ def test_equal_runs_share_one_case_across_tables():
     full = {r.case.key for t in select(plan_tables(False), None) for r in t.rows if r.case}  # a run's default tables
     # 6 buildings each add AeroTraj's first HEAD_S seconds, which the baselines are compared with, and an unrefined run (50);
     # the speed table 3 m/s and four runs without deskew, one of them the sweeps table's (+5); the sweeps table's
-    # not deskewed, instantaneous and true-pose runs of each building (+18, one shared with the speed table).
-    assert len(full) == 72
+    # not deskewed, instantaneous and true-pose runs of each building (+18, one shared with the speed table), and
+    # its 2 m/s runs (+5: large-rect's is the speed table's).
+    assert len(full) == 77
     quick = {r.case.key for t in select(list(tables.values()), None) for r in t.rows if r.case}
-    assert len(quick) == 25
+    assert len(quick) == 26  # gabled at 2 m/s: small-rect's is the speed table's
     not_deskewed = lambda t, label: next(r.case.key for r in tables[t].rows if r.label == label)  # noqa: E731
     assert not_deskewed("speed", "1 m/s, no deskew") == not_deskewed("sweeps", "small-rect not deskewed")
     # The baselines replay the first HEAD_S seconds in both modes; density is left out of --quick, and says so.

@@ -43,7 +43,7 @@ from typing import Callable, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from aerotraj.defaults import DEFAULT_STRIDE
-from aerotraj.eval.verdicts import (CEILING, DESKEWED, HEAD_ROW, HEAD_S, INSTANT, NO_DESKEW, NO_RECAL_ROW, RAW, UNREFINED_ROW, fmt,
+from aerotraj.eval.verdicts import (CEILING, DESKEWED, FAST, HEAD_ROW, HEAD_S, INSTANT, NO_DESKEW, NO_RECAL_ROW, RAW, UNREFINED_ROW, fmt,
                                     verdict_baselines, verdict_buildings, verdict_compression, verdict_density, verdict_distance,
                                     verdict_orientation, verdict_planner, verdict_recalibration, verdict_shapes, verdict_speed, verdict_sweeps)
 from aerotraj.errors import InputError
@@ -103,6 +103,7 @@ ACC, COMP, FLIGHT, RECAL, BW, SLAM = (("accuracy_m", "accuracy (m)"), ("complete
                                       ("flight_time_s", "flight (s)"), ("recalibrations", "recalibrations"),
                                       ("uplink_mbps", "uplink at 10 Hz (Mbps)"), ("slam_error_m", "SLAM error (m)"))
 SLAM_HEAD = ("slam_error_head_m", f"SLAM error, first {HEAD_S:g} s (m)")
+LOD2_ROOF = ("lod2_roof_shape_rms_m", "LOD2 roof to true roof, shape RMS (m)")
 
 
 # ------------------------------------------------------------------------------------ the plan
@@ -191,8 +192,8 @@ def plan_tables(quick: bool) -> list[Table]:
                          Row(f"{s:g} m/s, {NO_DESKEW}", mission("small-rect" if quick else "large-rect", speed=s, cloud=NOT_DESKEWED)))],
               verdict_speed),
         Table("sweeps", "Rolling sweeps: deskewed, not deskewed, instantaneous, and the true-pose ceiling", "issue 18 (no paper table)",
-              (SHAPE_ACC, SHAPE_COMP, ACC, COMP, SLAM), [r for b in buildings for r in (
-                  Row(f"{b} {DESKEWED}", mission(b)), Row(f"{b} {RAW}", mission(b, cloud=NOT_DESKEWED)),
+              (SHAPE_ACC, SHAPE_COMP, ACC, COMP, SLAM, LOD2_ROOF), [r for b in buildings for r in (
+                  Row(f"{b} {DESKEWED}", mission(b)), Row(f"{b} {FAST}", mission(b, speed=2.0)), Row(f"{b} {RAW}", mission(b, cloud=NOT_DESKEWED)),
                   Row(f"{b} {INSTANT}", mission(b, sweep="instant")),
                   Row(f"{b} {CEILING}", Case(method="true-pose", building=b, scale=scale, config=canonical(recalibrate=False))))],
               verdict_sweeps, "judged on the shape figures (after the rigid fit onto the truth), which leave out the take-off "

@@ -112,7 +112,26 @@ def run_mission(case: Case, work: Path, progress) -> dict:
             **{k: q[k] for k in ("shape_accuracy_m", "shape_completeness_m") if k in q}, "flight_time_s": round(r.flight_time_s, 1),
             "recalibrations": len(r.recalibrations), "drift_events": drift, "uplink_mbps": _uplink(r.frames, r.bytes, mission.spec.rate_hz),
             **_slam_errors(traj[:, 0], errors, whole=case.replay_s is None),
-            "frames_streamed": r.frames, "planned_length_m": round(r.plans[0].length, 1), "model_points": q.get("model_points", 0)}
+            "frames_streamed": r.frames, "planned_length_m": round(r.plans[0].length, 1), "model_points": q.get("model_points", 0),
+            **(_lod2_roof(scene, mission.buildings[0], truth_name, model, q.get("alignment")) if case.replay_s is None else {})}
+
+
+def _lod2_roof(scene, building, truth_name: str | None, model, alignment: dict | None) -> dict:
+    """The building's LOD2 solid fitted to the model (aerotraj.report_lod2, as the demo writes it):
+    its roofs' RMS distance to the true roofs, placed and after the model's rigid fit onto the truth."""
+    from aerotraj.errors import InputError
+    from aerotraj.model.lod2 import from_building
+    from aerotraj.model.lod2_fit import refine
+    from aerotraj.report_lod2 import lod2_distances
+
+    if model is None or not len(model):
+        return {}
+    try:
+        first = from_building(building, {"source": "given"})
+    except InputError as exc:
+        return {"lod2": f"not modelled: {exc}"}
+    d = lod2_distances(refine(first, model), first, model, scene, {"truth": truth_name, "alignment": alignment})
+    return {"lod2_roof_rms_m": d.get("roof_rms_m"), "lod2_roof_shape_rms_m": d.get("roof_shape_rms_m")}
 
 
 class TruePositioning:

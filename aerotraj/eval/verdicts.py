@@ -132,6 +132,7 @@ def verdict_best(res, labels, best: str, what: str, keys=QA):
 
 NO_DESKEW = "no deskew"
 DESKEWED, RAW, INSTANT, CEILING = "deskewed", "not deskewed", "instantaneous sweeps", "true poses (ceiling)"
+FAST = "deskewed, 2 m/s"  # the sweeps table's row at twice the speed
 
 
 def verdict_speed(res):
@@ -145,18 +146,24 @@ def verdict_speed(res):
 
 def verdict_sweeps(res):
     """Issue 18's goals on rolling sweeps, on the shape figures: deskewed within 25 % of the
-    true-pose ceiling and at most 0.05 / 0.04 m on every building, and better than not deskewed."""
+    true-pose ceiling and at most 0.05 / 0.04 m on every building (0.07 / 0.05 m at 2 m/s), and
+    better than not deskewed."""
     ceiling = {name: (a, c) for name, a, c in pairs(res, DESKEWED, CEILING, SHAPE)}
     if not ceiling:
         return "not run yet"
     raw = {name: r for name, _, r in pairs(res, DESKEWED, RAW, SHAPE)}
+    fast = {name: r for name, _, r in pairs(res, DESKEWED, FAST, SHAPE)}
     parts = []
     for name, (a, c) in ceiling.items():
         near = all(a[k] <= 1.25 * c[k] + 1e-9 for k in SHAPE)
         goal = a[SHAPE[0]] <= 0.05 and a[SHAPE[1]] <= 0.04
         gain = f", not deskewed {figures(raw[name], SHAPE)}" if name in raw else ""
+        at2 = ""
+        if name in fast:
+            ok2 = fast[name][SHAPE[0]] <= 0.07 and fast[name][SHAPE[1]] <= 0.05
+            at2 = f", at 2 m/s {figures(fast[name], SHAPE)} ({'meets' if ok2 else 'misses'} ≤ 0.07/0.05 m)"
         parts.append(f"{name} {figures(a, SHAPE)} vs ceiling {figures(c, SHAPE)}{gain} ({'within' if near else 'NOT within'} 25 %, "
-                     f"{'meets' if goal else 'misses'} ≤ 0.05/0.04 m)")
+                     f"{'meets' if goal else 'misses'} ≤ 0.05/0.04 m){at2}")
     ok = all("NOT" not in p and "misses" not in p for p in parts)
     return ("holds: " if ok else "does NOT hold on every building: ") + "; ".join(parts)
 

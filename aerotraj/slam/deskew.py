@@ -60,25 +60,39 @@ def _rates(imu: np.ndarray, times: np.ndarray, mount_R: np.ndarray, state: Sweep
     return omega, force
 
 
-def _integrate(nodes: np.ndarray, omega: np.ndarray, force: np.ndarray, state: SweepState):
+@numba.njit(cache=True, nogil=True)
+def _exp(w):  # pragma: no cover - compiled
+    """Rotation matrix of the rotation vector w (Rodrigues)."""
+    theta = np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / (theta * theta)) * (K @ K)
+
+
+@numba.njit(cache=True, nogil=True)
+def _integrate(nodes, omega, force, velocity, gravity):  # pragma: no cover - compiled
     """Rotation, velocity and position at each node, integrated outwards from the node at tau = 0
-    (nodes sorted, one of them 0): piecewise-constant rate and force between nodes."""
+    (nodes sorted, one of them 0): piecewise-constant rate and force between nodes. Compiled: a
+    Python loop over the sweep's IMU intervals cost as much as moving all of its points."""
     n = len(nodes)
     R = np.empty((n, 3, 3))
     v = np.empty((n, 3))
     p = np.empty((n, 3))
-    zero = int(np.flatnonzero(nodes == 0.0)[0])
-    R[zero], v[zero], p[zero] = np.eye(3), state.velocity, 0.0
+    zero = 0
+    while nodes[zero] != 0.0:
+        zero += 1
+    R[zero], v[zero], p[zero] = np.eye(3), velocity, 0.0
     for i in range(zero + 1, n):  # forwards over [nodes[i-1], nodes[i])
         dt = nodes[i] - nodes[i - 1]
-        a = R[i - 1] @ force[i - 1] + state.gravity
-        R[i] = R[i - 1] @ Rotation.from_rotvec(omega[i - 1] * dt).as_matrix()
+        a = R[i - 1] @ force[i - 1] + gravity
+        R[i] = R[i - 1] @ _exp(omega[i - 1] * dt)
         p[i] = p[i - 1] + v[i - 1] * dt + 0.5 * a * dt * dt
         v[i] = v[i - 1] + a * dt
     for i in range(zero - 1, -1, -1):  # backwards over [nodes[i], nodes[i+1])
         dt = nodes[i + 1] - nodes[i]
-        R[i] = R[i + 1] @ Rotation.from_rotvec(-omega[i] * dt).as_matrix()
-        a = R[i] @ force[i] + state.gravity
+        R[i] = R[i + 1] @ _exp(-omega[i] * dt)
+        a = R[i] @ force[i] + gravity
         v[i] = v[i + 1] - a * dt
         p[i] = p[i + 1] - v[i + 1] * dt + 0.5 * a * dt * dt
     return R, v, p
@@ -96,7 +110,8 @@ def sweep_motion(tau: np.ndarray, imu: np.ndarray, t_ref: float, mount_R: np.nda
     omega, force = _rates(imu, nodes + t_ref, mount_R, state)
     if len(nodes) == 1:
         return np.broadcast_to(np.eye(3), (len(tau), 3, 3)).copy(), np.zeros((len(tau), 3))
-    R, v, p = _integrate(nodes, omega, force, state)
+    R, v, p = _integrate(nodes, np.ascontiguousarray(omega, float), np.ascontiguousarray(force, float),
+                         np.asarray(state.velocity, float), np.asarray(state.gravity, float))
     # Each time from its node below (the last node: from the one before it, so tau == hi is exact).
     k = np.clip(np.searchsorted(nodes, tau, side="right") - 1, 0, len(nodes) - 2)
     dt = tau - nodes[k]
