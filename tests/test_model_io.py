@@ -122,6 +122,19 @@ def test_laz_round_trip_crs_and_millimetre_coordinates(tmp_path):
     assert np.abs(back.intensity - model.intensity).max() < 1e-4
 
 
+def test_products_get_the_mode_a_plain_open_gives_not_owner_only(tmp_path):
+    import os
+    import stat
+
+    model = model_near_origin()
+    umask = os.umask(0o022)
+    os.umask(umask)
+    plain = tmp_path / "plain"
+    plain.write_text("x")
+    for out in (write_laz(tmp_path / "model.laz", model, DEFAULT_ORIGIN), write_ply(tmp_path / "model.ply", model)):
+        assert stat.S_IMODE(out.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode) == 0o666 & ~umask
+
+
 def test_laz_user_epsg_and_colour(tmp_path):
     model = model_near_origin(500)
     out = write_laz(tmp_path / "m.laz", model, DEFAULT_ORIGIN, epsg=3857, color_by_height=True)

@@ -27,15 +27,19 @@ from aerotraj.geo import LocalFrame
 from aerotraj.model.assemble import PointModel
 
 _ORIGIN_VLR = ("aerotraj", 1)
+_UMASK = os.umask(0o022)  # read once, at import (setting it is process-wide: not from a thread)
+os.umask(_UMASK)
 _PLY_TYPES = {"f8": "double", "f4": "float", "u2": "ushort", "u1": "uchar", "i4": "int"}
 _PLY_DTYPES = {v: k for k, v in _PLY_TYPES.items()} | {"float64": "f8", "float32": "f4", "uint16": "u2", "uint8": "u1", "int32": "i4"}
 
 
 def _atomic(path, write) -> Path:
-    """Call write(tmp_path), then rename over `path`."""
+    """Call write(tmp_path), then rename over `path`. The file gets the mode a plain open() would
+    (0666 less the umask), not mkstemp's owner-only 0600, so others' tools can read the products."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_UMASK)
     os.close(fd)
     try:
         write(tmp)
