@@ -160,7 +160,7 @@ def _ring_lonlat(b, frame) -> np.ndarray:
 
 def test_osm_xml_and_overpass_geojson_read_the_same_buildings(block):
     xml, gj = block
-    a, b = read_buildings(xml), read_buildings(gj)
+    a, b = read_buildings(xml, each_part=True), read_buildings(gj, each_part=True)
     # One frame for both: at the buildings' centroid (the street and the shop node do not move it).
     assert a.frame == b.frame
     names = [x.name for x in a.buildings]
@@ -194,6 +194,14 @@ def test_osm_xml_and_overpass_geojson_read_the_same_buildings(block):
         assert "way/205: an outline of 2 building:parts (way/206, way/207), read in its place" in text
     assert any(w.startswith("relation/302: way/9999 not in the file") for w in a.warnings)
     assert "2 features without a building or building:part tag skipped" in b.warnings
+    # Read whole (the default), the outline's parts are one building named after it, in its place.
+    for whole in (read_buildings(xml), read_buildings(gj)):
+        names = [x.name for x in whole.buildings]
+        assert names == [{"podium": "Corner shop"}.get(x.name, x.name) for x in a.buildings if x.name != "tower"]
+        shop = whole.buildings[names.index("Corner shop")]
+        assert shop.osm_id == "way/205" and [p.osm_id for p in shop.parts] == ["way/206", "way/207"]
+        assert (shop.base, shop.top, shop.roof_shape, shop.part_of) == (0.0, 10.0, "flat", None)
+        assert shop.polygon.area == pytest.approx(fp["way/206"].polygon.area, rel=1e-9)
 
 
 def test_lengths_with_units_and_levels():
@@ -355,7 +363,7 @@ def test_osm_xml_structure_errors_and_skips(tmp_path):
     text = block_osm(ways).replace("<way id='208' visible='true'", "<way id='208' action='delete' visible='true'")
     got = read(text=text)
     assert "way/230: node/777 not in the file; skipped" in got.warnings
-    assert "chapel" not in [b.name for b in got.buildings] and len(got.buildings) == 7
+    assert "chapel" not in [b.name for b in got.buildings] and len(got.buildings) == 6  # the shop's two parts one building
     # Not OSM XML at all.
     for text, words in (("<gpx></gpx>", "root element is <gpx>"), ("<osm><node id='1'", "not valid OSM XML"),
                         ("<osm version='0.6'></osm>", "holds no building")):
@@ -422,6 +430,7 @@ def _sides_waypoints(folder):
 
 
 RINGS = {f"way/{w}": [WAYS[w][0]] for w in (201, 202, 203, 206, 207, 208, 209)} | {"relation/301": [[13, 14, 15, 16, 13], [17, 18, 19, 20, 17]]}
+WHOLE = {k: v for k, v in RINGS.items() if k not in ("way/206", "way/207")} | {"way/205": [WAYS[205][0]]}  # the shop's parts as one
 
 
 def test_plan_every_building_of_the_block(block, tmp_path, no_pictures):
@@ -433,8 +442,11 @@ def test_plan_every_building_of_the_block(block, tmp_path, no_pictures):
     assert r.exit_code == 0, r.output
     summary = json.loads((out / "summary.json").read_text())
     rows = {row["id"]: row for row in summary["buildings"]}
-    assert set(rows) == set(RINGS)
-    assert f"8 buildings -> {out} (summary.json)" in r.output and "tower (part of way/205)" in r.output
+    assert set(rows) == set(WHOLE)
+    assert f"7 buildings -> {out} (summary.json)" in r.output and "Corner shop (2 parts)" in r.output
+    # The corner shop is one flight around both parts: the stand-off from each, every exposed face covered.
+    assert [(p["id"], p["below_density"]) for p in rows["way/205"]["parts"]] == [("way/206", 0), ("way/207", 0)]
+    assert min(p["min_clearance_m"] for p in rows["way/205"]["parts"]) >= summary["planner"]["distance"] - summary["planner"]["margin"]
     distance, margin = summary["planner"]["distance"], summary["planner"]["margin"]
     for oid, row in rows.items():
         folder = out / row["folder"]
@@ -446,7 +458,7 @@ def test_plan_every_building_of_the_block(block, tmp_path, no_pictures):
         assert row["nearest_other"] not in (None, oid)  # every flight here comes near a neighbour, never "near" itself
         # The exported sides tour, in WGS84, against the walls exactly as the file draws them.
         tour, wps, _ = _sides_waypoints(folder)
-        rings = [_edge_samples(_lonlat(refs), step=0.2) for refs in RINGS[oid]]
+        rings = [_edge_samples(_lonlat(refs), step=0.2) for refs in WHOLE[oid]]
         outer = _distance_to_edges(tour[:, 0], tour[:, 1], rings[0])
         assert abs(outer.min() - distance) <= 1.0, (oid, outer.min())
         every = np.minimum.reduce([_distance_to_edges(tour[:, 0], tour[:, 1], s) for s in rings])
@@ -474,11 +486,16 @@ def test_plan_id_selects_buildings(block, tmp_path, no_pictures):
         assert r.output.startswith("Villa Dreissig: ") and not (out / "summary.json").exists()  # one building: the run folder is its plan
         plan = FlightPlan.load(out / "plan.json")
         assert plan.meta["building"] == "Villa Dreissig"
-    # The outline of parts stands for its parts; two ids plan two folders.
+    # The outline of parts is one building of its parts; with --each-part it stands for its parts, a flight each.
     out = tmp_path / "shop"
     r = run.invoke(app, ["plan", "--building", str(xml), "--id", "way/205", "--out", str(out)])
     assert r.exit_code == 0, r.output
-    assert [row["id"] for row in json.loads((out / "summary.json").read_text())["buildings"]] == ["way/206", "way/207"]
+    assert r.output.startswith("Corner shop: ") and "  part tower (way/207): 4-10 m, flat, 5 faces, clearance " in r.output
+    assert [p["name"] for p in FlightPlan.load(out / "plan.json").meta["parts"]] == ["podium", "tower"]
+    r = run.invoke(app, ["plan", "--building", str(xml), "--id", "way/205", "--each-part", "--out", str(tmp_path / "parts")])
+    assert r.exit_code == 0, r.output
+    rows = json.loads((tmp_path / "parts" / "summary.json").read_text())["buildings"]
+    assert [row["id"] for row in rows] == ["way/206", "way/207"] and "tower (part of way/205)" in r.output
     r = run.invoke(app, ["plan", "--building", str(gj), "--id", "Lindenweg 1", "--id", "relation/301", "--out", str(tmp_path / "two")])
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["relation-301", "summary.json", "way-201"]
@@ -496,27 +513,23 @@ def test_plan_id_selects_buildings(block, tmp_path, no_pictures):
 
 
 def test_demo_scene_takes_an_osm_file(block, tmp_path):
-    from aerotraj.commands.demo import _load_scene
-
-    xml, _ = block
-    # The tower stands on the podium (min_height 4 m): a scene does not model stacked parts yet.
-    with pytest.raises(InputError) as e:
-        _load_scene(str(xml), 0)
-    assert e.value.field == "way/207" and "stand on the ground only" in e.value.limit
-    ways = {k: v for k, v in WAYS.items() if k != 207}
-    path = tmp_path / "houses.osm"
-    path.write_text(block_osm(ways))
-    scene = _load_scene(str(path), 0)
-    got = read_buildings(path)
-    assert scene.frame == got.frame and scene.name == "houses" and len(scene.buildings) == 7
-    assert {b.osm_id for b in scene.buildings} == set(RINGS) - {"way/207"}
-    # Every wall stands on the ground, the take-off pad is clear of every building.
     import shapely
 
+    from aerotraj.commands.demo import _load_scene
+    from aerotraj.world.parts import PartedBuilding
+
+    xml, _ = block
+    scene = _load_scene(str(xml), 0)
+    got = read_buildings(xml)
+    assert scene.frame == got.frame and scene.name == "block" and len(scene.buildings) == 7
+    assert {b.osm_id for b in scene.buildings} == set(WHOLE)
+    # The tower stands on the podium (min_height 4 m): one building of two parts, on the podium's ground.
+    (shop,) = [b for b in scene.buildings if isinstance(b, PartedBuilding)]
+    assert [p.base for p in shop.parts] == [0.0, 4.0] and shop.base == 0.0
+    assert abs(float(scene.ground_height(*shop.polygon.representative_point().coords[0])) - shop.base) < 1e-9
+    # The take-off pad is clear of every building.
     walls = shapely.union_all([b.polygon for b in scene.buildings])
     assert walls.distance(shapely.Point(scene.origin[:2])) >= 20.0
-    r = CliRunner().invoke(app, ["demo", "--scene", str(xml), "--out", str(tmp_path / "demo")])
-    assert r.exit_code == 2 and r.output.startswith("error: way/207 = ") and "Traceback" not in r.output
 
 
 def test_simulate_flies_a_plan_of_one_house_in_the_osm_scene(tmp_path, no_pictures):

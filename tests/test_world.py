@@ -17,7 +17,7 @@ from aerotraj.world import (
 )
 from aerotraj.world.building import newell_normal
 from aerotraj.world.mesh import BUILDING_LABELS, FACADE_DETAIL, ROOF, ROOF_CLUTTER, TERRAIN, TREE, WALL
-from aerotraj.world.presets import rect, regular_polygon
+from aerotraj.world.presets import PARTED_PRESETS, rect, regular_polygon
 from aerotraj.world.scene import ORIGIN_CLEARANCE, TREE_CLEARANCE
 
 RECT = rect(50, 30)
@@ -32,7 +32,7 @@ def _tm(b: Building) -> trimesh.Trimesh:
 
 
 def _all_buildings():
-    out = [(n, building_preset(n)) for n in BUILDING_PRESETS]
+    out = [(n, building_preset(n)) for n in BUILDING_PRESETS if n not in PARTED_PRESETS]  # parts: tests/test_parts.py
     for fp_name, fp in (("rect", RECT), ("rotated", ROTATED), ("pentagon", PENTAGON), ("collinear", COLLINEAR)):
         for s in ROOF_SHAPES:
             out.append((f"{s}-{fp_name}", Building(s, fp, 10.0, s, 0.0 if s == "flat" else 6.0, base=2.0)))
@@ -132,7 +132,7 @@ def test_presets_named_and_sized():
         scene_preset("castle")
 
 
-@pytest.mark.parametrize("name", BUILDING_PRESETS + ("rotated-skillion",))
+@pytest.mark.parametrize("name", tuple(n for n in BUILDING_PRESETS if n not in PARTED_PRESETS) + ("rotated-skillion",))
 def test_geojson_round_trip(name, tmp_path):
     b = building_preset(name) if name in BUILDING_PRESETS else Building("r", ROTATED, 9.0, "skillion", 3.0, 2.5, base=1.5)
     fc = {"type": "FeatureCollection", "features": [b.to_geojson_feature(DEFAULT_ORIGIN)]}

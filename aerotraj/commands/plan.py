@@ -5,10 +5,12 @@ autopilot/GIS exports (the LiDAR mount set at each tour boundary by the `--mount
 aerotraj.plan.mount), config.json (with the mission frame and the mount) and plan.png. A GeoJSON
 or .osm input is planned in its own frame at its centroid, so the exports lie where the building is;
 a preset lives at the presets' origin. A file of several buildings (or several `--id`) plans each
-into its own subfolder (named by its OSM id, else its name) and writes summary.json beside them; a
-building:part is planned as a building of its own (`aerotraj.world.osm`), and each flight's
-clearance from the file's other buildings is in the summary, with a warning where it is below the
-stand-off less the margin.
+into its own subfolder (named by its OSM id, else its name) and writes summary.json beside them;
+an outline's building:parts are one building (`aerotraj.world.parts`), planned as one flight that
+covers every part's exposed faces and keeps the stand-off from all of them (`--each-part`: a flight
+per part), and each flight's clearance from the file's other buildings is in the summary, with a
+warning where it is below the stand-off less the margin. Every plan reports its clearance and the
+planner's coverage check (`aerotraj.plan.verify`), a building of parts per part.
 """
 
 from __future__ import annotations
@@ -30,15 +32,15 @@ def _is_file(spec: str) -> bool:
     return spec.lower().endswith((".geojson", ".json", ".osm")) or Path(spec).is_file()
 
 
-def _buildings(spec: str, ids: list[str] | None):
+def _buildings(spec: str, ids: list[str] | None, each_part: bool = False):
     """(buildings, frame, warnings): a preset at the presets' origin, or a GeoJSON / .osm file's
-    buildings (those `ids` name, else all) in the file's frame."""
+    buildings (those `ids` name, else all; `each_part`: an outline's parts each a building) in the file's frame."""
     from aerotraj.errors import require
 
     if _is_file(spec):
         from aerotraj.world.building import read_buildings
 
-        got = read_buildings(spec, select=ids or None)
+        got = read_buildings(spec, select=ids or None, each_part=each_part)
         return got.buildings, got.frame, got.warnings
     require(not ids, "id", ids, "selects buildings of a GeoJSON or .osm file; a preset is one building")
     from aerotraj.geo import DEFAULT_ORIGIN
@@ -126,6 +128,8 @@ def plan_cmd(
     servo_channel: Annotated[int | None, typer.Option(help="--mount servo: the servo output (default: AUX1, servo 9)")] = None,
     servo_pwm_vertical: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis vertical (sides)")] = None,
     servo_pwm_horizontal: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis horizontal (roof)")] = None,
+    each_part: Annotated[bool, typer.Option("--each-part", help="plan each building:part of an outline as a flight of its own "
+                                                                "(default: the outline's parts one building, one flight)")] = False,
     force: Annotated[bool, typer.Option("--force", help="plan a building past the planning-effort limits (aerotraj.limits: "
                                                         "MAX_TOUR_CELLS, MAX_FACE_CELLS): may take many minutes")] = False,
     out: Annotated[Path, typer.Option("--out", help="run folder")],
@@ -135,7 +139,7 @@ def plan_cmd(
     from aerotraj.plan.collection import PlannerConfig
     from aerotraj.plan.mount import MountConfig
 
-    targets, frame, warnings = _buildings(building, ids)
+    targets, frame, warnings = _buildings(building, ids, each_part)
     spec = preset(lidar)
     rec = recommended(lidar)  # the preset's pre-computed parameters (aerotraj sweep --write-preset)
     distance = rec.distance if distance is None else distance
@@ -149,19 +153,19 @@ def plan_cmd(
     if len(targets) == 1:
         _plan_building(targets[0], frame, spec, cfg, mount_cfg, out, {"building": building, **common}, warnings)
     else:
-        _plan_each(building, targets, frame, spec, cfg, mount_cfg, out, common, warnings)
+        _plan_each(building, targets, frame, spec, cfg, mount_cfg, out, common, warnings, each_part)
     for w in warnings:
         typer.echo(f"warning: {w}", err=True)
 
 
-def _plan_each(building: str, targets, frame, spec, cfg, mount_cfg, out: Path, common: dict, warnings: list) -> None:
+def _plan_each(building: str, targets, frame, spec, cfg, mount_cfg, out: Path, common: dict, warnings: list, each_part: bool) -> None:
     """Plan each of a file's buildings into its subfolder (each one's size checked before the first
     is planned) and write summary.json with each flight's clearance from the others."""
     from aerotraj.plan.effort import check_effort
 
     for b in targets:
         check_effort(b, spec, cfg)
-    others = _obstacles(building, frame, targets, warnings)
+    others = _obstacles(building, frame, targets, warnings, each_part)
     rows = []
     for b, folder in zip(targets, _folders(targets)):
         run = _plan_building(b, frame, spec, cfg, mount_cfg, out / folder, {"building": building, "id": b.osm_id, "name": b.name, **common},
@@ -171,10 +175,11 @@ def _plan_each(building: str, targets, frame, spec, cfg, mount_cfg, out: Path, c
         rows.append({"id": b.osm_id, "name": b.name, "folder": folder, "part_of": b.part_of, "top_m": round(b.top, 3),
                      "roof_shape": b.roof_shape, "length_m": round(m["length_m"], 1), "duration_s": round(m["duration_s"], 1),
                      "planning_s": round(m["planning_s"], 3), "min_clearance_m": round(m["min_clearance_m"], 3),
-                     "nearest_other": who or None, "clearance_from_others_m": None if who == "" else round(near, 3)})
+                     "nearest_other": who or None, "clearance_from_others_m": None if who == "" else round(near, 3),
+                     "coverage": m["coverage"], **({"parts": m["parts"]} if "parts" in m else {})})
         if who and near < cfg.distance - cfg.margin:
             warnings.append(f"{b.osm_id or b.name}: its flight passes {near:.1f} m from {who}, inside the stand-off ({cfg.distance:g} m "
-                            f"less the {cfg.margin:g} m margin): not safe to fly as planned; planning around neighbours is issue 23 item 2")
+                            f"less the {cfg.margin:g} m margin): not safe to fly as planned (neighbouring buildings are not planned around yet)")
     (out / "summary.json").write_text(json.dumps({"building": building, **common, "buildings": rows, "warnings": warnings}, indent=1))
     typer.echo(_summary_table(rows, out))
 
@@ -184,10 +189,10 @@ def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict, warnings
     over PROGRESS_CELLS shown before its route is solved; returns the run. A flight above
     LEGAL_CEILING adds a warning."""
     from aerotraj.limits import LEGAL_CEILING
-    from aerotraj.plan.clearance import min_clearance
     from aerotraj.plan.collection import run_collection
     from aerotraj.plan.export import export_all
     from aerotraj.plan.figures import plot_collection
+    from aerotraj.plan.verify import verify_plan
 
     def progress(surface: str, cells: int) -> None:
         if cells > PROGRESS_CELLS:
@@ -201,7 +206,7 @@ def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict, warnings
                         f"{LEGAL_CEILING:g} m ceiling of the EU open category (US Part 107: 400 ft, or 400 ft above a structure "
                         "within 400 ft of it): check the airspace rules and permits where it flies")
     out.mkdir(parents=True, exist_ok=True)
-    run.plan.meta["min_clearance_m"] = min_clearance(run.plan, b)
+    run.plan.meta.update(verify_plan(run.plan, b, spec, cfg.density))
     run.plan.save(out / "plan.json")
     export_all(run.plan, out, frame, mount=mount)
     (out / "config.json").write_text(json.dumps(config, indent=1))
@@ -209,17 +214,30 @@ def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict, warnings
     m = run.plan.meta
     typer.echo(f"{b.name}: {m['length_m']:.0f} m, {m['duration_s']:.0f} s at {cfg.speed:g} m/s, "
                f"{sum(t['cells'] for t in m['tours'].values())} cells, planned in {m['planning_s']:.2f} s -> {out}")
+    for row in m.get("parts", []):
+        who = f"{row['name']} ({row['id']})" if row["id"] else row["name"]
+        typer.echo(f"  part {who}: {row['base_m']:g}-{row['top_m']:g} m, {row['roof_shape']}, {row['faces']} faces, "
+                   f"clearance {row['min_clearance_m']:.1f} m, {_covered(row, cfg.density)}")
+    if m["coverage"]["below_density"]:
+        warnings.append(f"{b.osm_id or b.name}: {_covered(m['coverage'], cfg.density)} (the planner's density model, no occlusion)")
     return run
 
 
-def _obstacles(spec: str, frame, targets, warnings: list) -> list:
-    """Every building of the file, to measure each flight's clearance from the others; when some
-    other building's tags do not read (an --id run), the planned ones only."""
+def _covered(c: dict, density: float) -> str:
+    """A coverage row (`aerotraj.plan.verify`) in words: every 1 m² cell at the density, or how many are not."""
+    if c["below_density"] == 0:
+        return f"all {c['cells']} cells at >= {density:g} points/m² in one frame"
+    return f"{c['below_density']} of {c['cells']} cells below {density:g} points/m² (worst {c['min_density']:.2f})"
+
+
+def _obstacles(spec: str, frame, targets, warnings: list, each_part: bool) -> list:
+    """Every building of the file (read as the targets were), to measure each flight's clearance
+    from the others; when some other building's tags do not read (an --id run), the planned ones only."""
     from aerotraj.errors import InputError
     from aerotraj.world.building import read_buildings
 
     try:
-        return read_buildings(spec, frame).buildings
+        return read_buildings(spec, frame, each_part=each_part).buildings
     except InputError as e:
         warnings.append(f"clearance from the buildings not planned is not checked ({e})")
         return list(targets)
@@ -227,7 +245,7 @@ def _obstacles(spec: str, frame, targets, warnings: list) -> list:
 
 def _summary_table(rows: list[dict], out: Path) -> str:
     head = ("id", "name", "top m", "roof", "plan m", "flight s", "planned s", "clearance m", "from others m")
-    body = [(r["id"] or "-", r["name"] + (f" (part of {r['part_of']})" if r["part_of"] else ""), f"{r['top_m']:.1f}", r["roof_shape"],
+    body = [(r["id"] or "-", r["name"] + (f" (part of {r['part_of']})" if r["part_of"] else f" ({len(r['parts'])} parts)" if "parts" in r else ""), f"{r['top_m']:.1f}", r["roof_shape"],
              f"{r['length_m']:.0f}", f"{r['duration_s']:.0f}", f"{r['planning_s']:.2f}", f"{r['min_clearance_m']:.1f}",
              "-" if r["nearest_other"] is None else f"{r['clearance_from_others_m']:.1f} ({r['nearest_other']})") for r in rows]
     widths = [max(len(str(x)) for x in col) for col in zip(head, *body)]

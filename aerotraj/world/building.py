@@ -410,12 +410,13 @@ def read_geojson(path_or_dict, field: str = "path") -> dict:
     return data
 
 
-def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None) -> GeoBuildings:
+def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None, each_part: bool = False) -> GeoBuildings:
     """Buildings from a GeoJSON Feature or FeatureCollection (a dict, or a file as str or Path) or an
     .osm XML file, in `frame`, or when None in the file's own frame at its centroid. `select`: ids
     or names (`aerotraj.world.osm.select`); only those are read, so another building's bad tag does
-    not stop them. Outlines holding building:part ways are read as their parts."""
-    from aerotraj.world import osm
+    not stop them. Outlines holding building:part ways are read as their parts, together one
+    `aerotraj.world.parts.PartedBuilding` named after the outline (`each_part`: each its own building)."""
+    from aerotraj.world import osm, parts
 
     src = osm.read_source(path_or_dict)
     if frame is None:  # at the buildings' centroid (a street or a shop in the same file does not move it)
@@ -423,10 +424,9 @@ def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None) -
     warnings = list(src.warnings)
     if any(osm.is_part(f.tags) for f in src.features):
         warnings += osm.link_parts(src.features, _outer_rings(src.features, frame))
-    buildings = []
-    for f in osm.select(src.features, select):
-        buildings += buildings_from_feature(f.feature, frame, f.index, f.prefix, warnings, f.part_of)
-    return GeoBuildings(buildings, frame, warnings)
+    chosen = osm.select(src.features, select)
+    buildings = [b for f in chosen for b in buildings_from_feature(f.feature, frame, f.index, f.prefix, warnings, f.part_of)]
+    return GeoBuildings(buildings if each_part else parts.join_parts(buildings, src.features, chosen, warnings), frame, warnings)
 
 
 def _outer_rings(features, frame: LocalFrame) -> dict[int, np.ndarray]:

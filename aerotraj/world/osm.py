@@ -43,11 +43,12 @@ An object that refers to something the file does not hold (a relation whose memb
 outside the download) is skipped with a warning; a building way that is not closed, or rings that
 do not join, is an `InputError` naming it.
 
-**Parts**: a `building:part` is read as a building of its own, with its `min_height` / `height`.
+**Parts**: a `building:part` is read as a `Building` of its own, with its `min_height` / `height`.
 An outline (`building`) that contains parts is not a volume of its own in Simple 3D Buildings (its
-parts are), so its parts are read in its place, and selecting the outline selects its parts.
-Planning each part as its own flight is what `aerotraj plan` does until multi-part planning lands
-(issue 23, item 2); it reports each flight's clearance from the other buildings and parts.
+parts are), so its parts are read in its place, and selecting the outline selects its parts;
+`read_buildings` makes them one `aerotraj.world.parts.PartedBuilding` named after the outline
+(side by side or stacked, planned as one flight; `each_part=True`, `aerotraj plan --each-part`: each
+part a building and a flight of its own). A part that no outline holds is a building of its own.
 
 The XML is read by `aerotraj.world.osmxml`.
 """

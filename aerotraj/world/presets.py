@@ -17,6 +17,8 @@ eave height, roof height above the eave):
   t-gabled    32 x 26 T house, wings 10 wide, eave 6, roof 4 (a gable at each of the three wing ends)
   u-hipped    40 x 30 U block, wings 12 wide around a 16 x 18 yard open to the north, eave 12, roof 5
   courtyard-hipped  40 x 40 with a 16 x 16 central courtyard, eave 10, roof 4 (hipped all round it)
+  tower-on-podium   two parts (`aerotraj.world.parts`): a 30 x 20 podium, 8, flat, and on its roof a
+                    12 x 12 tower centred 6 m east and 2 m north of it, rising to 30 m, flat
 
 Scenes: every building name gives that building in textured surroundings (seed 0); `campus`
 puts l-shape (-135, 0), gabled (0, 0), hipped (120, 0) and pentagon (0, 130) >= 80 m
@@ -34,6 +36,7 @@ import numpy as np
 
 from aerotraj.errors import InputError
 from aerotraj.world.building import Building
+from aerotraj.world.parts import PartedBuilding
 from aerotraj.world.scene import Scene, make_scene
 
 
@@ -71,8 +74,11 @@ _BUILDINGS = {
     "u-hipped": lambda: Building("u-hipped", np.array([[-20, -15], [20, -15], [20, 15], [8, 15], [8, -3], [-8, -3], [-8, 15], [-20, 15]], float),
                                  12.0, "hipped", 5.0),
     "courtyard-hipped": lambda: Building("courtyard-hipped", rect(40, 40), 10.0, "hipped", 4.0, holes=(rect(16, 16)[::-1],)),
+    "tower-on-podium": lambda: PartedBuilding("tower-on-podium", (Building("podium", rect(30, 20), 8.0),
+                                                                  Building("tower", rect(12, 12, 6, 2), 22.0, base=8.0))),
 }
 PITCHED_SHAPE_PRESETS = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped")  # pitched roofs off convex footprints
+PARTED_PRESETS = ("tower-on-podium",)  # buildings of several parts (PartedBuilding)
 BUILDING_PRESETS = tuple(_BUILDINGS)
 
 
@@ -116,7 +122,7 @@ _SCENES["flat-wall"] = lambda: make_scene([Building("flat-wall", rect(200, 2), 4
 SCENE_PRESETS = tuple(_SCENES)
 
 
-def building_preset(name: str) -> Building:
+def building_preset(name: str) -> Building | PartedBuilding:
     if name not in _BUILDINGS:
         raise InputError("building", name, f"unknown building preset; one of {list(BUILDING_PRESETS)}")
     return _BUILDINGS[name]()

@@ -33,6 +33,7 @@ from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.world.building import Building, _plane_basis, faces_to_mesh, read_buildings
 from aerotraj.world.detail import Box, boxes_mesh, facade_boxes, roof_boxes
 from aerotraj.world.mesh import ROOF, TERRAIN, TREE, WALL, SceneMesh
+from aerotraj.world.parts import PartedBuilding
 
 MARGIN = 150.0  # terrain beyond the buildings' bounding box, metres
 TREE_CLEARANCE = 30.0  # crown edge to the nearest wall, metres
@@ -80,7 +81,7 @@ class Terrain:
 @dataclass
 class Scene:
     name: str
-    buildings: list[Building]
+    buildings: list  # Building or PartedBuilding
     origin: np.ndarray  # (3,) take-off / loop-closure point on the ground, clear of buildings and trees
     frame: LocalFrame = DEFAULT_ORIGIN
     seed: int = 0
@@ -114,8 +115,7 @@ class Scene:
             boxes = []
             if self.detail:
                 for i, b in enumerate(self.buildings):
-                    rng = np.random.default_rng([self.seed, 100 + i])
-                    boxes += facade_boxes(b, rng) + roof_boxes(b, rng)
+                    boxes += _detail(b, np.random.default_rng([self.seed, 100 + i]))
             self._cache["boxes"] = boxes
         return self._cache["boxes"]
 
@@ -130,7 +130,7 @@ class Scene:
         if "mesh" not in self._cache:
             parts = [self._terrain_mesh()]
             for b in self.buildings:
-                faces = b.faces()
+                faces = b.faces() + (b.undersides() if isinstance(b, PartedBuilding) else [])
                 parts.append(faces_to_mesh(faces, [ROOF if f.kind == "roof" else WALL for f in faces]))
             parts.append(boxes_mesh(self.boxes))
             parts.append(self._trees_mesh())
@@ -205,6 +205,22 @@ class Scene:
         return P[keep]
 
 
+def _detail(b, rng: np.random.Generator) -> list[Box]:
+    """Facade detail and roof clutter of a building; of a parted one, each part's, less the boxes
+    that reach into another part (the wall it shares, the podium's roof under its tower)."""
+    if not isinstance(b, PartedBuilding):
+        return facade_boxes(b, rng) + roof_boxes(b, rng)
+    out = []
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    for p in b.parts:
+        others = [q for q in b.parts if q is not p]
+        for bx in facade_boxes(p, rng) + roof_boxes(p, rng):
+            corners = bx.center + (signs * bx.half) @ bx.axes
+            if not any(q.contains(corners).any() for q in others):
+                out.append(bx)
+    return out
+
+
 def _sample_face(polygon: np.ndarray, holes, normal: np.ndarray, spacing: float) -> np.ndarray:
     """Grid samples (spacing apart, in the face's plane) inside a planar polygon."""
     import shapely
@@ -254,9 +270,10 @@ def make_scene(buildings, name: str = "", seed: int = 0, terrain: bool = True, t
     """A scene around `buildings`; the origin is a ground point >= 20 m from every wall."""
     import shapely
 
-    buildings = [buildings] if isinstance(buildings, Building) else list(buildings)
-    require(len(buildings) > 0 and all(isinstance(b, Building) for b in buildings), "buildings",
-            len(buildings), "needs at least one Building")
+    kinds = (Building, PartedBuilding)
+    buildings = [buildings] if isinstance(buildings, kinds) else list(buildings)
+    require(len(buildings) > 0 and all(isinstance(b, kinds) for b in buildings), "buildings",
+            len(buildings), "needs at least one Building or PartedBuilding")
     fp = np.vstack([b.footprint for b in buildings])
     (x0, y0), (x1, y1) = fp.min(axis=0), fp.max(axis=0)
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
@@ -279,15 +296,9 @@ def area_of_interest(buildings, pad: float = AREA_PAD):
 
 
 def scene_from_geojson(path, name: str = "", seed: int = 0, frame: LocalFrame | None = None) -> Scene:
-    """A scene around the buildings of a GeoJSON or .osm file (OSM tags), in the file's frame unless
-    `frame` (the frame a plan of them was made in) is given. A building:part that starts above the
-    ground (`min_height` > 0, on another part) is refused: a scene's terrain meets every building at
-    its `base`, so stacked parts need the multi-part world (issue 23, item 2)."""
+    """A scene around the buildings of a GeoJSON or .osm file (OSM tags; an outline's parts one
+    `PartedBuilding`), in the file's frame unless `frame` (the frame a plan of them was made in) is given."""
     from pathlib import Path
 
     buildings, frame = read_buildings(path, frame)
-    for b in buildings:
-        require(b.part_of is None or b.base <= 0, b.osm_id or b.name, f"building:part from {b.base:g} m (min_height)",
-                "a scene takes building parts that stand on the ground only (stacked parts are issue 23, item 2); "
-                "plan it with `aerotraj plan --building FILE --id ...` instead")
     return make_scene(buildings, name=name or Path(path).stem, seed=seed, frame=frame)

@@ -1,0 +1,173 @@
+"""Buildings of several parts (aerotraj.world.parts): the exposed surface, the scene around them, one
+collection flight that covers every part and keeps the stand-off from each, and an .osm outline with
+two building:part ways, written here, planned as one building by the real `aerotraj plan`."""
+
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from aerotraj.cli import app
+from aerotraj.errors import InputError
+from aerotraj.geo import DEFAULT_ORIGIN
+from aerotraj.lidar import preset
+from aerotraj.plan.clearance import face_plane, min_clearance
+from aerotraj.plan.collection import PlannerConfig, run_collection
+from aerotraj.plan.export import export_all
+from aerotraj.plan.verify import verify_plan
+from aerotraj.world.building import Building, read_buildings
+from aerotraj.world.parts import PartedBuilding
+from aerotraj.world.presets import building_preset, rect
+from aerotraj.world.scene import make_scene
+
+SPEC = preset("ouster-os1-64")
+
+
+def _nested() -> PartedBuilding:
+    """The preset's tower rising from the ground through the podium (a part overlapping another)."""
+    podium, tower = building_preset("tower-on-podium").parts
+    return PartedBuilding("nested", (podium, Building("tower", tower.footprint, tower.top)))
+
+
+CASES = {  # name: (building, its volume)
+    "tower-on-podium": (building_preset("tower-on-podium"), 30 * 20 * 8 + 12 * 12 * 22),
+    "nested": (_nested(), 30 * 20 * 8 + 12 * 12 * 22),
+    "gable-beside-tall": (PartedBuilding("g", (Building("a", rect(10, 10), 6.0, "gabled", 3.0, 0.0), Building("b", rect(10, 10, 10, 0), 12.0))),
+                          600 + 150 + 1200),
+    "tower-through-gable": (PartedBuilding("t", (Building("g", rect(20, 12), 6.0, "gabled", 4.0), Building("t", rect(4, 4), 20.0))),
+                            20 * 12 * 6 + 20 * 12 * 4 / 2 + 16 * 14 - 16 * 4 * (1 - 2 / 12)),
+}
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_exposed_surface_is_closed_and_holds_the_parts(name):
+    b, volume = CASES[name]
+    m = b.mesh()
+    tm = trimesh.Trimesh(m.vertices, m.triangles, process=False)
+    assert tm.is_watertight and tm.is_winding_consistent and tm.volume == pytest.approx(volume, rel=1e-9)
+    for f in b.faces():  # each face has air just outside it and a part just inside
+        o, B, n, poly = face_plane(f)
+        c = o + np.asarray(poly.representative_point().coords[0]) @ B
+        assert not b.contains(c + 0.05 * n, margin=0.0)[0] and b.contains(c - 0.05 * n, margin=0.0)[0], (name, f.kind)
+    assert sum(len(fs) for fs in b.part_faces()) == len(b.faces())
+
+
+def test_the_podium_roof_is_cut_by_the_tower_and_the_tower_wall_by_the_podium():
+    b = building_preset("tower-on-podium")
+    podium_faces, tower_faces = b.part_faces()
+    (roof,) = [f for f in podium_faces if f.kind == "roof"]
+    assert len(roof.holes) == 1 and np.allclose(sorted(map(tuple, roof.holes[0][:, :2])), sorted(map(tuple, b.parts[1].footprint)))
+    assert all(f.polygon[:, 2].min() == 8.0 for f in tower_faces if f.kind == "wall") and len(tower_faces) == 5
+    assert (b.base, b.top, b.roof_shape, len(b.faces())) == (0.0, 30.0, "flat", 10)
+    walls = [f for f in _nested().part_faces()[1] if f.kind == "wall"]
+    assert len(walls) == 4 and all(f.polygon[:, 2].min() == 8.0 for f in walls)  # below the podium's roof: inside it
+    with pytest.raises(InputError) as e:
+        PartedBuilding("apart", (Building("a", rect(10, 10), 5.0), Building("b", rect(10, 10, 30, 0), 5.0)))
+    assert e.value.field == "parts" and "must touch or overlap" in e.value.limit
+
+
+def test_the_scene_shows_only_the_exposed_surface():
+    import open3d as o3d
+    import shapely
+
+    b = _nested()
+    scene = make_scene([b], "nested", terrain=False, trees=False)
+    tower = b.parts[1].polygon
+    pts = scene.truth_points(1.0)
+    near = shapely.contains_xy(tower.buffer(0.4), pts[:, 0], pts[:, 1])
+    assert near.any() and not np.any(near & (pts[:, 2] < 8.0 - 1e-6))  # nothing of the tower inside the podium
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    assert not any(b.contains(bx.center + (corners * bx.half) @ bx.axes).any() for bx in scene.boxes)
+    # Rays: down onto the tower (its roof, or clutter on it), level into the podium and into the tower.
+    rc = o3d.t.geometry.RaycastingScene()
+    m = scene.mesh()
+    rc.add_triangles(o3d.core.Tensor(m.vertices.astype(np.float32)), o3d.core.Tensor(m.triangles.astype(np.uint32)))
+    rays = np.array([[6, 2, 100, 0, 0, -1], [-40, -5, 4, 1, 0, 0], [-40, 2, 20, 1, 0, 0]], np.float32)
+    t = rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    assert 100 - 30 - 2.5 <= t[0] <= 100 - 30 and 25 - 0.4 <= t[1] <= 25 and 40 - 0.4 <= t[2] <= 40
+
+
+def test_the_tower_on_podium_is_one_flight_covering_every_part(tmp_path):
+    b = building_preset("tower-on-podium")
+    cfg = PlannerConfig(margin=1.0)  # the issue's goal: never closer than the distance less 1 m
+    run = run_collection(b, SPEC, cfg)
+    plan = run.plan
+    assert [t.surface for t in plan.tours] == ["sides", "roof"] and plan.meta["planning_s"] < 3.0
+    got = verify_plan(plan, b, SPEC, cfg.density)
+    assert got["min_clearance_m"] >= cfg.distance - cfg.margin - 1e-6
+    assert got["coverage"]["below_density"] == 0 and got["coverage"]["cells"] > 2000
+    assert [p["name"] for p in got["parts"]] == ["podium", "tower"]
+    for p, part in zip(got["parts"], b.parts):
+        assert p["below_density"] == 0 and p["cells"] > 0
+        assert p["min_clearance_m"] >= cfg.distance - cfg.margin - 1e-3 and min_clearance(plan, part) == pytest.approx(p["min_clearance_m"], abs=1e-3)
+    # The roof tour scans both roofs, the sides tour both parts' walls; no cell is out of reach.
+    assert {len(g.charts) for g in run.graphs} == {8, 2} and not any(g.unreachable for g in run.graphs)
+    files = export_all(plan, tmp_path, DEFAULT_ORIGIN)
+    qgc = json.loads(files["qgc"].read_text())["mission"]["items"]
+    assert sum(i["command"] == 16 for i in qgc) == len(plan.waypoints)
+    ET.parse(files["kml"])
+    assert len(json.loads(files["geojson"].read_text())["features"]) >= 1
+
+
+def _osm(tmp_path):
+    """An .osm file as JOSM saves it: a `building` outline 30 x 20 m holding two `building:part`
+    ways, a podium (its outline's nodes) and a 12 x 12 m tower on it from 8 to 30 m."""
+    lat0, lon0 = 47.3769, 8.5417
+    per_m = (1 / 111_200.0, 1 / (111_320.0 * math.cos(math.radians(lat0))))
+    xy = {1: (-15, -10), 2: (15, -10), 3: (15, 10), 4: (-15, 10), 5: (0, -4), 6: (12, -4), 7: (12, 8), 8: (0, 8)}
+    nodes = "".join(f"  <node id='{k}' version='1' lat='{lat0 + y * per_m[0]:.9f}' lon='{lon0 + x * per_m[1]:.9f}' />\n" for k, (x, y) in xy.items())
+    tag = lambda tags: "".join(f"    <tag k='{k}' v='{v}' />\n" for k, v in tags.items())  # noqa: E731
+    way = lambda i, refs, tags: (f"  <way id='{i}' version='1'>\n" + "".join(f"    <nd ref='{r}' />\n" for r in refs)  # noqa: E731
+                                 + tag(tags) + "  </way>\n")
+    text = ("<?xml version='1.0' encoding='UTF-8'?>\n<osm version='0.6' generator='JOSM'>\n" + nodes
+            + way(10, [1, 2, 3, 4, 1], {"building": "office", "height": "30", "name": "Tower block"})
+            + way(11, [1, 2, 3, 4, 1], {"building:part": "yes", "height": "8", "name": "podium"})
+            + way(12, [5, 6, 7, 8, 5], {"building:part": "yes", "min_height": "8", "height": "30", "name": "tower"}) + "</osm>\n")
+    path = tmp_path / "tower.osm"
+    path.write_text(text)
+    return path
+
+
+def test_an_osm_outline_with_two_parts_plans_as_one_building(tmp_path, monkeypatch):
+    monkeypatch.setattr("aerotraj.plan.figures.plot_collection", lambda run, building, path: path.write_bytes(b""))
+    path = _osm(tmp_path)
+    (b,), frame = read_buildings(path)
+    assert isinstance(b, PartedBuilding) and (b.name, b.osm_id) == ("Tower block", "way/10")
+    assert [(p.osm_id, p.base, p.top) for p in b.parts] == [("way/11", 0.0, 8.0), ("way/12", 8.0, 30.0)]
+    out = tmp_path / "run"
+    r = CliRunner().invoke(app, ["plan", "--building", str(path), "--margin", "1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert r.output.startswith("Tower block: ") and "  part tower (way/12): 8-30 m, flat, 5 faces, clearance 19." in r.output
+    meta = json.loads((out / "plan.json").read_text())["meta"]
+    assert meta["building"] == "Tower block" and meta["coverage"]["below_density"] == 0 and meta["min_clearance_m"] >= 19.0
+    assert [(p["id"], p["below_density"]) for p in meta["parts"]] == [("way/11", 0), ("way/12", 0)]
+    assert "warning" not in r.output.replace("warning: way/10: an outline of 2 building:parts", "")
+    # Each part a flight of its own, as before multi-part planning: each says it passes through the other.
+    r = CliRunner().invoke(app, ["plan", "--building", str(path), "--each-part", "--out", str(tmp_path / "each")])
+    assert r.exit_code == 0, r.output
+    rows = json.loads((tmp_path / "each" / "summary.json").read_text())["buildings"]
+    assert [row["id"] for row in rows] == ["way/11", "way/12"] and all(row["clearance_from_others_m"] < 18.0 for row in rows)
+
+
+def test_geojson_round_trip_and_parts_that_do_not_touch(tmp_path):
+    b = building_preset("tower-on-podium")
+    path = tmp_path / "b.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": b.to_geojson_features(DEFAULT_ORIGIN)}))
+    (c,), _ = read_buildings(path, DEFAULT_ORIGIN)
+    assert isinstance(c, PartedBuilding) and c.name == b.name and [p.name for p in c.parts] == ["podium", "tower"]
+    for p, q in zip(b.parts, c.parts):
+        assert np.allclose(p.footprint, q.footprint, atol=1e-6) and (q.base, q.top) == pytest.approx((p.base, p.top), abs=1e-6)
+    # An outline whose parts fall apart: a building per group, and a warning.
+    apart = {"type": "FeatureCollection", "features": [
+        Building("outline", rect(40, 10), 5.0).to_geojson_feature(DEFAULT_ORIGIN),
+        Building("west", rect(10, 10, -15, 0), 5.0, part_of="").to_geojson_feature(DEFAULT_ORIGIN),
+        Building("east", rect(10, 10, 15, 0), 7.0, part_of="").to_geojson_feature(DEFAULT_ORIGIN)]}
+    got = read_buildings(apart, DEFAULT_ORIGIN)
+    assert [x.name for x in got.buildings] == ["outline #1", "outline #2"]
+    assert any("its parts' footprints make 2 separate groups" in w for w in got.warnings)
