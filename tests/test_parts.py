@@ -171,3 +171,55 @@ def test_geojson_round_trip_and_parts_that_do_not_touch(tmp_path):
     got = read_buildings(apart, DEFAULT_ORIGIN)
     assert [x.name for x in got.buildings] == ["outline #1", "outline #2"]
     assert any("its parts' footprints make 2 separate groups" in w for w in got.warnings)
+
+
+def _turned(b: PartedBuilding, angle: float, dx: float, dy: float) -> PartedBuilding:
+    R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    return PartedBuilding(b.name, tuple(Building(p.name, p.footprint @ R.T + [dx, dy], p.height, p.roof_shape, p.roof_height,
+                                                 None if p.ridge_direction is None else p.ridge_direction + angle, p.base)
+                                        for p in b.parts))
+
+
+def test_recon_finds_a_tiered_roof_as_its_parts(tmp_path):
+    """A stitched cloud seen from above (recon_cloud): the tower on its podium, turned off the recon
+    grid, is found as two parts, the tower standing on the podium; a tall block beside a low gabled
+    house as two parts side by side; each part's height within 0.2 m and outline within 0.3 m."""
+    from aerotraj.eval.bench_recon import synthetic_cloud
+    from aerotraj.recon.metrics import boundary_scores
+    from aerotraj.recon.pipeline import recon_cloud, write_geojson
+
+    tower = _turned(building_preset("tower-on-podium"), 0.7, 0.21, -0.4)
+    beside = CASES["gable-beside-tall"][0]
+    for truth, bases in ((tower, [0.0, 8.0]), (beside, [0.0, 0.0])):
+        res = recon_cloud(synthetic_cloud([truth], seed=1))
+        (found,) = res.buildings
+        assert isinstance(found, PartedBuilding) and len(found.parts) == 2, found
+        for p, t, base in zip(found.parts, truth.parts, bases):
+            s = boundary_scores([p.polygon], [t.polygon])
+            assert s["accuracy"] <= 0.3 and s["completeness"] <= 0.3, (truth.name, p.name, s)
+            assert abs(p.base - base) <= 0.2 and abs(p.top - t.top) <= 0.2 and p.roof_shape == t.roof_shape, (truth.name, p)
+    path = write_geojson(res, tmp_path / "buildings.geojson", DEFAULT_ORIGIN)
+    (back,), _ = read_buildings(path, DEFAULT_ORIGIN)
+    assert isinstance(back, PartedBuilding) and [p.top for p in back.parts] == pytest.approx([p.top for p in found.parts], abs=1e-6)
+
+
+@pytest.mark.slow
+def test_recon_flight_over_the_tower_on_podium():
+    """The paper's recon flight over the preset scene (every 10th frame, true poses): two parts, the
+    tower on the podium, heights within 0.2 m; the tower's outline within 0.3 m, the podium's within
+    0.5 m (the strip of podium roof behind the tower is not seen from the flight line)."""
+    from conftest import recon_flight
+
+    from aerotraj.recon.metrics import boundary_scores
+    from aerotraj.recon.pipeline import ReconConfig
+    from aerotraj.world.presets import scene_preset
+
+    scene = scene_preset("tower-on-podium")
+    (truth,) = scene.buildings
+    res, _ = recon_flight(scene, every=10, config=ReconConfig(position="true"))
+    (found,) = res.buildings
+    assert isinstance(found, PartedBuilding) and len(found.parts) == 2
+    for p, t, limit in zip(found.parts, truth.parts, (0.5, 0.3)):
+        s = boundary_scores([p.polygon], [t.polygon])
+        assert s["accuracy"] <= limit and s["completeness"] <= limit, (p.name, s)
+        assert abs(p.base - t.base) <= 0.2 and abs(p.top - t.top) <= 0.2, p

@@ -65,9 +65,11 @@ def example_trees():
 
 
 def match(found, truth) -> list[dict]:
-    """Per true building: the found building overlapping it most, with boundary and eave scores."""
+    """Per true building: the found building overlapping it most, with boundary and eave scores;
+    buildings of parts (a tiered roof) are matched part by part."""
     from aerotraj.recon.metrics import boundary_scores
 
+    found, truth = ([p for b in bs for p in getattr(b, "parts", [b])] for bs in (found, truth))
     out = []
     for t in truth:
         best = max(found, key=lambda f: f.polygon.intersection(t.polygon).area, default=None)
@@ -157,7 +159,7 @@ def score(result, truth) -> dict:
     s = boundary_scores([b.polygon for b in result.buildings], [b.polygon for b in truth])
     phantom = sum(1 for f in result.buildings if all(f.polygon.intersection(t.polygon).area <= 0 for t in truth))
     return {
-        "found": f"{sum(m['found'] for m in per)}/{len(truth)}",
+        "found": f"{sum(m['found'] for m in per)}/{len(per)}",
         "phantom": phantom,
         **{k: round(v, 3) for k, v in s.items()},
         "ms_per_frame": round(result.ms_per_frame, 1),

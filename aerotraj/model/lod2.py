@@ -94,6 +94,7 @@ class Lod2:
 
 def from_building(b: Building, figures: dict | None = None) -> Lod2:
     """The LOD2 solid of a `Building` (the same faces as `Building.faces()` and its bottom)."""
+    require(not hasattr(b, "parts"), "building", b.name, "a building of parts has no one LOD2 solid: take each of its parts'")
     return Lod2(b.name, b.footprint, b.holes, b.base, b.planes, b.roof_shape, dict(figures or {}))
 
 

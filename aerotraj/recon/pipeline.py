@@ -43,9 +43,10 @@ import numpy as np
 from aerotraj.errors import require
 from aerotraj.frame import Frame
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
-from aerotraj.recon.boundary import GridTally, RoofCluster, cluster_roofs, drop_around, ground_height_near, regularize, roof_cells
+from aerotraj.recon.boundary import GridTally, RoofCluster, cluster_roofs, drop_around, ground_height_near, roof_cells
 from aerotraj.recon.roof import RoofConfig, RoofEstimate, estimate_roof
 from aerotraj.recon.surfaces import FrameSurfaces, SurfaceConfig, extract_surfaces
+from aerotraj.recon.tiers import TierConfig, building_of, parted_building
 
 EMPTY_MESSAGE = "no building found in the area"
 POSITIONS = ("odometry", "gps", "true")
@@ -55,6 +56,7 @@ POSITIONS = ("odometry", "gps", "true")
 class ReconConfig:
     surfaces: SurfaceConfig = field(default_factory=SurfaceConfig)
     roof: RoofConfig = field(default_factory=RoofConfig)
+    tiers: TierConfig = field(default_factory=TierConfig)  # tiered roofs: a building of parts (recon.tiers)
     vote: float = 0.5  # share of the frames seeing a cell that must call it roof
     min_seen: int = 2  # frames that must have seen a cell before it can vote
     alpha_edge: float = 1.6  # m, alpha-shape edge limit (about three cells)
@@ -85,7 +87,7 @@ class ReconConfig:
 
 @dataclass
 class ReconResult:
-    buildings: list  # aerotraj.world.building.Building
+    buildings: list  # aerotraj.world.building.Building, or PartedBuilding for a tiered roof
     clusters: list[RoofCluster]
     roofs: list[RoofEstimate]
     frames: int
@@ -271,8 +273,6 @@ class ReconPipeline:
         return self.feed_points(frame.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3], T[:3, 3])
 
     def result(self) -> ReconResult:
-        from aerotraj.world.building import Building
-
         cfg = self.config
         keys, rows = roof_cells(self.tally, cfg.min_seen, cfg.vote)
         clusters = cluster_roofs(keys, rows, self.tally.cell, cfg.alpha_edge, cfg.min_building_area, cfg.min_hole, cfg.boundary_grow)
@@ -290,19 +290,12 @@ class ReconPipeline:
             stands = near is None or np.median(c.z[h]) - base >= cfg.min_building_height
             if est.eave < cfg.min_building_height or not stands or drop_around(self.tally, c.polygon, est.eave + offset) < cfg.min_drop_share:
                 continue
-            # Pitched roofs: the cells' convex hull. Their outline does not run inside the walls the
-            # way a flat roof's does (regularized and moved out, they came further from the truth on
-            # the bench's pitched-roof flights: docs/measurements.md, "Recon").
-            poly = regularize(c.polygon, self.tally.cell) if est.shape == "flat" else c.polygon.convex_hull
-            fp = np.asarray(poly.exterior.coords)[:-1]
-            holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors) if est.shape == "flat" else ()
-            ridge = est.ridge_direction
-            roof_h = est.roof_height if est.shape != "flat" else 0.0
-            if est.shape != "flat" and roof_h <= 0:
+            name = f"recon-{len(buildings) + 1}"
+            b = parted_building(name, c, c.height - offset, base, self.tally.cell, cfg)
+            b = b or building_of(name, c.polygon, est, base, self.tally.cell)
+            if b is None:
                 continue
-            buildings.append(
-                Building(f"recon-{len(buildings) + 1}", fp, est.eave, est.shape, roof_h, ridge, base, holes)
-            )
+            buildings.append(b)
             kept.append(c)
             roofs.append(est)
         buildings, heading = self._turned_by_gps_heading(buildings)
@@ -325,11 +318,15 @@ class ReconPipeline:
         if fix is None:
             return buildings, None
         pad, yaw = self._pad, fix.correction
-        turned = [replace(b, footprint=turn_points(np.column_stack([b.footprint, np.zeros(len(b.footprint))]), pad, yaw)[:, :2],
-                          holes=tuple(turn_points(np.column_stack([h, np.zeros(len(h))]), pad, yaw)[:, :2] for h in b.holes),
-                          ridge_direction=None if b.ridge_direction is None else b.ridge_direction + yaw)
-                  for b in buildings]
-        return turned, fix.to_dict()
+
+        def turn(b):
+            if hasattr(b, "parts"):
+                return replace(b, parts=tuple(map(turn, b.parts)))
+            return replace(b, footprint=turn_points(np.column_stack([b.footprint, np.zeros(len(b.footprint))]), pad, yaw)[:, :2],
+                           holes=tuple(turn_points(np.column_stack([h, np.zeros(len(h))]), pad, yaw)[:, :2] for h in b.holes),
+                           ridge_direction=None if b.ridge_direction is None else b.ridge_direction + yaw)
+
+        return [turn(b) for b in buildings], fix.to_dict()
 
 
 def subsample(frames, every: int):
@@ -382,7 +379,7 @@ def write_geojson(result: ReconResult, path, frame: LocalFrame) -> Path:
     fc = {
         "type": "FeatureCollection",
         "properties": {"message": result.message, "frames": result.frames},
-        "features": [b.to_geojson_feature(frame) for b in result.buildings],
+        "features": [f for b in result.buildings for f in (b.to_geojson_features(frame) if hasattr(b, "parts") else [b.to_geojson_feature(frame)])],
     }
     path.write_text(json.dumps(fc, indent=1))
     return path

@@ -261,6 +261,17 @@ class PartedBuilding:
         faces = [f for _, f in self._surface]
         return faces_to_mesh(faces, [ROOF if f.kind == "roof" else WALL for f in faces])
 
+    def roof_z(self, x, y) -> np.ndarray:
+        """Height of the building's top surface above (x, y): the highest part's roof there (-inf off every part)."""
+        import shapely
+
+        x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        z = np.full(x.shape, -np.inf)
+        for p in self.parts:
+            on = shapely.intersects_xy(p.polygon, x, y)
+            z[on] = np.maximum(z[on], p.roof_z(x[on], y[on]))
+        return z
+
     def contains(self, points: np.ndarray, margin: float = 1e-6) -> np.ndarray:
         """Points strictly inside a part (deeper than `margin`)."""
         pts = np.asarray(points, float).reshape(-1, 3)
