@@ -175,7 +175,8 @@ def _building_rows(result, scene, recon_share: float, rate: float, truth_all: np
         mbps = r.bytes * 8 / max(r.frames, 1) * rate / 1e6
         rows.append({"name": r.name, "truth": truth, **quality(crops[r.name]), **shape_quality(scene, truth, model, truth_all),
                      "flight_time_s": round(r.flight_time_s + recon_share, 1),
-                     "collection_time_s": round(r.flight_time_s, 1), "recalibrations": len(r.recalibrations),
+                     "collection_time_s": round(r.flight_time_s, 1), "model_ready_s": r.summary.get("model_ready_s"),
+                     "recalibrations": len(r.recalibrations),
                      "recalibration_events": r.recalibrations, "uplink_mbps": round(mbps, 3),
                      "bits_per_frame": round(r.bytes * 8 / max(r.frames, 1)),
                      "latency_ms": _latency([r]), "planned_length_m": round(r.plans[0].length, 1),
@@ -219,6 +220,31 @@ def _export_plans(result, plans_dir: Path) -> None:
             export_all(p, plans_dir, result.frame, stem=f"building-{k}-{j}-{p.meta.get('kind', 'flight')}")
 
 
+def _totals(result, buildings: list[dict], recon_time: float, rate: float, wall_s: float) -> dict:
+    """The report's `total` row: the buildings' figures together, the flight, the link, the wall time."""
+    def mean(key):
+        v = [b[key] for b in buildings if b.get(key) is not None]
+        return round(float(np.mean(v)), 4) if v else None
+
+    accs, comps = ([b[k] for b in buildings if b[k] is not None] for k in ("accuracy_m", "completeness_m"))
+    tot_frames, tot_bytes = sum(r.frames for r in result.results), sum(r.bytes for r in result.results)
+    return {
+        "accuracy_m": mean("accuracy_m"),
+        "completeness_m": mean("completeness_m"),
+        "shape_accuracy_m": mean("shape_accuracy_m"),
+        "shape_completeness_m": mean("shape_completeness_m"),
+        "worst_accuracy_m": max(accs) if accs else None,
+        "worst_completeness_m": max(comps) if comps else None,
+        "flight_time_s": round(sum(s.t1 - s.t0 for s in result.segments), 1),
+        "recalibrations": sum(b["recalibrations"] for b in buildings),
+        "uplink_mbps": round(tot_bytes * 8 / max(tot_frames, 1) * rate / 1e6, 3),
+        "uplink_mbps_at_lidar_rate": round(tot_bytes * 8 / max(tot_frames, 1) * result.spec.rate_hz / 1e6, 3),
+        "streamed_rate_hz": rate,
+        "latency_ms": _latency(result.results),
+        "wall_time_s": round(wall_s, 1),
+    }
+
+
 def write_products(result, scene, out: Path, wall_s: float) -> dict:
     """The products of a MissionResult, measured against `scene`'s truth (the evaluator's)."""
     import matplotlib
@@ -234,7 +260,6 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
     rate = result.spec.rate_hz / result.config.frame_stride
     truth_all = scene.truth_points(TRUTH_SPACING)
     buildings, crops = _building_rows(result, scene, recon_time / max(1, len(result.results)), rate, truth_all)
-    tot_frames, tot_bytes = sum(r.frames for r in result.results), sum(r.bytes for r in result.results)
     products, model = _model_files(result, out)
     view3d = mission_view3d(result, scene, None if model is None else model.xyz)
     del model  # the view keeps a sample; the whole model is not held through the meshes
@@ -242,11 +267,6 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
     products["meshes"] = mesh["folder"]
     cityjson = lod2_row(result, scene, buildings, out, model_points)
     products["cityjson"] = cityjson["file"]
-    def mean(key):
-        v = [b[key] for b in buildings if b.get(key) is not None]
-        return round(float(np.mean(v)), 4) if v else None
-
-    accs, comps = ([b[k] for b in buildings if b[k] is not None] for k in ("accuracy_m", "completeness_m"))
     report = {
         "scene": scene.name,
         "config": json.loads(result.config.model_dump_json()),
@@ -254,21 +274,7 @@ def write_products(result, scene, out: Path, wall_s: float) -> dict:
         "buildings": buildings,
         "recon": {"flight_time_s": round(recon_time, 1), **{k: v for k, v in (result.recon_summary or {}).items() if k not in ("latency_samples_ms", "lag_samples")},
                   "boundaries": _boundaries(result, scene), "true_buildings": len(scene.buildings)},
-        "total": {
-            "accuracy_m": mean("accuracy_m"),
-            "completeness_m": mean("completeness_m"),
-            "shape_accuracy_m": mean("shape_accuracy_m"),
-            "shape_completeness_m": mean("shape_completeness_m"),
-            "worst_accuracy_m": max(accs) if accs else None,
-            "worst_completeness_m": max(comps) if comps else None,
-            "flight_time_s": round(sum(s.t1 - s.t0 for s in result.segments), 1),
-            "recalibrations": sum(b["recalibrations"] for b in buildings),
-            "uplink_mbps": round(tot_bytes * 8 / max(tot_frames, 1) * rate / 1e6, 3),
-            "uplink_mbps_at_lidar_rate": round(tot_bytes * 8 / max(tot_frames, 1) * result.spec.rate_hz / 1e6, 3),
-            "streamed_rate_hz": rate,
-            "latency_ms": _latency(result.results),
-            "wall_time_s": round(wall_s, 1),
-        },
+        "total": _totals(result, buildings, recon_time, rate, wall_s),
         "cityjson": cityjson,
         "mesh": mesh,
         "cloud_lag": lag_rows(result),
