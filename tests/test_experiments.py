@@ -71,14 +71,15 @@ def test_only_names_tables_and_refuses_unknown_ones():
         select(plan_tables(True), [" , "])
 
 
-def test_shapes_table_flies_the_pitched_roof_presets_only_when_named():
+def test_shapes_table_flies_the_osm_shape_presets_only_when_named():
     from aerotraj.eval.experiments import OSM_SHAPES
     from aerotraj.world.presets import building_preset
 
     assert "shapes" not in [t.name for t in select(plan_tables(False), None)]
     (shapes,) = select(plan_tables(False), ["shapes"])
     assert [r.label for r in shapes.rows] == list(OSM_SHAPES) and all(r.case.method == "mission" for r in shapes.rows)
-    assert [building_preset(r.case.building).roof_shape for r in shapes.rows] == ["hipped", "gabled", "hipped", "hipped"]
+    assert [building_preset(r.case.building).roof_shape for r in shapes.rows] == ["hipped", "gabled", "hipped", "hipped", "flat"]
+    assert len(building_preset(shapes.rows[-1].case.building).parts) == 2  # the tower on its podium
     assert "not run yet" in shapes.verdict({})
 
 

@@ -50,7 +50,7 @@ from aerotraj.errors import InputError
 from aerotraj.eval.runs import SEEN_RADIUS, run_replay, run_mission, run_sweep
 
 BUILDINGS = ("tall-rect", "large-rect", "pentagon", "small-rect", "gabled", "plus")  # the paper's order
-OSM_SHAPES = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped")  # issue 23: pitched roofs on OSM's footprints
+OSM_SHAPES = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped", "tower-on-podium")  # issue 23: OSM's footprints and parts
 OPT_IN = ("shapes",)  # tables a run has only when --only names them
 FULL_STRIDE = DEFAULT_STRIDE  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
 QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
@@ -207,7 +207,7 @@ def plan_tables(quick: bool) -> list[Table]:
               "plans are the same flight; a full run flies the paper's tall rectangle at both densities." if quick else ""),
     ]
     tables += _sweep_tables(quick)
-    tables.append(Table("shapes", "Pitched roofs on L, T, U and courtyard footprints", "issue 23 (no paper table; opt-in: --only shapes)",
+    tables.append(Table("shapes", "Pitched roofs on L, T, U and courtyard footprints, and a tower on a podium", "issue 23 (no paper table; opt-in: --only shapes)",
                         (FLIGHT, ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL), [Row(b, mission(b)) for b in OSM_SHAPES], verdict_shapes))
     return tables
 
