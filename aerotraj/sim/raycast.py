@@ -10,7 +10,9 @@ columns are cast from one pose (an instantaneous sweep, kept for comparison only
 * dropouts: each return is lost with probability spec.dropout (plus every ray that hits nothing);
 * returns outside [spec.min_range, spec.max_range] are discarded;
 * intensity: a Lambertian return, reflectivity(label) * |cos(incidence)|, scaled to 0..255 like
-  Ouster's reflectivity channel (no range fall-off: Ouster reports calibrated reflectivity).
+  Ouster's reflectivity channel (no range fall-off: Ouster reports calibrated reflectivity);
+* glass (label GLASS, a curtain wall's panes): a beam returns from the pane, from behind it, as a
+  mirror ghost or not at all (aerotraj.sim.glass), before the error model above.
 
 Only the post-processing is written here (a few NumPy lines); the ray casting is Embree's.
 The hit triangle's label is kept in `Scan.label` for tests; it is not part of `Frame`.
@@ -23,10 +25,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from aerotraj.lidar import LidarSpec
-from aerotraj.world.mesh import FACADE_DETAIL, ROOF, ROOF_CLUTTER, TERRAIN, TREE, WALL, SceneMesh
+from aerotraj.sim.glass import GlassConfig, GlassOptics
+from aerotraj.world.mesh import FACADE_DETAIL, GLASS, INTERIOR, ROOF, ROOF_CLUTTER, TERRAIN, TREE, WALL, SceneMesh
 
-# Diffuse reflectivity per surface class (grass/soil, plaster, roofing, foliage, metal, trim).
-REFLECTIVITY = {TERRAIN: 0.25, WALL: 0.6, ROOF: 0.35, TREE: 0.45, ROOF_CLUTTER: 0.7, FACADE_DETAIL: 0.5}
+# Diffuse reflectivity per surface class (grass/soil, plaster, roofing, foliage, metal, trim; glass:
+# its returns are the specular flare near normal incidence; the interior: concrete and ceilings).
+REFLECTIVITY = {TERRAIN: 0.25, WALL: 0.6, ROOF: 0.35, TREE: 0.45, ROOF_CLUTTER: 0.7, FACADE_DETAIL: 0.5, GLASS: 0.8, INTERIOR: 0.4}
 
 
 @dataclass
@@ -36,7 +40,9 @@ class Hits:
     t_hit: np.ndarray  # (R,) float32 metres, inf where nothing was hit
     triangle: np.ndarray  # (R,) uint32 triangle index (invalid where t_hit is inf)
     normal: np.ndarray  # (R, 3) float32 unit normal of the hit triangle
-    direction: np.ndarray  # (R, 3) float32 world ray direction
+    direction: np.ndarray  # (R, 3) float32 world direction of the ray (of its last leg, after glass)
+    origin: np.ndarray | None = None  # (R, 3) float32 world ray origin
+    gain: np.ndarray | None = None  # (R,) float32 intensity factor (glass's two-way losses); None: 1
 
 
 @dataclass
@@ -52,9 +58,10 @@ class Scan:
 
 
 class Raycaster:
-    """Casts LiDAR sweeps against one scene; `nthreads=1` keeps it on one core."""
+    """Casts LiDAR sweeps against one scene; `nthreads=1` keeps it on one core. `glass`: the
+    glass model's parameters where the scene has panes (default GlassConfig())."""
 
-    def __init__(self, mesh: SceneMesh, nthreads: int = 1):
+    def __init__(self, mesh: SceneMesh, nthreads: int = 1, glass: GlassConfig | None = None):
         import open3d as o3d
 
         self.mesh = mesh
@@ -65,6 +72,7 @@ class Raycaster:
         )
         self._reflectivity = np.array([REFLECTIVITY.get(i, 0.5) for i in range(256)], dtype=np.float32)
         self._dirs: dict[LidarSpec, np.ndarray] = {}
+        self._glass = GlassOptics(mesh, glass or GlassConfig(), self.nthreads) if np.any(mesh.labels == GLASS) else None
 
     def directions(self, spec: LidarSpec) -> np.ndarray:
         """Sensor-frame unit rays, (beams * columns, 3) float32, cached per spec."""
@@ -89,10 +97,13 @@ class Raycaster:
             rays[:, 3:] = np.einsum("cij,bcj->bci", R, d).reshape(-1, 3)
             rays[:, :3] = np.broadcast_to(p[None], (spec.beams, *p.shape)).reshape(-1, 3)
         out = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
-        return Hits(out["t_hit"].numpy(), out["primitive_ids"].numpy(), out["primitive_normals"].numpy(), rays[:, 3:])
+        return Hits(out["t_hit"].numpy(), out["primitive_ids"].numpy(), out["primitive_normals"].numpy(), rays[:, 3:], rays[:, :3])
 
     def process(self, hits: Hits, spec: LidarSpec, rng: np.random.Generator, rolling: bool = False) -> Scan:
-        """Apply the error model of the module docstring to raw hits (random draws for hits only)."""
+        """Apply the error model of the module docstring to raw hits (random draws for hits only;
+        the glass model's only where a scene has glass)."""
+        if self._glass is not None:
+            hits = self._glass.resolve(hits, rng)
         idx = np.flatnonzero(np.isfinite(hits.t_hit))
         r = hits.t_hit[idx] + rng.standard_normal(len(idx), dtype=np.float32) * np.float32(spec.range_noise)
         res = np.float32(spec.range_resolution)
@@ -103,6 +114,8 @@ class Raycaster:
         idx, r = idx[keep], r[keep]
         label = self.mesh.labels[hits.triangle[idx]]
         cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal[idx], hits.direction[idx]))
+        if hits.gain is not None:
+            cos_inc *= hits.gain[idx]
         ring, column = np.divmod(idx, spec.horizontal_samples)
         return Scan(
             points=self.directions(spec)[idx] * r[:, None],

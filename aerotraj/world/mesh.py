@@ -15,10 +15,14 @@ import numpy as np
 
 _TOL = 1e-6  # metres: vertices closer than this are one vertex
 
-# Triangle labels. Building surfaces (walls, roofs, their details) are what the model is judged on.
-TERRAIN, WALL, ROOF, TREE, ROOF_CLUTTER, FACADE_DETAIL = 0, 1, 2, 3, 4, 5
-LABEL_NAMES = {TERRAIN: "terrain", WALL: "wall", ROOF: "roof", TREE: "tree", ROOF_CLUTTER: "roof clutter", FACADE_DETAIL: "facade detail"}
-BUILDING_LABELS = (WALL, ROOF, ROOF_CLUTTER, FACADE_DETAIL)
+# Triangle labels. Building surfaces (walls, roofs, their details) are what the model is judged on;
+# GLASS is a curtain wall's panes (aerotraj.sim.glass), INTERIOR what stands behind them (floor
+# slabs, the core: aerotraj.world.facades). A return from the interior is the building's, judged
+# against its facade (the truth), so it counts as a building label.
+TERRAIN, WALL, ROOF, TREE, ROOF_CLUTTER, FACADE_DETAIL, GLASS, INTERIOR = 0, 1, 2, 3, 4, 5, 6, 7
+LABEL_NAMES = {TERRAIN: "terrain", WALL: "wall", ROOF: "roof", TREE: "tree", ROOF_CLUTTER: "roof clutter", FACADE_DETAIL: "facade detail",
+               GLASS: "glass", INTERIOR: "interior"}
+BUILDING_LABELS = (WALL, ROOF, ROOF_CLUTTER, FACADE_DETAIL, GLASS, INTERIOR)
 
 
 @dataclass

@@ -20,6 +20,13 @@ eave height, roof height above the eave):
   tower-on-podium   two parts (`aerotraj.world.parts`): a 30 x 20 podium, 8, flat, and on its roof a
                     12 x 12 tower centred 6 m east and 2 m north of it, rising to 30 m, flat
 
+Where SLAM struggles (`HARD_PRESETS`, each with its facade style, `aerotraj.world.facades`):
+
+  glass-tower  20 x 20, 45, flat: a glass curtain wall (mullions every 1.5 m, a floor every 3.75 m
+               behind the panes, a core), most LiDAR returns lost on the glass
+  warehouse    120 x 30, 10, flat: plain cladding (downpipes, a few dock-door heads), a long
+               facade that looks the same all along, so a scan matcher slides along it
+
 Scenes: every building name gives that building in textured surroundings (seed 0); `campus`
 puts l-shape (-135, 0), gabled (0, 0), hipped (120, 0) and pentagon (0, 130) >= 80 m
 apart, so trees fit between them; `neighbourhood` puts l-hipped (-106, 0), t-gabled (0, 0) and
@@ -36,6 +43,7 @@ import numpy as np
 
 from aerotraj.errors import InputError
 from aerotraj.world.building import Building
+from aerotraj.world.facades import CURTAIN_WALL, PLAIN
 from aerotraj.world.parts import PartedBuilding
 from aerotraj.world.scene import Scene, make_scene
 
@@ -76,7 +84,11 @@ _BUILDINGS = {
     "courtyard-hipped": lambda: Building("courtyard-hipped", rect(40, 40), 10.0, "hipped", 4.0, holes=(rect(16, 16)[::-1],)),
     "tower-on-podium": lambda: PartedBuilding("tower-on-podium", (Building("podium", rect(30, 20), 8.0),
                                                                   Building("tower", rect(12, 12, 6, 2), 22.0, base=8.0))),
+    "glass-tower": lambda: Building("glass-tower", rect(20, 20), 45.0),
+    "warehouse": lambda: Building("warehouse", rect(120, 30), 10.0),
 }
+_FACADES = {"glass-tower": CURTAIN_WALL, "warehouse": PLAIN}  # a building preset's facade style when not the detailed one
+HARD_PRESETS = tuple(_FACADES)  # where SLAM struggles: most returns lost on glass, a facade without features
 PITCHED_SHAPE_PRESETS = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped")  # pitched roofs off convex footprints
 PARTED_PRESETS = ("tower-on-podium",)  # buildings of several parts (PartedBuilding)
 BUILDING_PRESETS = tuple(_BUILDINGS)
@@ -113,7 +125,12 @@ def _neighbourhood() -> Scene:
     return make_scene(bs, "neighbourhood")
 
 
-_SCENES = {name: (lambda n=name: make_scene([building_preset(n)], n)) for name in BUILDING_PRESETS}
+def preset_facades(name: str) -> dict:
+    """The facade styles a building preset's scene gives it ({} for the detailed default)."""
+    return {name: _FACADES[name]} if name in _FACADES else {}
+
+
+_SCENES = {name: (lambda n=name: make_scene([building_preset(n)], n, facades=preset_facades(n))) for name in BUILDING_PRESETS}
 _SCENES["campus"] = _campus
 _SCENES["demo-campus"] = _demo_campus
 _SCENES["neighbourhood"] = _neighbourhood

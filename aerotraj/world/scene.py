@@ -10,6 +10,8 @@ structure at several scales:
 * facade detail (additive boxes, label FACADE_DETAIL): a floor ledge every 3-4 m (per-building
   storey height, jittered per wall), pilasters at irregular bays, window frames that are
   randomly left out, so no two wall stretches look the same;
+  (a building of another facade style, a curtain wall or a warehouse's cladding, has that
+  style's instead: `aerotraj.world.facades`);
 * roof clutter (ROOF_CLUTTER): a parapet and HVAC boxes on flat roofs, chimneys on pitched ones;
 * trees (TREE): noisy icosphere crowns on cylinder trunks, 6-15 m tall, kept >= 30 m from walls.
 
@@ -32,7 +34,8 @@ from aerotraj.errors import require
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.world.building import Building, _plane_basis, faces_to_mesh, read_buildings
 from aerotraj.world.detail import Box, boxes_mesh, facade_boxes, roof_boxes
-from aerotraj.world.mesh import ROOF, TERRAIN, TREE, WALL, SceneMesh
+from aerotraj.world.facades import DETAILED, FACADE_STYLES, interior_mesh, styled_boxes, wall_label
+from aerotraj.world.mesh import ROOF, TERRAIN, TREE, SceneMesh
 from aerotraj.world.parts import PartedBuilding
 
 MARGIN = 150.0  # terrain beyond the buildings' bounding box, metres
@@ -92,6 +95,7 @@ class Scene:
     # building height; recon plans from these alone. make_scene sets a preset's.
     area: np.ndarray | None = None
     nominal_height: float | None = None
+    facades: dict = field(default_factory=dict)  # building name -> facade style (aerotraj.world.facades); DETAILED when absent
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
@@ -109,13 +113,16 @@ class Scene:
     def ground_height(self, x, y) -> np.ndarray:
         return self._terrain.height(x, y)
 
+    def facade(self, b) -> str:
+        return self.facades.get(b.name, DETAILED)
+
     @property
     def boxes(self) -> list[Box]:
         if "boxes" not in self._cache:
             boxes = []
             if self.detail:
                 for i, b in enumerate(self.buildings):
-                    boxes += _detail(b, np.random.default_rng([self.seed, 100 + i]))
+                    boxes += _detail(b, np.random.default_rng([self.seed, 100 + i]), self.facade(b))
             self._cache["boxes"] = boxes
         return self._cache["boxes"]
 
@@ -131,7 +138,9 @@ class Scene:
             parts = [self._terrain_mesh()]
             for b in self.buildings:
                 faces = b.faces() + (b.undersides() if isinstance(b, PartedBuilding) else [])
-                parts.append(faces_to_mesh(faces, [ROOF if f.kind == "roof" else WALL for f in faces]))
+                parts.append(faces_to_mesh(faces, [ROOF if f.kind == "roof" else wall_label(self.facade(b)) for f in faces]))
+                if (inside := interior_mesh(b, self.facade(b))) is not None:
+                    parts.append(inside)
             parts.append(boxes_mesh(self.boxes))
             parts.append(self._trees_mesh())
             self._cache["mesh"] = SceneMesh.concatenate(parts)
@@ -205,11 +214,12 @@ class Scene:
         return P[keep]
 
 
-def _detail(b, rng: np.random.Generator) -> list[Box]:
-    """Facade detail and roof clutter of a building; of a parted one, each part's, less the boxes
-    that reach into another part (the wall it shares, the podium's roof under its tower)."""
+def _detail(b, rng: np.random.Generator, style: str = DETAILED) -> list[Box]:
+    """Facade detail (of the building's style) and roof clutter of a building; of a parted one,
+    each part's, less the boxes that reach into another part (the wall it shares, the podium's
+    roof under its tower)."""
     if not isinstance(b, PartedBuilding):
-        return facade_boxes(b, rng) + roof_boxes(b, rng)
+        return (facade_boxes(b, rng) if style == DETAILED else styled_boxes(b, style, rng)) + roof_boxes(b, rng)
     out = []
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
     for p in b.parts:
@@ -266,8 +276,9 @@ AREA_PAD = 10.0  # m around a preset's buildings in its area of interest
 
 
 def make_scene(buildings, name: str = "", seed: int = 0, terrain: bool = True, trees: bool = True,
-               detail: bool = True, frame: LocalFrame = DEFAULT_ORIGIN) -> Scene:
-    """A scene around `buildings`; the origin is a ground point >= 20 m from every wall."""
+               detail: bool = True, frame: LocalFrame = DEFAULT_ORIGIN, facades: dict | None = None) -> Scene:
+    """A scene around `buildings`; the origin is a ground point >= 20 m from every wall.
+    `facades`: building name -> facade style for those not DETAILED (a parted building's is)."""
     import shapely
 
     kinds = (Building, PartedBuilding)
@@ -281,7 +292,12 @@ def make_scene(buildings, name: str = "", seed: int = 0, terrain: bool = True, t
     gap = ORIGIN_CLEARANCE + 5.0
     candidates = [(cx, y0 - gap), (x0 - gap, cy), (cx, y1 + gap), (x1 + gap, cy)]
     ox, oy = next(c for c in candidates if walls.distance(shapely.Point(c)) >= ORIGIN_CLEARANCE)
-    scene = Scene(name or "+".join(b.name for b in buildings), buildings, np.zeros(3), frame, seed, terrain, trees, detail)
+    facades = dict(facades or {})
+    for bname, style in facades.items():
+        require(style in FACADE_STYLES, f"facades.{bname}", style, f"must be one of {list(FACADE_STYLES)}")
+        require(any(b.name == bname and (style == DETAILED or isinstance(b, Building)) for b in buildings), f"facades.{bname}", style,
+                "names no building of the scene (a building of several parts keeps the detailed style)")
+    scene = Scene(name or "+".join(b.name for b in buildings), buildings, np.zeros(3), frame, seed, terrain, trees, detail, facades=facades)
     scene.origin = np.array([ox, oy, float(scene.ground_height(ox, oy))])
     scene.area = np.asarray(area_of_interest(buildings).exterior.coords)[:-1]
     scene.nominal_height = float(max(b.top - b.base for b in buildings))
