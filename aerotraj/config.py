@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from aerotraj.defaults import (DEFAULT_DENSITY, DEFAULT_DISTANCE, DEFAULT_LIDAR, DEFAULT_PROFILE, DEFAULT_SPEED,
                                DEFAULT_STRIDE)
@@ -53,6 +53,14 @@ class MissionConfig(BaseModel):
     sweep: Literal["rolling", "instant"] = Field("rolling", description="simulation: LiDAR sweeps fired column by column while the drone moves (as the real sensor), or instantaneous (for comparison only)")
     copc: bool = Field(False, description="the merged model also as COPC (model.copc.laz): viewers stream a big area by region and detail")
     cloud: dict = Field(default_factory=dict, description="further PipelineConfig sections for every cloud session")
+    conditions: tuple[str, ...] = Field((), description="simulation: named flight conditions (aerotraj.sim.conditions: windy, gps-multipath)")
+
+    @field_validator("conditions")
+    @classmethod
+    def _known_conditions(cls, v):
+        from aerotraj.sim.conditions import check_conditions
+
+        return check_conditions(v)
 
     def pipeline_settings(self, frame) -> dict:
         """The cloud session settings (a PipelineConfig's fields) for a mission in `frame` (LocalFrame)."""

@@ -160,11 +160,11 @@ class Mission:
         laid end to end on the mission clock, identical to workers = 1 for the same seed."""
         from aerotraj.cloud.local import LocalService
         from aerotraj.parallel import map_tasks
-        from aerotraj.sim.flight import SimConfig
+        from aerotraj.sim.conditions import sim_config
 
         self.dir.mkdir(parents=True, exist_ok=True)
         drone = SimulatedDrone(self.scene, self.spec, self.config.seed, self.config.max_cloud_lag_frames, self.progress,
-                               self.on_flight, self.config.lte, SimConfig(sweep=self.config.sweep))
+                               self.on_flight, self.config.lte, sim_config(self.config.conditions, sweep=self.config.sweep))
         with LocalService(self.dir / "cloud", self.service_settings()) as service:
             endpoint = SimpleNamespace(url=service.url, token=service.token)  # what a drone client needs
             recon_plan, recon_summary = None, {}

@@ -20,9 +20,10 @@ SEEN_RADIUS = 0.3  # m: a run of part of the flight is judged on the truth withi
 
 
 def case_scene(case: Case):
-    """The case's scene: the building preset (scaled for --quick) with the standard terrain and trees."""
+    """The case's scene: the building preset (scaled for --quick) with the standard terrain and
+    trees, and the preset's facade style (a curtain wall, a warehouse's cladding)."""
     from aerotraj.world.building import Building
-    from aerotraj.world.presets import building_preset
+    from aerotraj.world.presets import building_preset, preset_facades
     from aerotraj.world.scene import make_scene
 
     from aerotraj.world.parts import PartedBuilding
@@ -35,7 +36,7 @@ def case_scene(case: Case):
     if case.scale != 1.0:
         b = (PartedBuilding(b.name, tuple(scaled(p, case.scale) for p in b.parts), b.osm_id) if isinstance(b, PartedBuilding)
              else scaled(b, case.scale))
-    return make_scene([b], b.name)
+    return make_scene([b], b.name, facades=preset_facades(case.building))
 
 
 def _uplink(frames: int, nbytes: int, rate_hz: float) -> float:
@@ -84,7 +85,8 @@ def run_mission(case: Case, work: Path, progress) -> dict:
     from aerotraj.cloud.pipeline import PipelineConfig
     from aerotraj.mission import Mission, MissionConfig
     from aerotraj.report import TRUTH_SPACING, crop_to_building, model_points, quality, shape_quality, truth_match
-    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.sim.conditions import sim_config
+    from aerotraj.sim.flight import fly
 
     scene = case_scene(case)
     config = MissionConfig(**case.config)
@@ -92,7 +94,7 @@ def run_mission(case: Case, work: Path, progress) -> dict:
 
     def keep(plan, flight):  # the flights, whose truth the cloud's trajectory is compared with
         if case.replay_s is not None and not flights:  # the same flight (seed), stopped after replay_s
-            flight = fly(scene, plan, flight.spec, seed=flight.seed, config=SimConfig(duration=case.replay_s, sweep=config.sweep))
+            flight = fly(scene, plan, flight.spec, seed=flight.seed, config=sim_config(config.conditions, duration=case.replay_s, sweep=config.sweep))
         flights.append(flight)
         return flight
 
@@ -176,7 +178,8 @@ def run_replay(case: Case, work: Path, progress) -> dict:
     from aerotraj.mission import MissionConfig
     from aerotraj.plan.collection import PlannerConfig, run_collection
     from aerotraj.report import TRUTH_SPACING, crop_to_building, quality, shape_quality
-    from aerotraj.sim.flight import SimConfig, fly
+    from aerotraj.sim.conditions import sim_config
+    from aerotraj.sim.flight import fly
     from aerotraj.slam.backends import positioning_names, register_positioning
 
     if "true-pose" not in positioning_names():
@@ -186,7 +189,7 @@ def run_replay(case: Case, work: Path, progress) -> dict:
     spec = preset(cfg.lidar)
     building = scene.buildings[0]
     plan = run_collection(building, spec, PlannerConfig(density=cfg.density, distance=cfg.distance, speed=cfg.speed)).plan
-    flight = fly(scene, plan, spec, seed=cfg.seed * 1000 + 1, config=SimConfig(sweep=cfg.sweep))
+    flight = fly(scene, plan, spec, seed=cfg.seed * 1000 + 1, config=sim_config(cfg.conditions, sweep=cfg.sweep))
     pipe = PipelineConfig(density=cfg.density, positioning=case.method, detect_drift=False)
     loop = FrameLoop(pipe)
     n = len(flight) if case.replay_s is None else min(len(flight), int(np.floor(case.replay_s * spec.rate_hz + 1e-9)) + 1)

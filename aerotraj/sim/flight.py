@@ -24,15 +24,16 @@ from aerotraj.frame import Frame, GpsFix, TakeOff
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.lidar import LidarSpec
 from aerotraj.plan.flightplan import FlightPlan
+from aerotraj.sim.glass import GlassConfig
 from aerotraj.sim.kinematics import KinematicsConfig, Motion, simulate_motion
 from aerotraj.sim.raycast import Raycaster, Scan
-from aerotraj.sim.sensors import GpsConfig, ImuConfig, TakeOffConfig, simulate_gps, simulate_imu, simulate_take_off
+from aerotraj.sim.sensors import GpsConfig, ImuConfig, TakeOffConfig, fix_times, simulate_gps, simulate_imu, simulate_take_off
 from aerotraj.trajectory import Trajectory
 from aerotraj.world.mesh import SceneMesh
 
 SENSOR_HEIGHT_ON_GROUND = 0.5  # m, LiDAR above the ground when the drone stands on its landing gear
 # Purposes for the seeded random streams.
-_MOTION, _GPS, _IMU, _LIDAR, _TAKE_OFF = 1, 2, 3, 4, 5
+_MOTION, _GPS, _IMU, _LIDAR, _TAKE_OFF, _SKY = 1, 2, 3, 4, 5, 6
 
 
 class SimConfig(BaseModel):
@@ -42,6 +43,7 @@ class SimConfig(BaseModel):
     gps: GpsConfig = Field(default_factory=GpsConfig)
     imu: ImuConfig = Field(default_factory=ImuConfig)
     take_off: TakeOffConfig = Field(default_factory=TakeOffConfig)
+    glass: GlassConfig = Field(default_factory=GlassConfig)
     duration: float | None = Field(None, gt=0, description="s, stop the flight early")
     sweep: Literal["rolling", "instant"] = Field("rolling", description="rolling: each column cast from the pose at its own firing time, as the real sensor (aerotraj.sim.raycast); instant: the whole sweep from one pose, for comparison only")
     nthreads: int = Field(1, ge=0, description="ray-casting threads (0 = all cores)")
@@ -87,7 +89,7 @@ class Flight:
 
     @cached_property
     def raycaster(self) -> Raycaster:
-        return Raycaster(self.mesh, self.config.nthreads)
+        return Raycaster(self.mesh, self.config.nthreads, self.config.glass)
 
     @cached_property
     def frame_times(self) -> np.ndarray:
@@ -194,7 +196,13 @@ def fly(scene, plan: FlightPlan, spec: LidarSpec, seed: int = 0, config: SimConf
     else:
         mesh, frame = scene.mesh(), scene.frame
     motion = simulate_motion(plan, config.kinematics, _rng(seed, _MOTION), config.imu.rate_hz, config.duration)
-    gps = simulate_gps(config.gps, motion, frame, _rng(seed, _GPS))
+    sky = None
+    if config.gps.multipath.enabled:  # the walls' effect on the fixes, from the scene's geometry
+        from aerotraj.sim.multipath import sky_errors
+
+        antenna = motion.position[motion.index(fix_times(config.gps, motion))]
+        sky = sky_errors(config.gps.multipath, mesh, antenna, config.gps.rate_hz, _rng(seed, _SKY))
+    gps = simulate_gps(config.gps, motion, frame, _rng(seed, _GPS), sky)
     imu = simulate_imu(config.imu, motion, _rng(seed, _IMU))
     take_off = simulate_take_off(config.take_off, motion, imu, _rng(seed, _TAKE_OFF))
     return Flight(mesh, frame, plan, spec, config, seed, motion, gps, imu, take_off)

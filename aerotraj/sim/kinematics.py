@@ -13,6 +13,9 @@ Model (what a multirotor flying an autopilot waypoint mission does):
 * Attitude: yaw fixed at plan.yaw. Roll/pitch tilt the thrust axis onto a + g (tilt = atan(a/g)),
   plus wind gusts: per axis an Ornstein-Uhlenbeck process (sigma `gust_deg`, tau `gust_tau`)
   low-passed by the attitude loop (tau `attitude_tau`) so rates stay finite.
+* Wind (`wind`, off by default): a mean wind with gusts that displaces the drone from the track
+  until its position controller brings it back, the thrust tilted against the wind's drag
+  (aerotraj.sim.wind).
 * Mount (body <- sensor) per sub-tour: R_yaw^T @ SubTour.rotation(), so world <- sensor =
   world <- body(t) @ mount.
 
@@ -33,6 +36,7 @@ from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from aerotraj.plan.flightplan import FlightPlan
+from aerotraj.sim.wind import WindConfig, deviation, wind_velocity
 
 GRAVITY = 9.80665
 
@@ -45,6 +49,7 @@ class KinematicsConfig(BaseModel):
     gust_deg: float = Field(1.0, ge=0, description="deg, 1-sigma roll/pitch from wind gusts")
     gust_tau: float = Field(2.0, gt=0, description="s, gust correlation time")
     attitude_tau: float = Field(0.3, gt=0, description="s, attitude loop time constant")
+    wind: WindConfig = Field(default_factory=WindConfig)
 
 
 def rot_z(yaw: float) -> np.ndarray:
@@ -184,16 +189,22 @@ def simulate_motion(plan: FlightPlan, cfg: KinematicsConfig, rng: np.random.Gene
         dv = plan.tour_of_leg(i).speed * np.linalg.norm(b_dir / nb - a_dir / na)
         sigma = max(sigma, dv / (cfg.accel_max * math.sqrt(2 * math.pi)))
     pos = gaussian_filter1d(raw, sigma * rate, axis=0, mode="nearest")
+    gust = low_pass(ar1(rng, len(t), dt, math.radians(cfg.gust_deg), cfg.gust_tau, (2,)), dt, cfg.attitude_tau)
+    drag = np.zeros(3)
+    if cfg.wind.active:  # drawn after the gusts, so a flight without wind is as it was
+        wind = wind_velocity(cfg.wind, len(t), dt, rng)
+        off = deviation(cfg.wind, wind, dt)
+        pos = pos + off
+        drag = cfg.wind.drag * (wind - np.gradient(off, dt, axis=0))  # the wind's drag on the drone
     vel = np.gradient(pos, dt, axis=0)
     acc = np.gradient(vel, dt, axis=0)
 
-    # Thrust axis along a + g, expressed in the yaw frame, gives roll and pitch.
+    # Thrust axis along a + g less the wind's drag, expressed in the yaw frame, gives roll and pitch.
     Rz = rot_z(plan.yaw)
-    thrust = (acc + [0.0, 0.0, GRAVITY]) @ Rz  # rows: Rz^T @ (a + g)
+    thrust = (acc - drag + [0.0, 0.0, GRAVITY]) @ Rz  # rows: Rz^T @ (a - drag + g)
     thrust /= np.linalg.norm(thrust, axis=1, keepdims=True)
     roll = -np.arcsin(np.clip(thrust[:, 1], -1, 1))
     pitch = np.arctan2(thrust[:, 0], thrust[:, 2])
-    gust = low_pass(ar1(rng, len(t), dt, math.radians(cfg.gust_deg), cfg.gust_tau, (2,)), dt, cfg.attitude_tau)
     roll = roll + gust[:, 0]
     pitch = pitch + gust[:, 1]
     R_tilt = Rotation.from_euler("YX", np.column_stack([pitch, roll])).as_matrix()  # Ry(pitch) @ Rx(roll)

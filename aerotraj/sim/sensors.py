@@ -9,10 +9,15 @@ fix = truth + bias(t) + white noise, at `rate_hz` (default 5 Hz; 5-10 Hz in rece
   multipath errors that wander over minutes);
 * white noise: `noise_h` = 0.3 m per horizontal axis, `noise_v` = 0.5 m vertical;
 * outages: intervals [start, end) with no fix (status -1, NaN coordinates);
-* jumps: at time t the bias steps by (de, dn, du) metres and stays (a satellite change or relock).
+* jumps: at time t the bias steps by (de, dn, du) metres and stays (a satellite change or relock);
+* beside tall walls (`multipath.enabled`, off by default): the sky the buildings hide and the
+  facades' reflections, from the scene's geometry (aerotraj.sim.multipath): the error above scaled
+  by the dilution of precision of the satellites left, plus the reflections' error; no fix with
+  fewer than 4 satellites.
 
 Fixes are reported in WGS84 through the mission's LocalFrame; std_h / std_v carry the model's total
-1-sigma per axis.
+1-sigma per axis (scaled by the dilution of precision beside walls, which a receiver knows; the
+reflections' error it does not).
 
 IMU (consumer MEMS, e.g. Bosch BMI088 / TDK ICM-42688 class)
 ------------------------------------------------------------
@@ -47,6 +52,7 @@ from scipy.spatial.transform import Rotation
 from aerotraj.frame import GpsFix, TakeOff
 from aerotraj.geo import LocalFrame
 from aerotraj.sim.kinematics import GRAVITY, Motion, ar1
+from aerotraj.sim.multipath import MultipathConfig, Sky
 
 
 class GpsJump(BaseModel):
@@ -63,6 +69,7 @@ class GpsConfig(BaseModel):
     noise_v: float = Field(0.5, ge=0)
     outages: list[tuple[float, float]] = Field(default_factory=list, description="[start, end) s without fix")
     jumps: list[GpsJump] = Field(default_factory=list)
+    multipath: MultipathConfig = Field(default_factory=MultipathConfig)
 
 
 class ImuConfig(BaseModel):
@@ -105,21 +112,28 @@ def gps_errors(cfg: GpsConfig, t: np.ndarray, rng: np.random.Generator) -> np.nd
     return err
 
 
-def simulate_gps(cfg: GpsConfig, motion: Motion, frame: LocalFrame, rng: np.random.Generator) -> list[GpsFix]:
-    n = int(math.floor(motion.duration * cfg.rate_hz + 1e-9)) + 1
-    t = np.arange(n) / cfg.rate_hz
+def fix_times(cfg: GpsConfig, motion: Motion) -> np.ndarray:
+    return np.arange(int(math.floor(motion.duration * cfg.rate_hz + 1e-9)) + 1) / cfg.rate_hz
+
+
+def simulate_gps(cfg: GpsConfig, motion: Motion, frame: LocalFrame, rng: np.random.Generator, sky: Sky | None = None) -> list[GpsFix]:
+    """The fixes at `fix_times`; `sky`: the walls' effect at each (aerotraj.sim.multipath), when on."""
+    t = fix_times(cfg, motion)
+    n = len(t)
     truth = motion.position[motion.index(t)]
-    enu = truth + gps_errors(cfg, t, rng)
+    err = gps_errors(cfg, t, rng)
+    ratio = np.ones((n, 3)) if sky is None else sky.dop_ratio
+    enu = truth + err * ratio + (0.0 if sky is None else sky.error)
     lat, lon, alt = frame.to_wgs84(enu)
-    std_h = math.hypot(cfg.bias_h, cfg.noise_h)
-    std_v = math.hypot(cfg.bias_v, cfg.noise_v)
-    out = np.zeros(n, bool)
+    std_h = math.hypot(cfg.bias_h, cfg.noise_h) * np.sqrt((ratio[:, 0] ** 2 + ratio[:, 1] ** 2) / 2)
+    std_v = math.hypot(cfg.bias_v, cfg.noise_v) * ratio[:, 2]
+    out = np.zeros(n, bool) if sky is None else ~sky.fix
     for a, b in cfg.outages:
         out |= (t >= a) & (t < b)
     nan = float("nan")
     return [
-        GpsFix(float(ti), nan, nan, nan, std_h, std_v, -1) if o else GpsFix(float(ti), float(la), float(lo), float(al), std_h, std_v, 0)
-        for ti, la, lo, al, o in zip(t, lat, lon, alt, out)
+        GpsFix(float(ti), nan, nan, nan, float(sh), float(sv), -1) if o else GpsFix(float(ti), float(la), float(lo), float(al), float(sh), float(sv), 0)
+        for ti, la, lo, al, sh, sv, o in zip(t, lat, lon, alt, std_h, std_v, out)
     ]
 
 
