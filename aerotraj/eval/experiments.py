@@ -45,13 +45,17 @@ from pydantic import BaseModel, ConfigDict, Field
 from aerotraj.defaults import DEFAULT_STRIDE
 from aerotraj.eval.verdicts import (CEILING, DESKEWED, FAST, HEAD_ROW, HEAD_S, INSTANT, NO_DESKEW, NO_RECAL_ROW, RAW, UNREFINED_ROW, fmt,
                                     verdict_baselines, verdict_buildings, verdict_compression, verdict_density, verdict_distance,
-                                    verdict_orientation, verdict_planner, verdict_recalibration, verdict_shapes, verdict_speed, verdict_sweeps)
+                                    verdict_hard, verdict_orientation, verdict_planner, verdict_recalibration, verdict_shapes, verdict_speed,
+                                    verdict_sweeps)
 from aerotraj.errors import InputError
 from aerotraj.eval.runs import SEEN_RADIUS, run_replay, run_mission, run_sweep
 
 BUILDINGS = ("tall-rect", "large-rect", "pentagon", "small-rect", "gabled", "plus")  # the paper's order
 OSM_SHAPES = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped", "tower-on-podium")  # issue 23: OSM's footprints and parts
-OPT_IN = ("shapes",)  # tables a run has only when --only names them
+# Where SLAM struggles (issue 19): (row name, building preset, flight conditions of aerotraj.sim.conditions)
+HARD = (("glass-tower", "glass-tower", ()), ("warehouse", "warehouse", ()), ("small-rect, windy", "small-rect", ("windy",)),
+        ("tall-rect, gps-multipath", "tall-rect", ("gps-multipath",)))
+OPT_IN = ("shapes", "hard")  # tables a run has only when --only names them
 FULL_STRIDE = DEFAULT_STRIDE  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
 QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
 NOT_DESKEWED = {"odometry": {"deskew": False}}  # the cloud setting of the rows without deskewing
@@ -119,7 +123,8 @@ def _paper_buildings() -> dict[str, dict]:
             for b, v in rows.items()}
 
 
-TABLE_NAMES = ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "sweeps", "density", "distance", "orientation", "shapes")
+TABLE_NAMES = ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "sweeps", "density", "distance", "orientation", "shapes",
+               "hard")
 
 
 # long: one block per table of the paper, in its order, so each reads beside the paper's
@@ -209,7 +214,23 @@ def plan_tables(quick: bool) -> list[Table]:
     tables += _sweep_tables(quick)
     tables.append(Table("shapes", "Pitched roofs on L, T, U and courtyard footprints, and a tower on a podium", "issue 23 (no paper table; opt-in: --only shapes)",
                         (FLIGHT, ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL), [Row(b, mission(b)) for b in OSM_SHAPES], verdict_shapes))
+    tables.append(_hard_table(mission, paper["small-rect"]))
     return tables
+
+
+def _hard_table(mission: Callable[..., Case], paper: dict[str, dict]) -> Table:
+    """Issue 19's hard scenes, each flown with and without recalibration, beside the paper's small
+    rectangle (its recalibration table's 0.53 -> 0.12 m)."""
+    return Table("hard", "Hard scenes: with and without recalibration",
+                 "tab:reconstruction_with_recalibration, small rectangle; text: on average 70 % better accuracy at 35 % longer "
+                 "flights (no paper table of these scenes; opt-in: --only hard)",
+                 (ACC, COMP, SHAPE_ACC, SHAPE_COMP, FLIGHT, RECAL),
+                 [Row(f"{name} {w}", mission(b, recalibrate=(w == "w"), **({"conditions": list(cond)} if cond else {})),
+                      paper["with" if w == "w" else "without"]) for name, b, cond in HARD for w in ("w/o", "w")],
+                 verdict_hard,
+                 "glass: most returns lost on the curtain wall's panes (aerotraj.sim.glass); warehouse: a long facade without "
+                 "features; windy: an 11 m/s gusty wind pushes the drone off its track (aerotraj.sim.wind); gps-multipath: the "
+                 "fix degrades beside the walls (aerotraj.sim.multipath)")
 
 
 def _sweep_tables(quick: bool) -> list[Table]:

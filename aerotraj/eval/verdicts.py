@@ -90,6 +90,25 @@ def verdict_recalibration(res):
                          "no drift exceeded the threshold, so no recalibration flew and w = w/o")
 
 
+def verdict_hard(res):
+    """Issue 19's goal on the hard scenes: recalibration improves accuracy by >= 30 % over the
+    same flight without it (paper: 70 % on average), its flight-time cost beside the paper's 35 %."""
+    got = pairs(res, "w", "w/o")
+    if not got:
+        return "not run yet"
+    parts, ok = [], 0
+    for name, w, wo in got:
+        gain = 1 - w["accuracy_m"] / wo["accuracy_m"] if wo["accuracy_m"] > 0 else 0.0
+        cost = (f", flight {100 * (w['flight_time_s'] / wo['flight_time_s'] - 1):+.0f} %"
+                if w.get("flight_time_s") and wo.get("flight_time_s") else "")
+        fired = w.get("recalibrations", 0)
+        ok += gain >= 0.30
+        parts.append(f"{name}: {fmt(wo['accuracy_m'])} -> {fmt(w['accuracy_m'])} m ({100 * gain:.0f} %){cost}, "
+                     + (f"{fired} recalibration(s)" if fired else "recalibration did not fire"))
+    return (("holds: " if ok == len(got) else "does NOT hold: ") + f"recalibration improves accuracy by >= 30 % on {ok} of {len(got)} "
+            "hard scenes (paper: 70 % on average, at 35 % longer flights); " + "; ".join(parts))
+
+
 def verdict_baselines(res):
     """AeroTraj against each baseline: against GPS-only and KISS-ICP over the piece they flew (its
     accuracy, completeness of what it saw and SLAM error), against our LIO without recalibration
