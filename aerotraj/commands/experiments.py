@@ -17,7 +17,7 @@ def experiments(
     out: Annotated[Path, typer.Option("--out", help="folder for experiments.md, results.json and the saved cases")] = Path("runs/experiments"),
     quick: Annotated[bool, typer.Option("--quick", help="the reduced set: 0.4x buildings, fewer cases, the baselines on the first 60 s (about 30 minutes on 2 cores)")] = False,
     only: Annotated[list[str] | None, typer.Option("--only", help="tables to run, by name (repeat or comma-separate): buildings, recalibration, "
-                                       "baselines, planner, compression, speed, sweeps, density, distance, orientation; shapes only when named")] = None,
+                                       "baselines, planner, compression, speed, sweeps, density, distance, orientation; shapes and hard only when named")] = None,
 ):
     """Reproduce the paper's evaluation in simulation: markdown tables with the paper's numbers
     beside ours and a verdict per table. Resumable: finished cases are saved and skipped on rerun."""
