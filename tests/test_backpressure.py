@@ -7,7 +7,9 @@ the bench's command-line options."""
 from __future__ import annotations
 
 import base64
+import os
 import time
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -45,6 +47,24 @@ class SlowPipeline:
 
     def finish(self) -> dict:
         return {"seqs": self.seqs, "imu_t": self.imu_t}
+
+
+class FinishingPipeline(SlowPipeline):
+    """SlowPipeline whose `finish` holds a marker file beside the session folders for `finish_s`:
+    a session finishing meanwhile finds it there and says so."""
+
+    def __init__(self, session_dir, config):
+        super().__init__(session_dir, config)
+        self.marker, self.hold = Path(session_dir).parent / "finishing", float(config.get("finish_s", 0.3))
+
+    def finish(self) -> dict:
+        try:
+            os.close(os.open(self.marker, os.O_CREAT | os.O_EXCL))
+        except FileExistsError:
+            return {"overlapped": True}
+        time.sleep(self.hold)
+        self.marker.unlink()
+        return {"overlapped": False, **super().finish()}
 
 
 def frames(n: int, points: int = 300) -> list[Frame]:
@@ -207,6 +227,26 @@ def test_client_resends_frames_the_service_deferred(running, payload):
     finally:
         client.close()
     assert summary["seqs"] == list(range(12)) and client.stats.deferred > 0 and not client.stats.rejected
+
+
+def test_sessions_ending_together_build_their_models_in_turn(running, payload):
+    """max_finishing 1: of three sessions ending at once, one finishes at a time; each gets its model."""
+    r = running(ServiceConfig(pipelines={"collection": "test_backpressure:FinishingPipeline"}, max_finishing=1,
+                              pipeline_config={"delay_s": 0.0}))
+    token = r.add("d1")
+    with connect(r.url) as a, connect(r.url) as b, connect(r.url) as c:
+        for ws, session in ((a, "a"), (b, "b"), (c, "c")):
+            assert hello(ws, "d1", token, session)["type"] == "welcome"
+            ws.send(frame_bytes(0, payload))
+            assert reply(ws)["type"] == "ack"
+        for ws in (a, b, c):
+            ws.send(protocol.pack({"type": "end", "last_seq": 0}))
+        done = []
+        for ws in (a, b, c):
+            while (m := recv(ws))["type"] != "done":
+                pass
+            done.append(m["summary"])
+    assert [d["overlapped"] for d in done] == [False] * 3 and [d["seqs"] for d in done] == [[0]] * 3
 
 
 def test_bench_options():

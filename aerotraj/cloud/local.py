@@ -29,8 +29,11 @@ class LocalService:
         self.url, self.port, self.token, self._running = None, None, None, False
 
     def start(self) -> "LocalService":
+        from aerotraj.cloud.server import WORKER_START_TIMEOUT_S
+
         self.thread.start()
-        self.port = self.call(self.service.start("127.0.0.1", 0, ssl=self.ssl), timeout=30)
+        # The first service of a process also starts the workers' fork server, which imports their libraries.
+        self.port = self.call(self.service.start("127.0.0.1", 0, ssl=self.ssl), timeout=WORKER_START_TIMEOUT_S)
         self.url = f"{'wss' if self.ssl else 'ws'}://127.0.0.1:{self.port}"
         self._running = True
         return self

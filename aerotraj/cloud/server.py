@@ -12,9 +12,12 @@ gets an error naming the reason, logged once with the drone, and its connection 
 others are unaffected. Token checks (scrypt) run off the event loop, at most a few at a time per
 address, and an address whose hellos keep failing is refused for a while without hashing.
 
-Session lifecycle: a finished session's worker process exits; the session is then read-only
-(frames it logged are re-acked, new ones refused, `end` returns the stored summary), so a drone
-that lost the `done` on a reconnect still gets it. Open sessions are limited per drone and in all.
+Session lifecycle: a session's worker is forked from a server process that has the pipelines'
+libraries imported (aerotraj.cloud.session.worker_context; started with the service, so that its
+imports never hold up a session's start), so the workers share those pages. A finished
+session's worker process exits; the session is then read-only (frames it logged are re-acked, new
+ones refused, `end` returns the stored summary), so a drone that lost the `done` on a reconnect
+still gets it. Open sessions are limited per drone and in all.
 
 Backpressure and admission: every ack and "processed" carries the session's lag (protocol.Lag),
 `behind` once its oldest unprocessed frame has waited longer than `max_lag_s`; the drone is
@@ -22,7 +25,9 @@ expected to send fewer frames then (aerotraj.drone.KeepUp). While any session is
 sessions are refused as "busy" with a time to retry (the drone client waits and retries: a queue
 at the door, rather than one more session slowing every other). Bytes held in memory (frames
 waiting for a pipeline or for a gap) are limited per drone and in all; a frame past a limit is
-refused as "backlog_full", not acked, for the drone to resend (no strike against it).
+refused as "backlog_full", not acked, for the drone to resend (no strike against it). At most
+`max_finishing` sessions build their models at once (a session's peak memory is there); a later
+`end` waits its turn.
 """
 
 from __future__ import annotations
@@ -39,8 +44,9 @@ from aerotraj.cloud import protocol
 from aerotraj.cloud.protocol import CLOSE_FORBIDDEN, CLOSE_POLICY, CLOSE_UNAUTHENTICATED, CLOSE_UNAVAILABLE, Overloaded
 from aerotraj.cloud.auth import ID_RULE, DroneRegistry, valid_id
 from aerotraj.cloud.log import LogError
-from aerotraj.cloud.session import FinishedSession, Session, WriteFailed, write_json
+from aerotraj.cloud.session import FinishedSession, Session, WriteFailed, start_worker_server, write_json
 from aerotraj.cloud.validate import check_frame
+from aerotraj.errors import require
 
 log = logging.getLogger("aerotraj.cloud")
 
@@ -61,6 +67,10 @@ class ServiceConfig:
     busy_retry_s: float = 5.0  # a drone refused as busy hellos again after this (each hello costs a token check)
     max_buffered_bytes_per_drone: int = 256 << 20  # frames in memory (waiting for a pipeline or a gap), a drone's sessions together
     max_buffered_bytes: int = 1 << 30  # ... all drones together
+    # Sessions building their models at once; the others' `end` waits its turn. Building one (the
+    # refinement, the kept frames placed, the model) is a core's work and most of a session's peak
+    # memory, so drones that land together do not all peak together.
+    max_finishing: int = 2
     auth_threads: int = 4  # scrypt checks at once (each ~0.1 s of one core)
     hello_inflight_per_address: int = 2  # token checks at once from one address; more wait
     hello_failures_burst: int = 5  # failed hellos an address may make before it is refused ...
@@ -117,10 +127,13 @@ class CloudService:
         self._server = None
         self._auth = ThreadPoolExecutor(max_workers=self.config.auth_threads, thread_name_prefix="aerotraj-auth")
         self._gates: dict[str, _Gate] = {}
+        require(self.config.max_finishing >= 1, "max_finishing", self.config.max_finishing, "must be at least 1 (sessions building their models at once)")
+        self.finishing = asyncio.Semaphore(self.config.max_finishing)
 
     async def start(self, host: str = "127.0.0.1", port: int = 0, ssl=None) -> int:
         from websockets.asyncio.server import serve
 
+        await asyncio.get_running_loop().run_in_executor(None, start_worker_server)
         self._server = await serve(self._handle, host, port, ssl=ssl, max_size=self.config.max_message_bytes, compression=None)
         return self._server.sockets[0].getsockname()[1]
 

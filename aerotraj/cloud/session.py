@@ -31,6 +31,29 @@ if TYPE_CHECKING:
 log = logging.getLogger("aerotraj.cloud")
 STOP_GRACE_S = 2.0  # s a closing session's worker gets to finish its frame
 RATE_SMOOTHING = 0.2  # weight of the newest frame in the pipeline's time per frame
+WORKER_PRELOAD = "aerotraj.cloud.preload"
+
+
+def worker_context():
+    """Where session workers come from: a fork server that imported their libraries once
+    (aerotraj.cloud.preload), so that the workers share those pages instead of each importing a
+    copy. Not a plain fork of the service, whose threads (its event loop, the token checks, the
+    result readers) make forking it unsafe."""
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload([WORKER_PRELOAD])  # read when the server starts, the first time a worker is asked for
+    return ctx
+
+
+def _nothing() -> None:
+    """A worker with nothing to do (start_worker_server)."""
+
+
+def start_worker_server() -> None:
+    """Start the workers' fork server and wait until it has imported their libraries (its first
+    fork waits for that), so that no session's start, on the service's event loop, waits for it."""
+    process = worker_context().Process(target=_nothing)
+    process.start()
+    process.join()
 
 
 def _worker(pipeline_path: str, session_dir: str, config: dict, inbox, outbox) -> None:
@@ -118,7 +141,7 @@ class Session:
         self._finishing: asyncio.Future | None = None
         self.loop = asyncio.get_running_loop()
         self.ready = self.loop.create_future()  # set when the worker has built its pipeline
-        ctx = mp.get_context("spawn")
+        ctx = worker_context()
         self.inbox, self.outbox = ctx.Queue(), ctx.Queue()
         self.worker = ctx.Process(
             target=_worker,
@@ -324,9 +347,10 @@ class Session:
         return await asyncio.shield(self._finishing)
 
     async def _finish(self) -> dict:
-        self.done = self.loop.create_future()
-        self.inbox.put(("finish",))
-        summary = await self.done
+        self.done = self.loop.create_future()  # before the wait: a worker that dies meanwhile answers it
+        async with self.service.finishing:  # ServiceConfig.max_finishing; the worker goes on with its frames meanwhile
+            self.inbox.put(("finish",))
+            summary = await self.done
         t, frames, age = (list(c) for c in zip(*self.lag_samples)) if self.lag_samples else ([], [], [])
         out = {**summary, "latency_ms": self.stats.summary(), "latency_samples_ms": self.stats.samples(),
                "lag_samples": {"t": t, "frames": frames, "age_s": age}, "commands": self.commands, "skipped": len(self.errors)}

@@ -4,17 +4,24 @@ loopback at 10 Hz per drone.
 Without `--drones`: per-stage latency of one drone (paper, Table "fast 3D reconstruction over
 LTE"), with no added delay and over an emulated LTE uplink, then the load runs for LOAD_DRONES.
 With `--drones N`: only the load run of N drones at once, each replaying `--seconds` of flight:
-end-to-end latency (mean, p50, p99 over every drone's frames), memory (RSS of this process, which
-hosts the service and the drones' threads, and of the session workers; peaks while flying),
-throughput (frames through the pipelines per second, from the first frame sent to the last
-session done), and the lag each drone was told (protocol.Lag) and the frames it skipped to keep
-up (aerotraj.drone.KeepUp; `--keep-up false` sends every frame however far behind the cloud is).
+end-to-end latency (mean, p50, p99 over every drone's frames), memory, throughput (frames through
+the pipelines per second, from the first frame sent to the last session done), and the lag each
+drone was told (protocol.Lag) and the frames it skipped to keep up (aerotraj.drone.KeepUp;
+`--keep-up false` sends every frame however far behind the cloud is).
+
+Memory, peaks while flying: the service runs in a process of its own, so its figures are its own:
+the service process, its helpers (the workers' fork server, multiprocessing's resource tracker)
+and its session workers (with any process a worker starts), each by RSS and by PSS
+(/proc/PID/smaps_rollup: a page shared by n processes counts 1/n in each, so the PSS of processes
+summed is the memory they hold together; RSS counts a shared page in every process that maps it);
+the sum over all of them, sampled at once, is the service's total, the figure held to the goal.
+This process (the drones' threads and their prepared frames) is reported apart.
 
 The frames (simulated OS1-64 over the small-rect scene, stand-in loop) are simulated and encoded
 (`high` profile) up front, so the drone side costs nothing while streaming; each frame's measured
 encoding time is reported as its compression stage and counted in its end-to-end latency
-(captured_at = send time - encoding time). Drones are threads pacing frames in real time; the
-service runs in this process on its own event loop, its pipelines in worker processes.
+(captured_at = send time - encoding time). Drones are threads of this process pacing frames in
+real time.
 """
 
 from __future__ import annotations
@@ -33,7 +40,9 @@ RATE_HZ = 10.0
 DURATION_S = 30.0
 LOAD_DRONES = (1, 2, 4)
 SUSTAINED_BACKLOG_FRAMES = 10  # behind by more than 1 s of frames when the flight ends: not sustained
-MEMORY_EVERY_S = 0.5
+MEMORY_EVERY_S = 0.2
+SERVICE_START_TIMEOUT_S = 120.0
+GOAL_SERVICE_MIB = 2048  # issue 24: 4 drones at 10 Hz in at most 2 GiB (the service's total PSS)
 PAPER_MS = {  # Table "fast 3D reconstruction over LTE": mean, p99
     "compression": (88.2, 109.45),
     "network": (104.0, 409.9),
@@ -61,37 +70,153 @@ def _prepare(duration: float) -> list[tuple[object, bytes, float]]:
     return out
 
 
-def _rss_mib(pid: int) -> float:
-    """Resident memory of process `pid` (0 when it is gone)."""
+def _memory_mib(pid: int) -> dict[str, float] | None:
+    """Rss, Pss, Pss_Anon, ... of process `pid` (/proc/PID/smaps_rollup) in MiB; None when it is gone."""
     try:
-        with open(f"/proc/{pid}/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / (1 << 20)
-    except (OSError, IndexError, ValueError):
-        return 0.0
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            rows = [line.split() for line in f]
+    except OSError:
+        return None
+    return {r[0][:-1]: int(r[1]) / 1024 for r in rows if len(r) == 3 and r[2] == "kB"}
+
+
+def _descendants(pid: int) -> list[int]:
+    """The processes under `pid`, at any depth."""
+    out = []
+    try:
+        tasks = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for task in tasks:
+        try:
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                children = [int(c) for c in f.read().split()]
+        except OSError:
+            continue
+        for c in children:
+            out += [c, *_descendants(c)]
+    return out
+
+
+def _serve(data_dir: str, drones: int, conn) -> None:
+    """The service's own process: a LocalService with drones d0..d{drones-1} registered; sends
+    (port, tokens), then answers each "state" with {session: (backlog frames, worker pid)} until
+    "stop"."""
+    from aerotraj.cloud.local import LocalService
+
+    async def state() -> dict[str, tuple[int, int]]:  # on the service's loop, which owns the sessions
+        return {sid: (len(s.backlog), s.worker.pid) for sid, s in svc.service.sessions.items()}
+
+    svc = LocalService(Path(data_dir), {"write_model": False}).start()
+    try:
+        conn.send((svc.port, [svc.add(f"d{i}") for i in range(drones)]))
+        while conn.recv() == "state":
+            conn.send(svc.call(state()))
+    finally:
+        svc.stop()
+
+
+class _Service:
+    """The service in a process of its own (`_serve`) and the bench's questions to it."""
+
+    def __init__(self, data_dir: Path, drones: int):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, theirs = ctx.Pipe()
+        self._lock = threading.Lock()
+        self.process = ctx.Process(target=_serve, args=(str(data_dir), drones, theirs))
+        self.process.start()
+        theirs.close()
+        try:
+            if not self._conn.poll(SERVICE_START_TIMEOUT_S):
+                raise TimeoutError(f"no answer within {SERVICE_START_TIMEOUT_S:g} s")
+            self.port, self.tokens = self._conn.recv()
+        except (TimeoutError, EOFError) as exc:
+            self.stop()
+            raise RuntimeError(f"the service process did not start ({type(exc).__name__}: {exc}; exit code {self.process.exitcode})") from None
+
+    def state(self) -> dict[str, tuple[int, int]]:
+        """Each running session's backlog (frames logged, not yet through its pipeline) and worker pid."""
+        with self._lock:
+            self._conn.send("state")
+            return self._conn.recv()
+
+    def backlog(self, session: str) -> int:
+        return self.state().get(session, (0, 0))[0]
+
+    def stop(self) -> None:
+        with self._lock:
+            try:
+                self._conn.send("stop")
+            except OSError:
+                pass
+        self.process.join(60)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(10)
 
 
 class _Memory(threading.Thread):
-    """Peaks of this process's RSS and of the session workers' RSS together, sampled while it runs."""
+    """Peak memory while it runs, sampled every MEMORY_EVERY_S: the service process, its helpers
+    and its session workers (with any process a worker starts; each apart and summed, RSS and
+    PSS), the whole service (their sum at one sample) and this process (the drones and their frames)."""
 
-    def __init__(self, svc):
+    def __init__(self, svc: _Service):
         super().__init__(daemon=True)
-        self.svc, self.stop, self.process_mib, self.workers_mib, self.workers = svc, threading.Event(), 0.0, 0.0, 0
+        self.svc, self.stop = svc, threading.Event()
+        self.peak: dict[str, float] = {}
+        self.each: dict[int, dict[str, float]] = {}  # worker pid -> its peaks
+        self.workers = 0
+
+    def _up(self, key: str, value: float) -> None:
+        self.peak[key] = max(self.peak.get(key, 0.0), value)
 
     def run(self) -> None:
+        known: set[int] = set()  # every worker pid seen: a finished session's worker outlives its entry a moment
         while not self.stop.wait(MEMORY_EVERY_S):
-            try:
-                pids = [s.worker.pid for s in list(self.svc.service.sessions.values())]
-            except RuntimeError:  # the service's loop changed the sessions meanwhile
-                continue
-            self.process_mib = max(self.process_mib, _rss_mib(os.getpid()))
-            self.workers_mib = max(self.workers_mib, sum(_rss_mib(p) for p in pids))
-            self.workers = max(self.workers, len(pids))
+            main = self.svc.process.pid
+            seen = {pid: m for pid in [main, *_descendants(main)] if (m := _memory_mib(pid)) is not None}
+            try:  # asked after the listing: a worker listed has its session entered already
+                running = {pid for _, pid in self.svc.state().values()}
+            except (OSError, EOFError):
+                return
+            known |= running
+            # A session's figures are its worker's and those of any process the worker started.
+            sessions = {pid: [pid, *(c for c in _descendants(pid) if c in seen)] for pid in known & seen.keys()}
+            theirs = {c for pids in sessions.values() for c in pids}
+            groups = {"service": [seen[main]] if main in seen else [],
+                      "helpers": [m for pid, m in seen.items() if pid != main and pid not in theirs],
+                      "workers": [seen[c] for c in theirs]}
+            for group, ms in groups.items():
+                for field in ("Rss", "Pss", "Pss_Anon"):
+                    self._up(f"{group}_{field.lower()}", sum(m.get(field, 0.0) for m in ms))
+            for field in ("Rss", "Pss", "Pss_Anon"):
+                self._up(f"total_{field.lower()}", sum(m.get(field, 0.0) for m in seen.values()))
+            for pid, pids in sessions.items():
+                mine = self.each.setdefault(pid, {})
+                for field in ("Rss", "Pss"):
+                    mine[field] = max(mine.get(field, 0.0), sum(seen[c].get(field, 0.0) for c in pids))
+            self.workers = max(self.workers, len(running))
+            bench = _memory_mib(os.getpid()) or {}
+            self._up("bench_rss", bench.get("Rss", 0.0))
+            self._up("bench_pss", bench.get("Pss", 0.0))
 
-
-def _backlog(svc, session: str) -> int:
-    """Frames durably logged but not yet through the pipeline."""
-    s = svc.service.sessions.get(session)
-    return 0 if s is None else len(s.backlog)
+    def report(self) -> dict:
+        r = {k: round(v) for k, v in self.peak.items()}
+        rss, pss = [round(m["Rss"]) for m in self.each.values()], [round(m["Pss"]) for m in self.each.values()]
+        return {
+            "service_total_pss_peak": r.get("total_pss", 0), "service_total_rss_peak": r.get("total_rss", 0),
+            "service_total_pss_anon_peak": r.get("total_pss_anon", 0),
+            "service_process": {"rss_peak": r.get("service_rss", 0), "pss_peak": r.get("service_pss", 0)},
+            "helpers": {"rss_peak": r.get("helpers_rss", 0), "pss_peak": r.get("helpers_pss", 0)},
+            "workers": {"rss_peak": r.get("workers_rss", 0), "pss_peak": r.get("workers_pss", 0),
+                        "pss_anon_peak": r.get("workers_pss_anon", 0), "count": self.workers,
+                        "rss_peak_each": [min(rss, default=0), max(rss, default=0)],
+                        "pss_peak_each": [min(pss, default=0), max(pss, default=0)]},
+            "drones_bench_process": {"rss_peak": r.get("bench_rss", 0), "pss_peak": r.get("bench_pss", 0)},
+            "goal_mib": GOAL_SERVICE_MIB, "goal_met": r.get("total_pss", 0) <= GOAL_SERVICE_MIB,
+        }
 
 
 def _stream(client, frames, keep, svc, drone: str, start_at: float) -> tuple[list, int]:
@@ -110,7 +235,7 @@ def _stream(client, frames, keep, svc, drone: str, start_at: float) -> tuple[lis
             client.send_frame(frame_message(sent, payload, enc_ms, now - enc_ms / 1e3, now))
             last = int(sent.seq)
         lag = client.lag
-        samples.append((now - start_at, lag.age_s if lag else 0.0, lag.frames if lag else 0, _backlog(svc, drone)))
+        samples.append((now - start_at, lag.age_s if lag else 0.0, lag.frames if lag else 0, svc.backlog(drone)))
     return samples, last
 
 
@@ -156,15 +281,13 @@ def _fly(svc, token: str, drone: str, frames, link, keep_up: bool, result: dict,
 
 def _scenario(frames, drones: int, link, keep_up: bool = True) -> tuple[list[dict], dict]:
     """Every drone's result, and the memory peaks and wall times of the run."""
-    from aerotraj.cloud.local import LocalService
-
     with tempfile.TemporaryDirectory(prefix="aerotraj-bench-service-") as tmp:
-        svc = LocalService(Path(tmp), {"write_model": False}).start()
+        svc = _Service(Path(tmp), drones)
         memory = _Memory(svc)
         try:
             results = [{} for _ in range(drones)]
             barrier = threading.Barrier(drones)
-            threads = [threading.Thread(target=_fly, args=(svc, svc.service.registry.add(f"d{i}"), f"d{i}", frames, link, keep_up,
+            threads = [threading.Thread(target=_fly, args=(svc, svc.tokens[i], f"d{i}", frames, link, keep_up,
                                                            results[i], barrier, i / (RATE_HZ * drones)))
                        for i in range(drones)]
             t0 = time.time()
@@ -175,10 +298,9 @@ def _scenario(frames, drones: int, link, keep_up: bool = True) -> tuple[list[dic
                 t.join()
         finally:
             memory.stop.set()
+            memory.join(10)
             svc.stop()
-    run = {"wall_s": time.time() - t0, "process_rss_peak_mib": round(memory.process_mib), "workers_rss_peak_mib": round(memory.workers_mib),
-           "workers": memory.workers}
-    return results, run
+    return results, {"wall_s": time.time() - t0, "memory": memory.report()}
 
 
 def _table(latency: dict) -> dict:
@@ -200,8 +322,7 @@ def load_run(frames, drones: int, keep_up: bool = True) -> dict:
                           "p99": round(float(np.percentile(e2e, 99)), 1)} if len(e2e) else None,
         "end_to_end_mean_ms_per_drone": [round(float(np.mean(r["end_to_end_ms"])), 1) for r in ok],
         "reconstruction_mean_ms": [round(r["latency_ms"]["reconstruction"]["mean"], 1) for r in ok],
-        "memory_mib": {"process_rss_peak": run["process_rss_peak_mib"], "workers_rss_peak": run["workers_rss_peak_mib"],
-                       "total_peak": run["process_rss_peak_mib"] + run["workers_rss_peak_mib"], "workers": run["workers"]},
+        "memory_mib": run["memory"],
         "throughput_frames_per_s": round(processed / max(span, 1e-9), 2),
         "offered_frames_per_s": drones * RATE_HZ,
         "sent": [r.get("sent") for r in rs], "skipped": [r.get("skipped") for r in rs], "processed": [r.get("processed") for r in rs],
