@@ -25,6 +25,7 @@ import ssl as _ssl
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 from aerotraj.cloud import protocol
 from aerotraj.cloud.netem import Link, LinkConfig
@@ -50,8 +51,12 @@ class ClientStats:
 
 class DroneClient:
     def __init__(self, url: str, drone_id: str, token: str, session: str, ssl=None, link: LinkConfig | None = None,
-                 queue_limit: int = 3000, kind: str = "collection", mission: dict | None = None):
+                 queue_limit: int = 3000, kind: str = "collection", mission: dict | None = None,
+                 on_durable: Callable[[int], None] | None = None):
+        """`on_durable(seq)` is called (on the connection thread) for each frame the service holds
+        durably, once it leaves the queue: acked, or named by a reconnect's welcome (its `last_seq`)."""
         self.url, self.drone_id, self._token, self.session, self.ssl = url, drone_id, token, session, ssl
+        self._on_durable = on_durable
         self.kind, self.mission = kind, mission or {}
         self.link = Link(link)
         self.queue_limit = queue_limit
@@ -213,13 +218,20 @@ class DroneClient:
                        "fly again under a new session id")
             return None
         with self._lock:
-            for seq in [s for s in self._unacked if s <= msg["last_seq"]]:
+            durable = [s for s in self._unacked if s <= msg["last_seq"]]
+            for seq in durable:
                 del self._unacked[seq]
+        for seq in durable:
+            self._durable(seq)
         self.processed_seq = max(self.processed_seq, int(msg.get("processed_seq", -1)))
         for cmd in msg.get("commands", []):
             self._command(cmd)
         self._welcomed, self.waiting = True, None
         return msg
+
+    def _durable(self, seq: int) -> None:
+        if self._on_durable is not None:
+            self._on_durable(seq)
 
     def _command(self, cmd: dict) -> None:
         key = (cmd.get("cmd"), cmd.get("seq"))
@@ -291,8 +303,10 @@ class DroneClient:
             kind = msg.get("type")
             if kind == "ack":
                 with self._lock:
-                    if self._unacked.pop(msg["seq"], None) is not None:
-                        self.stats.acked += 1
+                    first = self._unacked.pop(msg["seq"], None) is not None
+                    self.stats.acked += first
+                if first:
+                    self._durable(msg["seq"])
                 self.lag = protocol.Lag.from_wire(msg.get("lag")) or self.lag
                 self._poke()
             elif kind == "processed":

@@ -44,7 +44,7 @@ from aerotraj.cloud import protocol
 from aerotraj.cloud.protocol import CLOSE_FORBIDDEN, CLOSE_POLICY, CLOSE_UNAUTHENTICATED, CLOSE_UNAVAILABLE, Overloaded
 from aerotraj.cloud.auth import ID_RULE, DroneRegistry, valid_id
 from aerotraj.cloud.log import LogError
-from aerotraj.cloud.session import FinishedSession, Session, WriteFailed, start_worker_server, write_json
+from aerotraj.cloud.session import WORKER_PRELOAD, FinishedSession, Session, WriteFailed, start_worker_server, write_json
 from aerotraj.cloud.validate import check_frame
 from aerotraj.errors import require
 
@@ -81,6 +81,9 @@ class ServiceConfig:
         "recon": "aerotraj.cloud.pipeline:ReconCloudPipeline",
     })
     pipeline_config: dict = field(default_factory=dict)  # defaults under each session's mission settings
+    # The module the session workers' fork server imports once (the pipelines' libraries, shared by
+    # every worker); a service running other pipelines names theirs.
+    worker_preload: str = WORKER_PRELOAD
 
 
 SERVER_ONLY_SETTINGS = frozenset({"rerun"})  # pipeline settings a drone's hello may not set
@@ -133,7 +136,7 @@ class CloudService:
     async def start(self, host: str = "127.0.0.1", port: int = 0, ssl=None) -> int:
         from websockets.asyncio.server import serve
 
-        await asyncio.get_running_loop().run_in_executor(None, start_worker_server)
+        await asyncio.get_running_loop().run_in_executor(None, start_worker_server, self.config.worker_preload)
         self._server = await serve(self._handle, host, port, ssl=ssl, max_size=self.config.max_message_bytes, compression=None)
         return self._server.sockets[0].getsockname()[1]
 

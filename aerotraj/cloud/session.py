@@ -34,13 +34,13 @@ RATE_SMOOTHING = 0.2  # weight of the newest frame in the pipeline's time per fr
 WORKER_PRELOAD = "aerotraj.cloud.preload"
 
 
-def worker_context():
+def worker_context(preload: str = WORKER_PRELOAD):
     """Where session workers come from: a fork server that imported their libraries once
-    (aerotraj.cloud.preload), so that the workers share those pages instead of each importing a
-    copy. Not a plain fork of the service, whose threads (its event loop, the token checks, the
-    result readers) make forking it unsafe."""
+    (`preload`, by default aerotraj.cloud.preload), so that the workers share those pages instead
+    of each importing a copy. Not a plain fork of the service, whose threads (its event loop, the
+    token checks, the result readers) make forking it unsafe."""
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload([WORKER_PRELOAD])  # read when the server starts, the first time a worker is asked for
+    ctx.set_forkserver_preload([preload])  # read when the server starts, the first time a worker is asked for (once a process)
     return ctx
 
 
@@ -48,10 +48,10 @@ def _nothing() -> None:
     """A worker with nothing to do (start_worker_server)."""
 
 
-def start_worker_server() -> None:
+def start_worker_server(preload: str = WORKER_PRELOAD) -> None:
     """Start the workers' fork server and wait until it has imported their libraries (its first
     fork waits for that), so that no session's start, on the service's event loop, waits for it."""
-    process = worker_context().Process(target=_nothing)
+    process = worker_context(preload).Process(target=_nothing)
     process.start()
     process.join()
 
@@ -141,7 +141,7 @@ class Session:
         self._finishing: asyncio.Future | None = None
         self.loop = asyncio.get_running_loop()
         self.ready = self.loop.create_future()  # set when the worker has built its pipeline
-        ctx = worker_context()
+        ctx = worker_context(service.config.worker_preload)
         self.inbox, self.outbox = ctx.Queue(), ctx.Queue()
         self.worker = ctx.Process(
             target=_worker,

@@ -16,6 +16,7 @@ from aerotraj.commands import friendly_errors
 BENCHMARKS: dict[str, str] = {
     "compress": "aerotraj.eval.bench_compress:run",
     "drift": "aerotraj.eval.bench_drift:run",
+    "faults": "aerotraj.eval.bench_faults:run",
     "heading": "aerotraj.eval.bench_heading:run",
     "plan": "aerotraj.eval.bench_plan:run",
     "posegraph": "aerotraj.eval.bench_posegraph:run",
