@@ -21,13 +21,13 @@ unit or CRS, a height in centimetres, a city as one building, swapped coordinate
   face with cells of its own, so what many short sides cost to plan is bounded by the cell count
   below, not by this.
 - `MAX_TOUR_CELLS` 1000: the cells of one tour (the sides, or the roof) that `aerotraj plan`
-  routes. Up to this size the TSP returns within its time limit; above it the heuristic's first
-  local search alone runs past it, for minutes and then for hours (docs/measurements.md, "Planning
-  effort"). `plan --force` lifts it.
+  routes. Up to this size the route's work budget (`plan.tsp_budget`, by the tour's size) keeps
+  its solve short; above it the heuristic's first local search alone takes minutes and then hours
+  (docs/measurements.md, "Planning effort"). `plan --force` lifts it.
 - `MAX_FACE_CELLS` 50,000: both tours' cells times the building's faces. Connecting the cells
   safely measures points along every candidate leg against every face, so a footprint of many short
   sides (a finely drawn round building) costs minutes at few cells; at this limit the connections
-  take about as long as one route's time limit (docs/measurements.md). `plan --force` lifts it;
+  take about as long as a large tour's route (docs/measurements.md). `plan --force` lifts it;
   an outline simplified to fewer, longer sides plans faster.
 - `MAX_AREA_EXTENT` 2000 m: no two points of a recon area of interest farther apart. One recon
   battery at the defaults (4 m/s, 25 min) flies 6 km of lines, a few tenths of a km²; an area 2 km

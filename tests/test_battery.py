@@ -21,7 +21,7 @@ _RUNS: dict = {}
 def _run(name: str, battery_s: float):
     key = (name, battery_s)
     if key not in _RUNS:
-        _RUNS[key] = run_collection(building_preset(name), SPEC, PlannerConfig(battery_s=battery_s, solver="heuristic", time_limit=600))
+        _RUNS[key] = run_collection(building_preset(name), SPEC, PlannerConfig(battery_s=battery_s, solver="heuristic"))
     return _RUNS[key]
 
 
@@ -105,7 +105,7 @@ def test_replan_after_recalibration_is_split_too():
     flown = g.points[1 : len(g.points) // 2]
     visited = cell_nodes_visited(run, flown)
     remaining = {gr.surface: [n for n in range(1, gr.n_nodes) if n not in visited[gr.surface]] for gr in run.graphs}
-    plan = plan_remaining(run, remaining, PlannerConfig(battery_s=600.0, solver="heuristic", time_limit=600))
+    plan = plan_remaining(run, remaining, PlannerConfig(battery_s=600.0, solver="heuristic"))
     assert plan.meta["kind"] == "recalibration"
     assert max(plan.meta["battery"]["battery_flight_s"]) <= 600.0 + 1e-6
     assert min_clearance(plan, building_preset("large-rect")) >= 18.0 - 1e-6

@@ -70,7 +70,7 @@ def test_every_preset_plans_safely_with_a_fixed_mount_per_tour(name):
     assert m["scan_width_m"] > 0 and m["scan_length_m"] > m["scan_width_m"]
     assert m["duration_s"] == pytest.approx(plan.length / CFG.speed)
     for t in m["tours"].values():
-        assert t["nodes"] == t["cells"] + 1 and t["tsp"]["gap"] <= 0.01
+        assert t["nodes"] == t["cells"] + 1 and t["tsp"]["gap"] <= 0.01 and t["tsp"]["stopped_by"] == "optimal"
     json.dumps(plan.to_dict())
     assert FlightPlan.from_dict(json.loads(json.dumps(plan.to_dict()))).length == pytest.approx(plan.length, abs=0.05)
 
@@ -185,6 +185,9 @@ def test_bad_input_says_which_limit_and_what_would_satisfy_it():
     with pytest.raises(InputError) as e:
         plan_collection(b, SPEC, distance=50.0)
     assert e.value.field == "distance" and "fly at most 41.5 m" in e.value.limit
+    with pytest.raises(InputError) as e:
+        plan_collection(b, SPEC, tsp_budget={"kicks": 10})
+    assert e.value.field == "tsp_budget" and "TspBudget" in e.value.limit
     with pytest.raises(InputError):
         Building("tiny", np.array([[0, 0], [1, 0]]), 10.0)
 
@@ -199,6 +202,8 @@ def test_cli_plan_writes_the_run_folder(tmp_path):
     cfg = json.loads((out / "config.json").read_text())["planner"]
     assert plan.meta["building"] == "gabled" and plan.meta["min_clearance_m"] >= cfg["distance"] - cfg["margin"] - 1e-6
     assert cfg["density"] == 7.5
+    assert cfg["tsp_budget"] == {"kicks": None, "stall": None, "bound_iterations": None, "lp_rounds": 500, "mip_rounds": None,
+                                 "mip_nodes": None}  # work counts, by the tour's size where None
 
 
 def test_cli_plan_recon_from_geojson(tmp_path):

@@ -63,7 +63,7 @@ def test_a_cell_measures_the_flight_and_is_reproducible():
     from aerotraj.plan.collection import PlannerConfig, run_collection
     from aerotraj.world.presets import building_preset
 
-    whole = run_collection(building_preset("small-rect"), SPEC, PlannerConfig(speed=3.0, solver="heuristic", time_limit=600)).plan
+    whole = run_collection(building_preset("small-rect"), SPEC, PlannerConfig(speed=3.0, solver="heuristic")).plan
     assert a["flight_time_s"] == pytest.approx(whole.duration, abs=0.1)  # the whole building's plan at parallel
     b = evaluate_cell(cell)
     assert _same_figures(a, b)

@@ -1,4 +1,5 @@
-"""TSP solvers: TSPLIB optima, MTZ vs DFJ, brute force, the parallel penalty, bad input."""
+"""TSP solvers: TSPLIB optima, MTZ vs DFJ, brute force, the parallel penalty, bad input, work budgets
+(the same tour whatever the clock and the load)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 from aerotraj.errors import InputError
 from aerotraj.eval.bench_tsp import benchmark_tsp
 from aerotraj.plan.tsp import solve_tsp
+from aerotraj.plan.tsp_budget import TspBudget
 from aerotraj.plan.tsplib import read_tsplib
 
 TSPLIB = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "tsplib"
@@ -32,15 +34,15 @@ def _check_tour(r, n: int) -> None:
 
 
 @pytest.mark.parametrize(
-    "name, optimum, time_limit",
+    "name, optimum",
     # pr76 needs branching beyond the subtour + blossom bound (2 % gap at the root): 10-35 s here.
-    [("st70", 675, 30.0), pytest.param("pr76", 108159, 170.0, marks=pytest.mark.slow)],
+    [("st70", 675), pytest.param("pr76", 108159, marks=pytest.mark.slow)],
 )
-def test_tsplib_optimum_default_method(name, optimum, time_limit):
+def test_tsplib_optimum_default_method(name, optimum):
     inst = read_tsplib(TSPLIB / f"{name}.tsp")
     d = inst.distances()
     assert d.shape == (int(name[2:]),) * 2
-    r = solve_tsp(d, time_limit=time_limit)
+    r = solve_tsp(d)  # the default budget proves both
     _check_tour(r, len(d))
     assert r.length == optimum
     assert r.optimal and r.gap == 0.0 and r.lower_bound == optimum
@@ -63,7 +65,7 @@ def test_brute_force_agreement_8_nodes():
 
 def test_mtz_equals_dfj_on_13_points():
     d = np.round(_euclid(_points(13, 7)))
-    mtz = solve_tsp(d, method="mtz", time_limit=60)
+    mtz = solve_tsp(d, method="mtz")
     dfj = solve_tsp(d, method="dfj")
     assert mtz.optimal and dfj.optimal
     assert mtz.length == dfj.length
@@ -168,7 +170,7 @@ def test_other_bad_arguments():
 
 def test_benchmark_compares_default_and_mtz():
     d = np.round(_euclid(_points(12, 11)))
-    b = benchmark_tsp(d, mtz_time_limit=30)
+    b = benchmark_tsp(d, mtz_nodes=1000)
     assert b["nodes"] == 12
     assert b["mtz"]["optimal"] and b["default"]["optimal"]
     assert b["default"]["length"] == b["mtz"]["length"] and b["default_no_longer"]
@@ -209,3 +211,73 @@ def test_claimed_optimum_is_never_beaten_by_the_heuristic():
         best = solve_tsp(d)
         assert best.optimal
         assert best.length <= solve_tsp(d, method="heuristic").length
+
+
+def _grid_with_penalties(cols: int, rows: int):
+    """A cols x rows grid and an origin beside it; changing row is penalised (lambda = 2)."""
+    xs, ys = np.meshgrid(np.arange(float(cols)), np.arange(float(rows)))
+    pts = np.vstack([[-1.5, -1.0], np.column_stack([xs.ravel(), ys.ravel()])])
+    pen = (np.abs(pts[:, None, 1] - pts[None, :, 1]) > 1e-9).astype(float)
+    np.fill_diagonal(pen, 0.0)
+    return {"distances": _euclid(pts), "penalties": pen, "parallel_penalty": 2.0}
+
+
+def _solves():
+    """Every method where its budgets matter: DFJ to optimality over several LP and MIP rounds and a
+    few nodes (4 x 5 grid), stopped by its MIP rounds, MTZ stopped by its node budget mid-branching
+    (3 x 3 grid: 14 nodes to optimality), the heuristic with its Held-Karp bound."""
+    grid = _grid_with_penalties(4, 5)
+    runs = [
+        solve_tsp(**grid),
+        solve_tsp(**grid, budget=TspBudget(mip_rounds=2)),
+        solve_tsp(**_grid_with_penalties(3, 3), method="mtz", budget=TspBudget(mip_nodes=8)),
+        solve_tsp(np.round(_euclid(_points(30, 4))), method="heuristic"),
+    ]
+    return [{k: v for k, v in r.to_dict().items() if k != "seconds"} for r in runs]
+
+
+def test_the_solve_does_not_depend_on_the_clock_or_the_load(monkeypatch):
+    """Same inputs and seed, same tours: run again with busy processes beside it (HiGHS on one
+    thread, stopped by its node count) and every clock jumping an hour at each reading (a deadline
+    anywhere would fire)."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    first = _solves()
+    assert [r["stopped_by"] for r in first] == ["optimal", "mip_rounds", "mip_nodes", "stall"]
+    assert first[0]["work"]["mip_rounds"] > 2 and first[2]["work"] == {"mip_nodes": 8}
+    for name in ("perf_counter", "monotonic", "time", "process_time"):
+        jumps = iter(range(1, 10**9))
+        monkeypatch.setattr(time, name, lambda real=getattr(time, name), jumps=jumps: real() + 3600.0 * next(jumps))
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(min(os.cpu_count() or 1, 2))]
+    try:
+        again = _solves()
+    finally:
+        for p in hogs:
+            p.kill()
+            p.wait()
+    assert again == first
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("kicks", -1), ("stall", 1.5), ("bound_iterations", 0), ("lp_rounds", 0), ("mip_nodes", True), ("mip_rounds", 2**31)],
+)
+def test_bad_budget_names_the_field(field, value):
+    with pytest.raises(InputError) as err:
+        TspBudget(**{field: value})
+    assert err.value.field == f"budget.{field}" and err.value.value == value and "whole number" in err.value.limit
+    with pytest.raises(InputError) as err:
+        solve_tsp(_euclid(_points(5, 0)), budget={"kicks": 5})
+    assert err.value.field == "budget"
+
+
+def test_budgets_follow_the_tour_size():
+    b = TspBudget()
+    assert b.ils(20, strong=True) == (100, 40) and b.ils(20, strong=False) == (60, 10)
+    assert b.ils(1000, strong=True)[0] == 60  # a kick costs about n²: capped at KICK_WORK / n²
+    assert b.bound_steps(70) == 750 and b.bound_steps(1000) == 600
+    assert b.mip(25) == (334, 10000) and b.mip(400) == (2, 38)
+    assert TspBudget(kicks=7, mip_nodes=3).ils(20, True) == (7, 40) and TspBudget(mip_nodes=3).mip(25)[1] == 3

@@ -196,8 +196,7 @@ def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict, warnings
 
     def progress(surface: str, cells: int) -> None:
         if cells > PROGRESS_CELLS:
-            typer.echo(f"{b.name} {surface}: {cells} cells, connecting them and solving the route "
-                       f"(TSP time limit {cfg.time_limit:g} s)", err=True)
+            typer.echo(f"{b.name} {surface}: {cells} cells, connecting them and solving the route", err=True)
 
     run = run_collection(b, spec, cfg, progress=progress)
     climb = float(run.plan.waypoints[:, 2].max() - b.base)

@@ -21,7 +21,7 @@ PAPER = {
 GOALS = {"planning_s": 2.0, "gap": 0.01, "speedup_vs_mtz": 10.0}
 
 
-def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_time_limit: float = 20.0) -> dict:
+def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_nodes: int = 1000) -> dict:
     from aerotraj.lidar import preset
     from aerotraj.plan.baseline import plan_rectilinear
     from aerotraj.plan.clearance import min_clearance
@@ -38,7 +38,7 @@ def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_time_limit: float 
     plan = run.plan
     tours = {}
     for g, tour in zip(run.graphs, run.tours):
-        mtz = benchmark_tsp(g.cost, mtz_time_limit=mtz_time_limit)
+        mtz = benchmark_tsp(g.cost, mtz_nodes=mtz_nodes)
         tours[g.surface] = {
             "nodes": g.n_nodes,
             "edges": len(g.edges),
@@ -46,6 +46,7 @@ def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_time_limit: float 
             "tsp_objective": tour.objective,
             "tsp_gap": tour.gap,
             "tsp_s": tour.seconds,
+            "tsp_work": tour.work,
             "mtz_objective": mtz["mtz"]["objective"],
             "mtz_gap": mtz["mtz"]["gap"],
             "mtz_s": mtz["mtz"]["seconds"],

@@ -74,7 +74,7 @@ def _planned(lidar: str, distance: float, density: float, speed: float) -> tuple
     from aerotraj.lidar import preset
     from aerotraj.plan.collection import PlannerConfig, run_collection
 
-    cfg = PlannerConfig(density=density, distance=distance, speed=speed, solver="heuristic", time_limit=600.0)
+    cfg = PlannerConfig(density=density, distance=distance, speed=speed, solver="heuristic")
     plan = run_collection(_scene().buildings[0], preset(lidar), cfg).plan
     lengths = plan.leg_lengths
     scan = np.array([s.orientation != "transit" for s in plan.segments])

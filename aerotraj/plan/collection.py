@@ -19,7 +19,7 @@ stand-off, pushed out where another face is nearer (concave corners).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from aerotraj.plan.clearance import Clearance, SafeConnector, face_plane, sample
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
 from aerotraj.plan.effort import check_effort
 from aerotraj.plan.graph import CellGraph, Objective, close_graph, neighbour_pairs, non_parallel
+from aerotraj.plan.tsp_budget import TspBudget
 from aerotraj.plan.unfold import (
     Chart,
     footprint_on_face,
@@ -56,7 +57,7 @@ class PlannerConfig:
     parallel_penalty: float = 5.0  # lambda, metres per non-parallel edge
     margin: float = 2.0  # m: clearance >= distance - margin everywhere
     solver: str = "auto"
-    time_limit: float = 30.0  # s per TSP
+    tsp_budget: TspBudget = field(default_factory=TspBudget)  # work per TSP (counts, not seconds: repeatable plans)
     cell_fraction: float = 0.5  # cell = fraction x (scan length, scan width); the paper's 1/2
     neighbourhood: int = 8
     battery_s: float = 25 * 60.0  # flight time per battery; a longer plan returns for a swap
@@ -81,6 +82,7 @@ def validate_inputs(building, lidar: LidarSpec, cfg: PlannerConfig):
     require(cfg.parallel_penalty >= 0, "parallel_penalty", cfg.parallel_penalty, "must be >= 0 m")
     require(0 < cfg.cell_fraction <= 1, "cell_fraction", cfg.cell_fraction, "must be in (0, 1]")
     require(cfg.neighbourhood in (4, 8), "neighbourhood", cfg.neighbourhood, "must be 4 or 8")
+    require(isinstance(cfg.tsp_budget, TspBudget), "tsp_budget", cfg.tsp_budget, "must be a TspBudget (aerotraj.plan.tsp_budget)")
     require_finite("battery_s", cfg.battery_s)
     require(cfg.battery_s > 0, "battery_s", cfg.battery_s, "must be > 0 s")
     for name in ("max_cells", "max_face_cells"):
@@ -154,7 +156,7 @@ def route_stage(graph: CellGraph, cfg: PlannerConfig):
     """TSP over the metric closure (penalties folded into the costs)."""
     from aerotraj.plan.tsp import solve_tsp
 
-    return solve_tsp(graph.cost, method=cfg.solver, time_limit=cfg.time_limit)
+    return solve_tsp(graph.cost, method=cfg.solver, budget=cfg.tsp_budget)
 
 
 def path_stage(graph: CellGraph, order: list[int]) -> tuple[np.ndarray, list[Segment]]:
@@ -339,7 +341,7 @@ def plan_collection(
 ) -> FlightPlan:
     """Minimum-length model-collection plan: a sides tour then a roof tour, both from the origin.
 
-    `options` are the other `PlannerConfig` fields (time_limit, cell_fraction, neighbourhood).
+    `options` are the other `PlannerConfig` fields (tsp_budget, cell_fraction, neighbourhood).
     """
     cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty,
                         margin=margin, solver=solver, **options)

@@ -26,7 +26,7 @@ def plan_remaining(run: CollectionRun, remaining: dict[str, list[int]], cfg: Pla
             continue
         sub = [0] + nodes
         cost = g.cost[np.ix_(sub, sub)]
-        order = [sub[i] for i in solve_tsp(cost, method=cfg.solver, time_limit=cfg.time_limit).order] if len(sub) >= 3 else sub
+        order = [sub[i] for i in solve_tsp(cost, method=cfg.solver, budget=cfg.tsp_budget).order] if len(sub) >= 3 else sub
         pts, segs = path_stage(g, order)
         first = len(waypoints) - 1 if waypoints else 0
         waypoints = list(pts) if not waypoints else waypoints + list(pts[1:])

@@ -12,10 +12,15 @@ applying to the selected edges). Methods:
   tour, which is no longer under the triangle inequality.
 - ``"dfj"`` (:mod:`aerotraj.plan.tsp_dfj`): the symmetric edge formulation (degree 2 per node) with
   Dantzig-Fulkerson-Johnson subtour cuts added lazily, warm started with the heuristic tour, which
-  stays the answer (with the proven bound) if the time limit ends the search.
+  stays the answer (with the proven bound) if the work budget ends the search.
 - ``"heuristic"`` (:mod:`aerotraj.plan.tsp_heuristic`): iterated local search (2-opt + Or-opt,
   double-bridge kicks), plus a Held-Karp 1-tree lower bound so the gap is proven.
 - ``"auto"`` (default): ``"dfj"`` up to ``DFJ_MAX_NODES`` nodes, ``"heuristic"`` above.
+
+Every method stops on a work budget (:class:`aerotraj.plan.tsp_budget.TspBudget`: kicks,
+subgradient steps, LP and MIP rounds, branch-and-bound nodes), never on the clock, so a solve is a
+deterministic function of (distances, penalties, seed, budget) on a busy machine as on an idle one.
+``TourResult.seconds`` is measured, never decided on.
 
 Asymmetric input: only ``"mtz"`` (a directed formulation) accepts it; the other methods raise
 ``InputError`` naming ``distances`` and pointing at ``method="mtz"``. The diagonal is ignored.
@@ -29,10 +34,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from aerotraj.errors import InputError
+from aerotraj.plan.tsp_budget import TspBudget
 from aerotraj.plan.tsp_dfj import solve_dfj
 from aerotraj.plan.tsp_heuristic import held_karp_bound, heuristic_tour
 from aerotraj.plan.tsp_mtz import mtz_order, solve_mtz
-from aerotraj.plan.tsp_tours import EPS, is_integral, tour_cost
+from aerotraj.plan.tsp_tours import EPS, is_integral, proven, tour_cost
 
 METHODS = ("auto", "dfj", "mtz", "heuristic")
 DFJ_MAX_NODES = 400  # the edge formulation has n(n-1)/2 columns; above this auto uses the heuristic alone
@@ -47,13 +53,15 @@ class TourResult:
     gap: float  # (objective - lower_bound) / objective; 0 when optimal
     optimal: bool
     method: str
-    seconds: float
+    seconds: float  # measured only: nothing in the solve depends on it
+    stopped_by: str  # "optimal", the TspBudget field whose count ended the search, or "highs: <status>"
+    work: dict  # the counts spent, by TspBudget field (kicks, bound_iterations, lp_rounds, mip_rounds, mip_nodes)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def _validate(distances, penalties, parallel_penalty, method, time_limit) -> tuple[np.ndarray, np.ndarray]:
+def _validate(distances, penalties, parallel_penalty, method, budget) -> tuple[np.ndarray, np.ndarray]:
     if method not in METHODS:
         raise InputError("method", method, f"must be one of {', '.join(METHODS)}")
     d = np.asarray(distances, dtype=float)
@@ -68,8 +76,8 @@ def _validate(distances, penalties, parallel_penalty, method, time_limit) -> tup
         raise InputError("distances", f"array{shape}", f"must be >= 0 (min {d.min():g})")
     if not (np.isfinite(parallel_penalty) and parallel_penalty >= 0):
         raise InputError("parallel_penalty", parallel_penalty, "must be a finite number >= 0")
-    if not (np.isfinite(time_limit) and time_limit > 0):
-        raise InputError("time_limit", time_limit, "must be > 0 seconds")
+    if not isinstance(budget, TspBudget):
+        raise InputError("budget", budget, "must be a TspBudget (aerotraj.plan.tsp_budget)")
     if penalties is None:
         p = np.zeros_like(d)
     else:
@@ -92,7 +100,7 @@ def _validate(distances, penalties, parallel_penalty, method, time_limit) -> tup
     return d, cost
 
 
-def _result(d, c, order, lower_bound, method, t0, integral) -> TourResult:
+def _result(d, c, order, lower_bound, method, t0, integral, stopped_by: str, work: dict) -> TourResult:
     order = [int(i) for i in order]
     k = order.index(0)
     order = order[k:] + order[:k]
@@ -101,8 +109,9 @@ def _result(d, c, order, lower_bound, method, t0, integral) -> TourResult:
         lower_bound = float(np.ceil(lower_bound - EPS))
     lower_bound = min(max(0.0, float(lower_bound)), objective)  # costs are >= 0
     gap = (objective - lower_bound) / objective if objective > 0 else 0.0
-    optimal = objective - lower_bound <= max(1e-6, 1e-9 * objective)  # HiGHS's mip_abs_gap
-    return TourResult(order, tour_cost(d, order), objective, lower_bound, 0.0 if optimal else gap, optimal, method, time.perf_counter() - t0)
+    optimal = proven(objective, lower_bound)
+    return TourResult(order, tour_cost(d, order), objective, lower_bound, 0.0 if optimal else gap, optimal, method,
+                      time.perf_counter() - t0, "optimal" if optimal else stopped_by, work)
 
 
 def solve_tsp(
@@ -110,39 +119,41 @@ def solve_tsp(
     method: str = "auto",
     penalties=None,
     parallel_penalty: float = 0.0,
-    time_limit: float = 30.0,
+    budget: TspBudget = TspBudget(),
     seed: int = 0,
 ) -> TourResult:
     """Shortest closed tour from node 0 over all nodes, minimising sum (d_ij + lambda p_ij) x_ij.
 
     `distances` (n, n) non-negative, symmetric except for method="mtz"; `penalties` an optional 0/1
     matrix (1 = edge not in the parallel direction) weighted by `parallel_penalty` (lambda >= 0).
-    `time_limit` bounds the whole solve (seconds); on expiry the best tour and the proven bound are
-    returned with optimal=False. `seed` drives the local search kicks and HiGHS's random seed.
+    `budget` bounds the work (counts, not seconds, so the result does not depend on the machine's
+    load); when it ends the search, the best tour and the proven bound are returned with
+    optimal=False and `stopped_by` naming the budget. `seed` drives the local search kicks and
+    HiGHS's random seed.
     """
     t0 = time.perf_counter()
-    d, c = _validate(distances, penalties, parallel_penalty, method, time_limit)
+    d, c = _validate(distances, penalties, parallel_penalty, method, budget)
     n = len(c)
     integral = is_integral(c)
     if n <= 2:  # one node, or there and back: the only tour
-        return _result(d, c, list(range(n)), tour_cost(c, range(n)), method, t0, integral)
+        return _result(d, c, list(range(n)), tour_cost(c, range(n)), method, t0, integral, "optimal", {})
 
     if method == "mtz":
-        x, bound, _ = solve_mtz(c, time_limit, seed)
+        x, bound, _, nodes = solve_mtz(c, budget.mip(n)[1], seed)
         order = mtz_order(n, x)
-        if order is None:  # time limit without an incumbent: no tour to report but the trivial one
+        if order is None:  # out of nodes without an incumbent: no tour to report but the trivial one
             order = list(range(n))
-        return _result(d, c, order, bound, "mtz", t0, integral)
+        return _result(d, c, order, bound, "mtz", t0, integral, "mip_nodes", {"mip_nodes": nodes})
 
     heuristic_only = method == "heuristic" or (method == "auto" and n > DFJ_MAX_NODES)
-    # The heuristic tour is the upper bound and warm start of DFJ, and its fallback on a time limit.
-    tour = heuristic_tour(c, time_limit, heuristic_only, seed)
-    left = max(time_limit - (time.perf_counter() - t0), 0.05)
+    # The heuristic tour is the upper bound and warm start of DFJ, and its fallback when DFJ's budget runs out.
+    tour, stopped_by, kicks = heuristic_tour(c, budget, heuristic_only, seed)
     if heuristic_only:  # the Held-Karp bound certifies the gap (DFJ's LP bound is at least as strong)
-        bound, hk_tour = held_karp_bound(c, tour_cost(c, tour), min(left, 0.05 + 0.01 * n))
+        bound, hk_tour, steps = held_karp_bound(c, tour_cost(c, tour), budget.bound_steps(n))
         if hk_tour is not None and tour_cost(c, hk_tour) < tour_cost(c, tour):
             tour = hk_tour
+        work = {"kicks": kicks, "bound_iterations": steps}
     else:
-        tour, bound = solve_dfj(c, tour, left, seed)
-    return _result(d, c, tour, bound, method, t0, integral)
-
+        tour, bound, stopped_by, work = solve_dfj(c, tour, budget, seed)
+        work = {"kicks": kicks, **work}
+    return _result(d, c, tour, bound, method, t0, integral, stopped_by, work)

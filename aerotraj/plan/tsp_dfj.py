@@ -4,20 +4,21 @@ per node) with Dantzig-Fulkerson-Johnson subtour cuts added lazily.
 LP rounds add subtour cuts (components of the support graph, then exact min cuts by SciPy max
 flows) and blossom cuts, then fix edges by reduced cost against the incumbent; MIP rounds are
 interrupted as soon as HiGHS finds an integer solution with subtours, which become cuts. Warm
-started with the heuristic tour, which stays the answer (with the proven bound) if the time limit
-ends the search. HiGHS supplies the LP/MIP solver; the cut loop is here.
+started with the heuristic tour, which stays the answer (with the proven bound) if a work budget
+(LP rounds, MIP rounds, branch-and-bound nodes: aerotraj.plan.tsp_budget) ends the search; no
+step depends on the clock, so the search is repeatable. HiGHS supplies the LP/MIP solver; the cut
+loop is here.
 """
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from aerotraj.plan.tsp_highs import configured_highs
-from aerotraj.plan.tsp_tours import EPS, edges_to_tour, is_integral, tour_cost
+from aerotraj.plan.tsp_budget import TspBudget
+from aerotraj.plan.tsp_highs import configured_highs, set_option
+from aerotraj.plan.tsp_tours import EPS, edges_to_tour, is_integral, proven, tour_cost
 
 # ----------------------------------------------------------------------------- cuts
 
@@ -48,6 +49,13 @@ def _cut_rows(h, n, iu, ju, sets) -> None:
     )
 
 
+def _violated(n, iu, ju, x, s) -> bool:
+    """x(delta(S)) < 2 for the node set S."""
+    inside = np.zeros(n, dtype=bool)
+    inside[s] = True
+    return bool(x[inside[iu] != inside[ju]].sum() < 2.0 - EPS)
+
+
 def _fractional_cuts(n, iu, ju, x) -> list[np.ndarray]:
     """Violated subtour cuts x(delta(S)) < 2: components of the support graph, then components of
     the graph thresholded higher, else exact separation: a max flow from node 0 to every other node
@@ -63,9 +71,7 @@ def _fractional_cuts(n, iu, ju, x) -> list[np.ndarray]:
     found, seen = [], set()
     for level in (0.3, 0.5, 0.7):
         for s in _components(n, iu, ju, x > level):
-            inside = np.zeros(n, dtype=bool)
-            inside[s] = True
-            if s.tobytes() not in seen and x[inside[iu] != inside[ju]].sum() < 2.0 - EPS:
+            if s.tobytes() not in seen and _violated(n, iu, ju, x, s):
                 seen.add(s.tobytes())
                 found.append(s)
     if found:
@@ -83,8 +89,10 @@ def _fractional_cuts(n, iu, ju, x) -> list[np.ndarray]:
         residual.data[residual.data <= 0] = 0
         residual.eliminate_zeros()
         side = np.sort(breadth_first_order(residual, 0, directed=True, return_predecessors=False))
+        # The scaled capacities are rounded, so a cut at 2 may flow a little less: not violated, and
+        # adding it would not move the LP (the cut loop would add it again every round).
         key = side.tobytes()
-        if key not in seen:
+        if key not in seen and _violated(n, iu, ju, x, side):
             seen.add(key)
             found.append(side)
     return found
@@ -126,10 +134,10 @@ def _add_le_rows(h, cuts) -> None:
 # ----------------------------------------------------------------------------- the cut loop
 
 
-def _degree_model(c: np.ndarray, iu: np.ndarray, ju: np.ndarray, time_limit: float, seed: int):
+def _degree_model(c: np.ndarray, iu: np.ndarray, ju: np.ndarray, mip_nodes: int, seed: int):
     """HiGHS model: columns x_e in [0, 1] over the edges (iu, ju), degree rows sum_{e at v} x_e = 2."""
     n, m = len(c), len(iu)
-    h = configured_highs(time_limit, seed)
+    h = configured_highs(mip_nodes, seed)
     # Degree rows built column-wise (each edge in two rows).
     h.addCols(m, c[iu, ju], np.zeros(m), np.ones(m), 0, np.zeros(m, dtype=np.int32), np.zeros(0, dtype=np.int32), np.zeros(0))
     inc = coo_matrix((np.ones(2 * m), (np.concatenate([iu, ju]), np.tile(np.arange(m), 2))), shape=(n, m)).tocsr()
@@ -147,22 +155,31 @@ def _tour_columns(n: int, m: int, order) -> np.ndarray:
 
 
 class _DfjSearch:
-    """One DFJ solve: the HiGHS model over the edges, the incumbent tour and the deadline."""
+    """One DFJ solve: the HiGHS model over the edges, the incumbent tour, and the work done against
+    the budget (`work`: LP rounds, MIP rounds, nodes; `stopped_by`: the budget that ran out)."""
 
-    def __init__(self, c: np.ndarray, start_tour: list[int], time_limit: float, seed: int):
+    def __init__(self, c: np.ndarray, start_tour: list[int], budget: TspBudget, seed: int):
         n = len(c)
         self.c, self.n = c, n
         self.integral = is_integral(c)
-        self.deadline = time.perf_counter() + time_limit
+        rounds, nodes = budget.mip(n)
+        self.limits = {"lp_rounds": budget.lp_rounds, "mip_rounds": rounds, "mip_nodes": nodes}
+        self.work = dict.fromkeys(self.limits, 0)
+        self.stopped_by = ""
         self.iu, self.ju = np.triu_indices(n, 1)
         self.m = len(self.iu)
-        self.h = _degree_model(c, self.iu, self.ju, time_limit, seed)
+        self.h = _degree_model(c, self.iu, self.ju, nodes, seed)
         self.best_tour, self.best_obj = start_tour, tour_cost(c, start_tour)
         self.all_cols = np.arange(self.m, dtype=np.int32)
         self.found: list[np.ndarray] = []  # subtours of the MIP round's integer solutions
 
-    def remaining(self) -> float:
-        return self.deadline - time.perf_counter()
+    def _spend(self, kind: str) -> bool:
+        """Take one `kind` (lp_rounds, mip_rounds) from the budget; False (and noted) when it is spent."""
+        if self.work[kind] >= self.limits[kind]:
+            self.stopped_by = kind
+            return False
+        self.work[kind] += 1
+        return True
 
     def _set_integrality(self, kind) -> None:
         self.h.changeColsIntegrality(self.m, self.all_cols, np.full(self.m, kind, dtype=np.uint8))
@@ -194,8 +211,7 @@ class _DfjSearch:
         import highspy
 
         h, n, iu, ju = self.h, self.n, self.iu, self.ju
-        while self.remaining() > 0:
-            h.setOptionValue("time_limit", max(self.remaining(), 0.01))
+        while self._spend("lp_rounds"):
             h.run()
             if h.getModelStatus() == highspy.HighsModelStatus.kInfeasible:
                 lower = self.best_obj  # after fixing: no tour better than the incumbent
@@ -238,16 +254,22 @@ class _DfjSearch:
         """Cut every subtour of the integer solution until it is one tour; returns the bound.
 
         HiGHS has no lazy constraints, so an improving integer solution with subtours interrupts the
-        solve (no time is spent proving a relaxation optimal), its subtours become cuts, and the MIP
-        is solved again.
+        solve (no work is spent proving a relaxation optimal), its subtours become cuts, and the MIP
+        is solved again, with the nodes left of the budget.
         """
         import highspy
 
         h = self.h
         h.cbMipImprovingSolution.subscribe(self._on_solution)
         h.cbMipInterrupt.subscribe(self._on_interrupt)
-        while self.remaining() > 0 and self.best_obj - lower > EPS * max(1.0, abs(self.best_obj)):
-            h.setOptionValue("time_limit", max(self.remaining(), 0.01))
+        while not proven(self.best_obj, lower):
+            nodes_left = self.limits["mip_nodes"] - self.work["mip_nodes"]
+            if nodes_left <= 0:
+                self.stopped_by = "mip_nodes"
+                break
+            if not self._spend("mip_rounds"):
+                break
+            set_option(h, "mip_max_nodes", nodes_left)
             sol = highspy.HighsSolution()
             sol.col_value = _tour_columns(self.n, self.m, self.best_tour).tolist()
             h.setSolution(sol)
@@ -255,6 +277,7 @@ class _DfjSearch:
             h.run()
             status = h.getModelStatus()
             info = h.getInfo()
+            self.work["mip_nodes"] += max(int(info.mip_node_count), 0)
             lower = max(lower, min(info.mip_dual_bound, self.best_obj))  # a relaxation bound, interrupted or not
             if self.found:
                 _cut_rows(h, self.n, self.iu, self.ju, self.found)
@@ -265,13 +288,18 @@ class _DfjSearch:
             # Optimal, or infeasible: the reduced-cost fixing has excluded every tour better than the incumbent.
             if status in (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kInfeasible):
                 lower = max(lower, self.best_obj)
-            break  # optimal, or out of time with no subtour to cut
+            elif status == highspy.HighsModelStatus.kSolutionLimit:
+                self.stopped_by = "mip_nodes"
+            else:
+                self.stopped_by = f"highs: {h.modelStatusToString(status)}"
+            break  # optimal, or out of nodes with no subtour to cut
         return lower
 
 
-def solve_dfj(c: np.ndarray, start_tour: list[int], time_limit: float, seed: int) -> tuple[list[int], float]:
-    """Lazy-cut DFJ from a known tour. Returns (best tour found, proven lower bound)."""
-    search = _DfjSearch(c, start_tour, time_limit, seed)
+def solve_dfj(c: np.ndarray, start_tour: list[int], budget: TspBudget, seed: int) -> tuple[list[int], float, str, dict]:
+    """Lazy-cut DFJ from a known tour. Returns (best tour found, proven lower bound, the budget that
+    ended the search ("" when none did), the work done by budget field)."""
+    search = _DfjSearch(c, start_tour, budget, seed)
     lower = search.tighten(-np.inf, fix_edges=True)
     lower = search.mip_rounds(lower)
-    return search.best_tour, lower
+    return search.best_tour, lower, search.stopped_by, search.work

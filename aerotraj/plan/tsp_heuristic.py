@@ -3,15 +3,15 @@
 Iterated local search (2-opt + Or-opt, double-bridge kicks), plus a Held-Karp 1-tree lower bound
 (subgradient optimisation over Prim's algorithm) so the gap is proven. Both are written here in
 NumPy: OR-Tools routing with guided local search was tried and stayed above the TSPLIB optima where
-this search reaches them (docs/measurements.md, "Planner").
+this search reaches them (docs/measurements.md, "Planner"). Both stop on counts (kicks, subgradient
+steps; aerotraj.plan.tsp_budget), never on the clock, so a seed gives the same tour on any machine.
 """
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
+from aerotraj.plan.tsp_budget import TspBudget
 from aerotraj.plan.tsp_tours import edges_to_tour, tour_cost
 
 
@@ -70,30 +70,29 @@ def _nearest_neighbour(c: np.ndarray) -> list[int]:
     return order
 
 
-def _ils_tour(c: np.ndarray, kicks: int, stall: int, seconds: float, seed: int) -> list[int]:
+def _ils_tour(c: np.ndarray, kicks: int, stall: int, seed: int) -> tuple[list[int], str, int]:
     """Iterated local search: 2-opt + Or-opt, double-bridge kicks, keep the kick when not worse.
 
-    Stops after `kicks` kicks, `stall` kicks in a row without a shorter tour, or `seconds`
-    (deterministic for a seed unless the time runs out first).
+    Stops after `kicks` kicks or `stall` kicks in a row without a shorter tour. Returns (tour, the
+    budget that stopped it: "kicks" or "stall", kicks made).
     """
     rng = np.random.default_rng(seed)
     n = len(c)
-    deadline = time.perf_counter() + seconds
     tour = _local_search(c, _nearest_neighbour(c))
     best = tour_cost(c, tour)
     if n < 8:
-        return tour
+        return tour, "kicks", 0
     since = 0
-    for _ in range(kicks):
-        if time.perf_counter() > deadline or since >= stall:
-            break
+    for made in range(kicks):
+        if since >= stall:
+            return tour, "stall", made
         a, b, e = np.sort(rng.choice(np.arange(1, n), 3, replace=False))
         cand = _local_search(c, tour[:a] + tour[b:e] + tour[a:b] + tour[e:])
         value = tour_cost(c, cand)
         since = 0 if value < best - 1e-9 else since + 1
         if value <= best:
             tour, best = cand, value
-    return tour
+    return tour, "kicks", kicks
 
 
 def _one_tree(w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray | None]:
@@ -132,22 +131,22 @@ def _one_tree(w: np.ndarray) -> tuple[float, np.ndarray, np.ndarray | None]:
     return float(cost), deg, tour
 
 
-def held_karp_bound(c: np.ndarray, upper: float, seconds: float) -> tuple[float, list[int] | None]:
-    """Held-Karp 1-tree bound with subgradient optimisation (Held & Karp 1971, Polyak steps).
+def held_karp_bound(c: np.ndarray, upper: float, steps: int) -> tuple[float, list[int] | None, int]:
+    """Held-Karp 1-tree bound with subgradient optimisation (Held & Karp 1971, Polyak steps), at most
+    `steps` 1-trees.
 
-    Returns (bound, tour) where tour is set when a 1-tree is a tour (then the bound is tight).
+    Returns (bound, tour, steps taken) where tour is set when a 1-tree is a tour (then the bound is tight).
     """
     n = len(c)
     pi = np.zeros(n)
     best = -np.inf
     alpha, stall = 2.0, 0
-    deadline = time.perf_counter() + seconds
-    for _ in range(50 + 10 * n):
+    for step in range(1, steps + 1):
         w = c + pi[:, None] + pi[None, :]
         cost, deg, tour = _one_tree(w)
         value = cost - 2.0 * pi.sum()
         if tour is not None:
-            return value, tour
+            return value, tour, step
         if value > best + 1e-9:
             best, stall = value, 0
         else:
@@ -155,18 +154,15 @@ def held_karp_bound(c: np.ndarray, upper: float, seconds: float) -> tuple[float,
             if stall >= 10:
                 alpha, stall = alpha / 2.0, 0
         g = deg - 2
-        if alpha < 1e-4 or time.perf_counter() > deadline or upper - value <= 1e-9:
+        if alpha < 1e-4 or upper - value <= 1e-9:
             break
         pi += alpha * (upper - value) / float(g @ g) * g
-    return float(best), None
+    return float(best), None, step
 
 
-def heuristic_tour(c: np.ndarray, time_limit: float, strong: bool, seed: int) -> list[int]:
-    """The search's tour: `strong` (the heuristic method) gets more kicks and time than a DFJ warm start."""
-    # Kick budget by size; as a DFJ warm start the search stops sooner (HiGHS improves the tour too),
-    # but a tight tour matters: it drives the reduced-cost fixing.
-    n = len(c)
-    if strong:
-        return _ils_tour(c, 5 * n, 2 * n, time_limit * 0.8, seed)
-    return _ils_tour(c, 3 * n, n // 2, time_limit * 0.25, seed)
-
+def heuristic_tour(c: np.ndarray, budget: TspBudget, strong: bool, seed: int) -> tuple[list[int], str, int]:
+    """The search's tour, the budget that stopped it and the kicks made: `strong` (the heuristic
+    method) gets more kicks than a DFJ warm start (HiGHS improves the tour too, but a tight tour
+    matters: it drives the reduced-cost fixing)."""
+    kicks, stall = budget.ils(len(c), strong)
+    return _ils_tour(c, kicks, stall, seed)

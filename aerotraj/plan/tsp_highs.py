@@ -24,15 +24,24 @@ def new_highs():
     return h
 
 
-def configured_highs(time_limit: float, seed: int):
-    """A silent Highs instance with the time limit, the seed and an exact optimality gap."""
+def configured_highs(mip_nodes: int, seed: int):
+    """A silent Highs instance that stops on work only: at most `mip_nodes` branch-and-bound nodes, one
+    thread, the seed fixed, no time limit (HiGHS's search is then repeatable whatever the load), and
+    an exact optimality gap."""
     h = new_highs()
-    h.setOptionValue("time_limit", float(max(time_limit, 0.01)))
-    h.setOptionValue("random_seed", int(seed))
     # Prove optimality exactly: the default relative gap (1e-4) would accept a tour 10 units too long on pr76.
-    h.setOptionValue("mip_rel_gap", 0.0)
-    h.setOptionValue("mip_abs_gap", 1e-6)
+    options = {"threads": 1, "random_seed": int(seed), "mip_max_nodes": int(mip_nodes), "mip_rel_gap": 0.0, "mip_abs_gap": 1e-6}
+    for name, value in options.items():
+        set_option(h, name, value)
     return h
+
+
+def set_option(h, name: str, value) -> None:
+    """Set a HiGHS option, or raise: a misspelt or renamed option must not be ignored silently."""
+    import highspy
+
+    if h.setOptionValue(name, value) != highspy.HighsStatus.kOk:
+        raise RuntimeError(f"HiGHS {highs_version()} refused option {name} = {value!r}")
 
 
 def highs_version() -> str:

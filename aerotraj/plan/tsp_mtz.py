@@ -1,7 +1,8 @@
 """The paper's ILP (aerotraj.plan.tsp, method="mtz"): binary x_ij on directed arcs, constraints
 (1)-(5) with Miller-Tucker-Zemlin potentials u_i, solved by HiGHS, or Gurobi when gurobipy is
 importable. Constraint (2) lets the origin be entered more than once; `mtz_order` splices such a
-solution into one tour.
+solution into one tour. Either solver stops on a branch-and-bound node budget on one thread, never
+on the clock (aerotraj.plan.tsp_budget), so a solve is repeatable.
 """
 
 from __future__ import annotations
@@ -17,14 +18,14 @@ def _mtz_arcs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return ii, jj
 
 
-def _mtz_highs(c: np.ndarray, time_limit: float, seed: int) -> tuple[np.ndarray, float, bool]:
-    """Constraints (1)-(5) of the paper with HiGHS. Returns (x over arcs, dual bound, proven optimal)."""
+def _mtz_highs(c: np.ndarray, mip_nodes: int, seed: int) -> tuple[np.ndarray, float, bool, int]:
+    """Constraints (1)-(5) of the paper with HiGHS. Returns (x over arcs, dual bound, proven optimal, nodes)."""
     import highspy
 
     n = len(c)
     ii, jj = _mtz_arcs(n)
     m = len(ii)
-    h = configured_highs(time_limit, seed)
+    h = configured_highs(mip_nodes, seed)
     # Columns: x_ij (binary) for every arc, then u_0..u_{n-1} (u_0 = 1, 2 <= u_i <= N) -- paper's 1-based u_1 is u_0 here.
     lo = np.concatenate([np.zeros(m), [1.0], np.full(n - 1, 2.0)])
     hi = np.concatenate([np.ones(m), [1.0], np.full(n - 1, float(n))])
@@ -62,20 +63,22 @@ def _mtz_highs(c: np.ndarray, time_limit: float, seed: int) -> tuple[np.ndarray,
     h.addRows(r + k, np.asarray(rlo), np.asarray(rhi), a.nnz, a.indptr[:-1].astype(np.int32), a.indices.astype(np.int32), a.data)
     h.run()
     info = h.getInfo()
+    nodes = max(int(info.mip_node_count), 0)
     if info.primal_solution_status != 2:
-        return np.zeros(m), info.mip_dual_bound, False
+        return np.zeros(m), info.mip_dual_bound, False, nodes
     x = np.asarray(h.getSolution().col_value)[:m]
-    return x, info.mip_dual_bound, h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+    return x, info.mip_dual_bound, h.getModelStatus() == highspy.HighsModelStatus.kOptimal, nodes
 
 
-def _mtz_gurobi(c: np.ndarray, time_limit: float, seed: int) -> tuple[np.ndarray, float, bool]:
-    """The same model with Gurobi's matrix API."""
+def _mtz_gurobi(c: np.ndarray, mip_nodes: int, seed: int) -> tuple[np.ndarray, float, bool, int]:
+    """The same model with Gurobi's matrix API (deterministic by default; one thread as with HiGHS)."""
     import gurobipy as gp
 
     n = len(c)
     ii, jj = _mtz_arcs(n)
     with gp.Env(params={"OutputFlag": 0}) as env, gp.Model(env=env) as model:
-        model.Params.TimeLimit = time_limit
+        model.Params.NodeLimit = mip_nodes
+        model.Params.Threads = 1
         model.Params.Seed = seed
         model.Params.MIPGap = 0.0
         x = model.addMVar(len(ii), vtype=gp.GRB.BINARY, obj=c[ii, jj])
@@ -87,9 +90,10 @@ def _mtz_gurobi(c: np.ndarray, time_limit: float, seed: int) -> tuple[np.ndarray
         sel = np.flatnonzero((ii > 0) & (jj > 0))
         model.addConstr(u[ii[sel]] - u[jj[sel]] + (n - 1) * x[sel] <= n - 2)
         model.optimize()
+        nodes = int(model.NodeCount)
         if model.SolCount == 0:
-            return np.zeros(len(ii)), model.ObjBound, False
-        return x.X, model.ObjBound, model.Status == gp.GRB.OPTIMAL
+            return np.zeros(len(ii)), model.ObjBound, False, nodes
+        return x.X, model.ObjBound, model.Status == gp.GRB.OPTIMAL, nodes
 
 
 def mtz_order(n: int, x: np.ndarray) -> list[int] | None:
@@ -109,9 +113,10 @@ def mtz_order(n: int, x: np.ndarray) -> list[int] | None:
 
 
 
-def solve_mtz(c: np.ndarray, time_limit: float, seed: int) -> tuple[np.ndarray, float, bool]:
-    """The paper's ILP on Gurobi when gurobipy is importable, else HiGHS: (x over arcs, dual bound, optimal)."""
+def solve_mtz(c: np.ndarray, mip_nodes: int, seed: int) -> tuple[np.ndarray, float, bool, int]:
+    """The paper's ILP on Gurobi when gurobipy is importable, else HiGHS, with at most `mip_nodes`
+    branch-and-bound nodes: (x over arcs, dual bound, optimal, nodes)."""
     import importlib.util
 
     solver = _mtz_gurobi if importlib.util.find_spec("gurobipy") else _mtz_highs
-    return solver(c, time_limit, seed)
+    return solver(c, mip_nodes, seed)

@@ -1,5 +1,5 @@
-"""Tour arithmetic shared by the TSP solvers (aerotraj.plan.tsp): a closed tour's cost and an
-edge list read back as a node order."""
+"""Tour arithmetic shared by the TSP solvers (aerotraj.plan.tsp): a closed tour's cost, when a
+bound proves it optimal, and an edge list read back as a node order."""
 
 from __future__ import annotations
 
@@ -12,6 +12,11 @@ def tour_cost(c: np.ndarray, order) -> float:
     """Sum of `c` along the closed tour `order` (back to its first node)."""
     o = np.asarray(order)
     return float(c[o, np.roll(o, -1)].sum())
+
+
+def proven(objective: float, bound: float) -> bool:
+    """The bound proves the objective optimal (within HiGHS's mip_abs_gap, or a relative 1e-9)."""
+    return objective - bound <= max(1e-6, 1e-9 * objective)
 
 
 def is_integral(c: np.ndarray) -> bool:
