@@ -86,7 +86,8 @@ def test_injected_drift_calls_the_drone_back_and_a_new_session_starts_at_the_ori
     assert err_b[0] < 0.15 and max(err_b) < 0.25
     summary = pipe.finish()  # the model is assembled from the refined poses at the end
     assert summary["sessions"] == 2 and summary["odometry"]["sessions"] == 2
-    assert [r["session"] for r in summary["refine"]] == [0, 1]
+    assert [r["session"] for r in summary["refine"]] == [0, 1] and all(r["online"] for r in summary["refine"])
+    assert summary["model_ready_s"] > 0 and set(summary["finish_s"]) == {"frame_loop", "model_files"}
     model = pipe.assembler.model()
     assert set(np.unique(model.session)) == {0, 1}
     first = model.session == 0

@@ -1,4 +1,6 @@
-"""Session refinement (aerotraj.slam.refine): loop edges between keyframes undo a drift; poses follow.
+"""Session refinement (aerotraj.slam.refine, aerotraj.slam.refine_online): loop edges between
+keyframes undo a drift; poses follow; the online graph, built a pass per keyframe in a worker
+process, is as good and the same however fast that worker runs.
 
 The keyframes are simulated OS1-64 scans, 2 m apart, from 70 s of the stand-in loop around
 small-rect (a wall, a corner, the next wall), at their true poses. Drift is then laid on the
@@ -13,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from aerotraj.errors import InputError
 from aerotraj.slam.refine import Keyframe, RefineConfig, correct_poses, refine_keyframes
+from aerotraj.slam.refine_online import OnlineRefinement, SessionRefiner
 
 
 @pytest.fixture(scope="module")
@@ -56,11 +59,17 @@ def _rmse(poses, keyframes) -> float:
     return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
 
 
-def test_loops_undo_a_growing_drift(keyframes):
+@pytest.fixture(scope="module")
+def offline(keyframes):
+    """The drifted keyframes refined when the session ends (`online` off)."""
+    return refine_keyframes(_drifted(keyframes), RefineConfig(online=False))
+
+
+def test_loops_undo_a_growing_drift(keyframes, offline):
     assert len(keyframes) >= 25  # 70 s at 1 m/s, one every 2 m
     drifted = _drifted(keyframes)
     before = _rmse(np.array([k.pose for k in drifted]), keyframes)
-    result = refine_keyframes(drifted, RefineConfig())
+    result = offline
     after = _rmse(result.poses, keyframes)
     assert before > 0.15  # the drift is real: decimetres by the end
     assert after < 0.05 and after < before / 4, (before, after)
@@ -109,7 +118,75 @@ def test_frames_follow_their_keyframes():
 
 
 def test_config_round_trips_through_json():
-    c = RefineConfig(loop_radius=40.0, iterations=2)
+    c = RefineConfig(loop_radius=40.0, iterations=2, online=False, reregister_shift=0.05)
     assert RefineConfig.model_validate_json(c.model_dump_json()) == c
     with pytest.raises(ValueError, match="loop_radius"):
         RefineConfig(loop_radius=-1.0)
+
+
+def _online(keyframes, config=None):
+    refiner = SessionRefiner(config or RefineConfig())
+    for k in keyframes:
+        refiner.add(k)
+    return refiner.finish()
+
+
+def test_online_undoes_the_drift_as_well_as_offline(keyframes, offline):
+    drifted = _drifted(keyframes)
+    result = _online(drifted)
+    online, at_end = _rmse(result.poses, keyframes), _rmse(offline.poses, keyframes)
+    # Both within 3 cm of the truth, not on the same fixed point (the drift is 0.15 m and more).
+    assert online < 0.03 and online <= at_end + 0.01, (online, at_end)
+    assert result.loops >= len(keyframes)
+    np.testing.assert_allclose(result.poses[0], drifted[0].pose, atol=1e-3)
+    assert result.end_seconds < result.seconds  # the registrations ran with the passes, not at the end
+
+
+_SLOW_WORKER = ("import time\n"
+                "import aerotraj.slam.refine_online as r\n"
+                "add = r.SessionRefiner.add\n"
+                "r.SessionRefiner.add = lambda self, k: (time.sleep(0.1), add(self, k))[1]\n"
+                "r.serve()\n")
+
+
+def test_online_result_does_not_depend_on_the_workers_speed(keyframes):
+    """The worker process at full speed with the keyframes handed over at once, or slowed by 0.1 s
+    a pass while they arrive every 0.05 s (two sessions), gives the same poses, bit for bit, as
+    the passes run in this process."""
+    import sys
+    import time
+
+    drifted = _drifted(keyframes)
+    half = len(drifted) // 2
+    sessions = {0: drifted[:half], 1: drifted[half:]}
+    expected = {s: _online(k).poses for s, k in sessions.items()}
+    for worker, pause in ((None, 0.0), ([sys.executable, "-c", _SLOW_WORKER], 0.05)):
+        refinement = OnlineRefinement(RefineConfig(), worker=worker)
+        for s, ks in sessions.items():
+            refinement.end_session(s - 1)
+            for k in ks:
+                refinement.add(s, k)
+                time.sleep(pause)
+        results = refinement.finish()
+        for s in sessions:
+            np.testing.assert_array_equal(results[s].poses, expected[s])
+
+
+def test_online_worker_errors_reach_finish(keyframes):
+    import sys
+
+    refiner = SessionRefiner(RefineConfig())
+    refiner.add(keyframes[1])
+    with pytest.raises(InputError, match="keyframe"):
+        refiner.add(keyframes[0])  # times must increase, as offline
+
+    refinement = OnlineRefinement(RefineConfig(), worker=[sys.executable, "-c", "raise SystemExit(3)"])
+    refinement.add(0, keyframes[0])
+    with pytest.raises(RuntimeError, match="exited with code 3"):
+        refinement.finish()
+    with pytest.raises(InputError, match="session"):
+        refinement = OnlineRefinement(RefineConfig())
+        refinement.end_session(0)  # nothing of session 0 yet: nothing to end
+        refinement.add(0, keyframes[0])
+        refinement.end_session(0)
+        refinement.add(0, keyframes[1])

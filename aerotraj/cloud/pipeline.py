@@ -3,7 +3,8 @@
 `ReconstructionPipeline` (model collection): decode -> the frame loop (aerotraj.cloud.frameloop:
 positioning backend, drift detection against GPS, recalibration command, model assembly); `finish`
 writes the model (LAZ with the mission's CRS, PLY), the SLAM trajectory and the drift history to
-the session folder.
+the session folder, and says how long after the last frame the model was on disk (`model_ready_s`,
+and what took it: `finish_s`; wall clock, figures for the report that no decision reads).
 
 `ReconCloudPipeline` (reconnaissance): decode -> place by GPS position and AHRS attitude -> rooftop
 extraction -> buildings GeoJSON.
@@ -59,6 +60,7 @@ class ReconstructionPipeline:
         self.config = PipelineConfig.model_validate(config)
         self.loop = FrameLoop(self.config, self.dir)
         self.frame = self.loop.frame
+        self._last_frame_done: float | None = None  # time.monotonic() when the last frame was through the loop
         if self.config.rerun is not None:
             from aerotraj.viz import view_target
 
@@ -83,6 +85,7 @@ class ReconstructionPipeline:
         out, pose = self.loop.step(frame, int(msg.get("slam_session", 0)))
         out["decompression_ms"] = (t1 - t0) * 1e3
         out["reconstruction_ms"] = (time.perf_counter() - t1) * 1e3
+        self._last_frame_done = time.monotonic()
         if self.view is not None and pose is not None:  # after the timing: the view is not part of the reconstruction
             self.view.log_pipeline_frame(self, frame, pose, out)
         return out
@@ -96,7 +99,9 @@ class ReconstructionPipeline:
 
         loop = self.loop
         online = loop.positioning.online_trajectory if loop.positioning.deferred else None
+        t0 = time.monotonic()
         result = loop.finish()
+        t1 = time.monotonic()
         if online is not None and len(online):
             np.save(self.dir / "odometry_trajectory.npy", np.column_stack([online.t, online.poses[:, :3, :].reshape(-1, 12)]))
         model = result.model
@@ -108,6 +113,10 @@ class ReconstructionPipeline:
             summary["model_laz"] = str(write_laz(self.dir / "model.laz", model, self.frame, epsg=self.config.epsg))
             summary["model_ply"] = str(write_ply(self.dir / "model.ply", model))
         np.save(self.dir / "model_xyz.npy", model.xyz)
+        t2 = time.monotonic()
+        summary["finish_s"] = {"frame_loop": round(t1 - t0, 2), "model_files": round(t2 - t1, 2)}  # the loop's: refinement, heading, assembly
+        if self._last_frame_done is not None:
+            summary["model_ready_s"] = round(t2 - self._last_frame_done, 2)
         traj = np.array([[t, s, *p[:3, :].ravel()] for t, s, p in result.poses]) if result.poses else np.zeros((0, 14))
         np.save(self.dir / "slam_trajectory.npy", traj)
         (self.dir / "drift.json").write_text(json.dumps(loop.drift_history))

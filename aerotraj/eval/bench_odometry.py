@@ -7,8 +7,10 @@ fly it frame by frame: `aerotraj.slam.odometry.Odometry` (ours), unmodified KISS
 (`aerotraj.slam.baselines`), and ours without deskewing the rolling sweeps; ours also flies the
 first stretch on instantaneous sweeps (the per-frame time before sweeps were rolling). Figures: ms/frame on one core (goal <= 33 ms, the paper's per-frame
 reconstruction time) and drift in % of distance flown (goal <= 1 %). `aerotraj_lio_refined` is
-ours after the session's keyframe pose graph (aerotraj.slam.refine), as the cloud assembles the
-model: its figures, and the refinement's keyframes, loop edges and seconds.
+ours after the session's keyframe pose graph built during the flight (aerotraj.slam.refine_online,
+its passes run here one keyframe after the other), as the cloud assembles the model: its figures,
+and the refinement's keyframes, loop edges, seconds in all and seconds left for the session's end;
+`aerotraj_lio_refined_at_end` the same graph built when the session ends (aerotraj.slam.refine).
 """
 
 from __future__ import annotations
@@ -101,7 +103,8 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     from aerotraj.sim.flight import SimConfig, fly
     from aerotraj.slam.baselines import GpsOdometry, KissIcpOdometry
     from aerotraj.slam.odometry import Odometry, OdometryConfig
-    from aerotraj.slam.refine import correct_poses, refine_keyframes
+    from aerotraj.slam.refine import RefineConfig, correct_poses, refine_keyframes
+    from aerotraj.slam.refine_online import SessionRefiner
     from aerotraj.world.presets import scene_preset
 
     world = scene_preset("small-rect")
@@ -122,9 +125,16 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     results[f"aerotraj_lio_first_{kiss_duration:g}s"] = drift_figures(estimators["aerotraj_lio"].trajectory.select(slice(0, n)), truth)
     odometry = estimators["aerotraj_lio"]
     keyframes, online = odometry.keyframes, odometry.trajectory
-    refined = refine_keyframes(keyframes)
-    poses = correct_poses(online.t, online.poses, [k.t for k in keyframes], np.array([k.pose for k in keyframes]), refined.poses)
-    results["aerotraj_lio_refined"] = {**drift_figures(Trajectory(online.t, poses), truth), "refine": refined.summary()}
+
+    def refined(result) -> dict:
+        poses = correct_poses(online.t, online.poses, [k.t for k in keyframes], np.array([k.pose for k in keyframes]), result.poses)
+        return {**drift_figures(Trajectory(online.t, poses), truth), "refine": result.summary()}
+
+    refiner = SessionRefiner(RefineConfig())
+    for k in keyframes:
+        refiner.add(k)
+    results["aerotraj_lio_refined"] = refined(refiner.finish())
+    results["aerotraj_lio_refined_at_end"] = refined(refine_keyframes(keyframes, RefineConfig(online=False)))
     ours = results["aerotraj_lio"]
     ours["deskew_ms_per_frame"] = odometry.summary()["deskew_ms_per_frame"]
     results["aerotraj_lio_instantaneous_sweeps"] = _on_instantaneous_sweeps(world, plan, start, min(duration, kiss_duration))

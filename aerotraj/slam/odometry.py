@@ -26,7 +26,7 @@ the wall; unmodified KISS-ICP barely moves on such a flight. What this module ad
   it is an error-state filter update with the registration as the measurement.
 * **Sessions**: `start_session(pose)` drops the map and restarts from a known pose (the origin at
   recalibration); `session_ids` says which pose is whose, `keyframes` are what aerotraj.slam.refine
-  builds its pose graph from when the session ends.
+  builds its pose graph from, each handed to `on_keyframe` as it enters the map.
 * **Bad input** never reaches the estimate: frames with a non-finite or non-increasing time are
   skipped (counted in `stats`), NaN/inf points dropped; too few points or a registration failing
   its checks falls back to the prior. The inlier check is low because the view can open up faster
@@ -144,6 +144,7 @@ class Odometry:
         self._rate = np.zeros(3)  # sensor-frame angular rate of the last frame step, for sweeps without IMU
         self.last_points = np.zeros((0, 3), np.float32)  # the last frame's points at its stamp (deskewed)
         self.timing = {"deskew_s": 0.0, "deskewed_frames": 0}
+        self.on_keyframe = None  # called with each keyframe as it enters the map (aerotraj.slam.refine_online)
         self._accel_bias = np.zeros(3)  # body frame, m/s²
         self.start_session(np.eye(4) if start_pose is None else start_pose)
 
@@ -405,6 +406,8 @@ class Odometry:
         self._target.insert(cloud, pose)
         self._last_keyframe_pose = pose.copy()
         self._keyframes.append(Keyframe(t, pose.copy(), np.asarray(cloud.points())[:, :3].astype(np.float32)))
+        if self.on_keyframe is not None:
+            self.on_keyframe(self._keyframes[-1])
 
     def summary(self) -> dict:
         n = self.timing["deskewed_frames"]

@@ -1,4 +1,7 @@
-"""Session refinement: a keyframe pose graph with scan-to-submap loop edges, solved when the session ends.
+"""Session refinement: a keyframe pose graph with scan-to-submap loop edges.
+
+`refine_keyframes` builds and solves it when the session ends (`online` off); with `online` (the
+default) aerotraj.slam.refine_online builds the same graph from these pieces during the flight.
 
 Why: the odometry (aerotraj.slam.odometry) is a filter. An error made at a corner, or over a flat
 roof where the scan does not fix the horizontal position, stays in the map and in every later
@@ -62,7 +65,9 @@ class RefineConfig(BaseModel):
     odometry_sigma_translation: float = Field(0.02, gt=0, description="sigma of the step between consecutive keyframes (m)")
     odometry_sigma_rotation: float = Field(0.002, gt=0, description="rad")
     cauchy_k: float = Field(1.0, gt=0, description="Cauchy kernel width on loop edges, in sigmas")
-    iterations: int = Field(3, ge=1, description="loop registrations and optimisations, each from the poses the last one found")
+    iterations: int = Field(3, ge=1, description="loop registrations and optimisations, each from the poses the last one found (online: registrations per keyframe, at most)")
+    online: bool = Field(True, description="build the pose graph during the flight, a pass per keyframe in a worker process (aerotraj.slam.refine_online), so that the session's end only does what is left; off: all of it at the end")
+    reregister_shift: float = Field(0.03, gt=0, description="online: a keyframe is registered again once it moved relative to a target by more than this (m, RMS over its points) since the pose that registration started from")
 
 
 @dataclass
@@ -77,29 +82,28 @@ class Keyframe:
 @dataclass
 class RefineResult:
     poses: np.ndarray  # (n, 4, 4) refined keyframe poses
-    loops: int  # loop edges in the last iteration
-    tried: int  # loop registrations in the last iteration
-    seconds: float
+    loops: int  # loop edges in the final graph
+    tried: int  # loop registrations: in the last iteration (offline), in all (online)
+    seconds: float  # all of the refinement's work
+    end_seconds: float  # what was left for the session's end (offline: all of it)
 
     def summary(self) -> dict:
-        return {"keyframes": len(self.poses), "loop_edges": self.loops, "loop_registrations": self.tried, "seconds": round(self.seconds, 2)}
+        return {"keyframes": len(self.poses), "loop_edges": self.loops, "loop_registrations": self.tried, "seconds": round(self.seconds, 2),
+                "end_seconds": round(self.end_seconds, 2)}
 
 
-def _clouds(keyframes: list[Keyframe], config: RefineConfig):
-    """The keyframes' registration clouds with covariances, computed again here: the odometry keeps
+def covariance_cloud(points: np.ndarray, config: RefineConfig):
+    """A keyframe's registration cloud with covariances, computed again here: the odometry keeps
     only float32 points (a 4x4 float64 covariance per point would be 11x their memory over a
-    flight's hundreds of keyframes), and this is once per session, a few ms per keyframe."""
+    flight's hundreds of keyframes); a few ms per keyframe."""
     import small_gicp as sg
 
-    clouds = []
-    for k in keyframes:
-        c = sg.PointCloud(np.asarray(k.points, np.float64))
-        sg.estimate_covariances(c, sg.KdTree(c, num_threads=1), num_neighbors=config.num_neighbors, num_threads=1)
-        clouds.append(c)
-    return clouds
+    c = sg.PointCloud(np.asarray(points, np.float64))
+    sg.estimate_covariances(c, sg.KdTree(c, num_threads=1), num_neighbors=config.num_neighbors, num_threads=1)
+    return c
 
 
-def _loop_targets(times: np.ndarray, positions: np.ndarray, i: int, config: RefineConfig) -> list[int]:
+def loop_targets(times: np.ndarray, positions: np.ndarray, i: int, config: RefineConfig) -> list[int]:
     """Earlier keyframes keyframe `i` is registered against: nearest first, spread in time."""
     d = np.linalg.norm(positions[:i] - positions[i], axis=1)
     ok = np.flatnonzero((times[i] - times[:i] > config.loop_min_gap_s) & (d < config.loop_radius))
@@ -112,41 +116,84 @@ def _loop_targets(times: np.ndarray, positions: np.ndarray, i: int, config: Refi
     return picks
 
 
-def _optimise(poses: np.ndarray, times: np.ndarray, clouds, config: RefineConfig) -> tuple[np.ndarray, int, int]:
-    import gtsam
+def loop_edge(submap, cloud, init: np.ndarray, config: RefineConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """`cloud` registered against `submap` from `init` (target <- source): the pose and the edge's
+    information, or None when the registration is not an edge (matches too little, moves too far)."""
     import small_gicp as sg
 
-    n = len(poses)
-    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for k in range(n):
-        initial.insert(k, gtsam.Pose3(poses[k]))
-    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(poses[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
-    step = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.odometry_sigma_rotation] * 3 + [config.odometry_sigma_translation] * 3))
-    for k in range(n - 1):
-        graph.add(gtsam.BetweenFactorPose3(k, k + 1, gtsam.Pose3(np.linalg.inv(poses[k]) @ poses[k + 1]), step))
+    r = sg.align(submap, cloud, init_T_target_source=init, max_correspondence_distance=config.max_correspondence_distance,
+                 num_threads=1, max_iterations=20)
+    T, H = np.asarray(r.T_target_source), np.asarray(r.H)
+    if (not (np.isfinite(T).all() and np.isfinite(H).all()) or r.num_inliers < config.min_inlier_fraction * cloud.size()
+            or np.linalg.norm(T[:3, 3] - init[:3, 3]) > config.max_correction):
+        return None
+    # small_gicp's H is over T exp(delta), delta = [rotation, translation]: gtsam's Pose3 tangent.
+    return T, config.information_scale * 0.5 * (H + H.T) + 1e-6 * np.eye(6)
+
+
+def loop_factor(j: int, i: int, T_j_i: np.ndarray, information: np.ndarray, config: RefineConfig):
+    """The loop edge j -> i, under a Cauchy kernel."""
+    import gtsam
+
     kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(config.cauchy_k)
+    noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Information(information))
+    return gtsam.BetweenFactorPose3(j, i, gtsam.Pose3(T_j_i), noise)
+
+
+def prior_factor(start: np.ndarray):
+    """Keyframe 0 held at the session's known start."""
+    import gtsam
+
+    return gtsam.PriorFactorPose3(0, gtsam.Pose3(start), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4))
+
+
+def odometry_factor(k: int, step: np.ndarray, config: RefineConfig):
+    """The odometry edge k -> k + 1 (`step`: the relative pose of k + 1 from k)."""
+    import gtsam
+
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.odometry_sigma_rotation] * 3 + [config.odometry_sigma_translation] * 3))
+    return gtsam.BetweenFactorPose3(k, k + 1, gtsam.Pose3(step), noise)
+
+
+def solve(factors, initial: np.ndarray) -> np.ndarray:
+    """The pose graph's optimum (Levenberg-Marquardt) from `initial` (n, 4, 4)."""
+    import gtsam
+
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for f in factors:
+        graph.add(f)
+    for k, P in enumerate(initial):
+        values.insert(k, gtsam.Pose3(P))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+    return np.array([result.atPose3(k).matrix() for k in range(len(initial))])
+
+
+def submap(clouds, poses, config: RefineConfig):
+    """The Gaussian voxel map of `clouds` placed at `poses`."""
+    import small_gicp as sg
+
+    m = sg.GaussianVoxelMap(config.map_voxel_resolution)
+    for c, P in zip(clouds, poses):
+        m.insert(c, P)
+    return m
+
+
+def _optimise(poses: np.ndarray, times: np.ndarray, clouds, config: RefineConfig) -> tuple[np.ndarray, int, int]:
+    n = len(poses)
+    factors = [prior_factor(poses[0])] + [odometry_factor(k, np.linalg.inv(poses[k]) @ poses[k + 1], config) for k in range(n - 1)]
     submaps: dict[int, object] = {}
     loops = tried = 0
     for i in range(n):
-        for j in _loop_targets(times, poses[:, :3, 3], i, config):
+        for j in loop_targets(times, poses[:, :3, 3], i, config):
             if j not in submaps:
-                submaps[j] = sg.GaussianVoxelMap(config.map_voxel_resolution)
-                for m in range(max(0, j - config.submap_keyframes), min(n, j + config.submap_keyframes + 1)):
-                    submaps[j].insert(clouds[m], poses[m])
+                members = range(max(0, j - config.submap_keyframes), min(n, j + config.submap_keyframes + 1))
+                submaps[j] = submap([clouds[m] for m in members], poses[list(members)], config)
             tried += 1
-            r = sg.align(submaps[j], clouds[i], init_T_target_source=poses[i], max_correspondence_distance=config.max_correspondence_distance,
-                         num_threads=1, max_iterations=20)
-            T, H = np.asarray(r.T_target_source), np.asarray(r.H)
-            if (not (np.isfinite(T).all() and np.isfinite(H).all()) or r.num_inliers < config.min_inlier_fraction * clouds[i].size()
-                    or np.linalg.norm(T[:3, 3] - poses[i][:3, 3]) > config.max_correction):
-                continue
-            # small_gicp's H is over T exp(delta), delta = [rotation, translation]: gtsam's Pose3 tangent.
-            information = config.information_scale * 0.5 * (H + H.T) + 1e-6 * np.eye(6)
-            noise = gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Gaussian.Information(information))
-            graph.add(gtsam.BetweenFactorPose3(j, i, gtsam.Pose3(np.linalg.inv(poses[j]) @ T), noise))
-            loops += 1
-    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
-    return np.array([result.atPose3(k).matrix() for k in range(n)]), loops, tried
+            edge = loop_edge(submaps[j], clouds[i], poses[i], config)
+            if edge is not None:
+                factors.append(loop_factor(j, i, np.linalg.inv(poses[j]) @ edge[0], edge[1], config))
+                loops += 1
+    return solve(factors, poses), loops, tried
 
 
 def refine_keyframes(keyframes: list[Keyframe], config: RefineConfig | None = None) -> RefineResult:
@@ -157,13 +204,15 @@ def refine_keyframes(keyframes: list[Keyframe], config: RefineConfig | None = No
     times = np.array([k.t for k in keyframes], dtype=float)
     require(bool(np.all(np.diff(times) > 0)), "keyframes", "times", "must increase")
     if len(keyframes) < 2:
-        return RefineResult(poses, 0, 0, time.perf_counter() - t0)
-    clouds = _clouds(keyframes, config)
+        seconds = time.perf_counter() - t0
+        return RefineResult(poses, 0, 0, seconds, seconds)
+    clouds = [covariance_cloud(k.points, config) for k in keyframes]
     loops = tried = 0
     for it in range(config.iterations):
         poses, loops, tried = _optimise(poses, times, clouds, config)
         log.info("refine: iteration %d of %d, %d keyframes, %d of %d loop registrations kept", it + 1, config.iterations, len(poses), loops, tried)
-    return RefineResult(poses, loops, tried, time.perf_counter() - t0)
+    seconds = time.perf_counter() - t0
+    return RefineResult(poses, loops, tried, seconds, seconds)
 
 
 def correct_poses(times: np.ndarray, poses: np.ndarray, key_times: np.ndarray, before: np.ndarray, after: np.ndarray) -> np.ndarray:

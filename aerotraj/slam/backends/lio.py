@@ -1,12 +1,20 @@
-"""`slam`: aerotraj's LiDAR-inertial odometry, each session refined when the flight ends.
+"""`slam`: aerotraj's LiDAR-inertial odometry, each session refined by its keyframe pose graph.
 
 The refinement (aerotraj.slam.refine) registers each keyframe against the submaps of earlier ones
 that saw the same walls and solves a keyframe pose graph; every frame then follows its keyframes'
-correction. Drift detection runs on the online poses, as the drone needs them in flight. With
-`refine.enabled` off the online poses are final and the model grows as frames arrive.
+correction. With `refine.online` (the default) the graph is built during the flight: each keyframe
+is handed to a worker process as it enters the odometry's map (aerotraj.slam.refine_online), a
+session's end is queued when the next one starts, and `finish` waits for what is queued and does
+what is left; otherwise all of it runs in `finish`. Drift detection runs on the online poses, as
+the drone needs them in flight: the worker's estimate could reach it deterministically only a fixed
+number of keyframes late, with the frame waiting whenever the worker is further behind, and it
+would change what calls the drone back (the revisit trigger measures what loops would correct).
+With `refine.enabled` off the online poses are final and the model grows as frames arrive.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -20,18 +28,27 @@ class LioPositioning(OdometryPositioning):
     def __init__(self, config: PositioningConfig, context: Context):
         super().__init__(config, context)
         self.refining = config.refine.enabled
-        self._keyframes: dict[int, list] = {}  # session -> its odometry keyframes
+        self._keyframes: dict[int, list] = {}  # session -> its odometry keyframes (refined at the end)
+        self._online = None
+        if self.refining and config.refine.online:
+            from aerotraj.slam.refine_online import OnlineRefinement
+
+            self._online = OnlineRefinement(config.refine)
 
     @property
     def deferred(self) -> bool:  # type: ignore[override]
         return self.refining
 
     def start_session(self, index: int, frame: Frame, start: np.ndarray, anchored: bool) -> None:
+        if self._online is not None and self.session >= 0:
+            self._online.end_session(self.session)
         self._keep_keyframes()
         super().start_session(index, frame, start, anchored)
+        if self._online is not None:
+            self.odometry.on_keyframe = lambda keyframe: self._online.add(self.session, keyframe)
 
     def _keep_keyframes(self) -> None:
-        if self.refining and self.odometry is not None:
+        if self.refining and self._online is None and self.odometry is not None:
             self._keyframes[self.session] = self.odometry.keyframes
 
     def pose(self, frame: Frame) -> np.ndarray:
@@ -42,13 +59,21 @@ class LioPositioning(OdometryPositioning):
             return poses, {}
         from aerotraj.slam.refine import correct_poses, refine_keyframes
 
-        self._keep_keyframes()
+        extra = {}
+        if self._online is not None:
+            t0 = time.monotonic()
+            results = self._online.finish()
+            extra["refine_wait_s"] = round(time.monotonic() - t0, 2)  # the worker's backlog and the sessions' ends (a figure, wall clock)
+            keyframes = {s: self._online.keyframes(s) for s in results}
+        else:
+            self._keep_keyframes()
+            keyframes = self._keyframes
+            results = {s: refine_keyframes(k, self.config.refine) for s, k in keyframes.items()}
         poses = poses.copy()
         done = []
-        for session, keyframes in self._keyframes.items():
-            result = refine_keyframes(keyframes, self.config.refine)
+        for session, result in results.items():
             mine = sessions == session
-            before = np.array([k.pose for k in keyframes]).reshape(-1, 4, 4)
-            poses[mine] = correct_poses(t[mine], poses[mine], [k.t for k in keyframes], before, result.poses)
-            done.append({"session": session, **result.summary()})
-        return poses, {"refine": done}
+            before = np.array([k.pose for k in keyframes[session]]).reshape(-1, 4, 4)
+            poses[mine] = correct_poses(t[mine], poses[mine], [k.t for k in keyframes[session]], before, result.poses)
+            done.append({"session": session, "online": self._online is not None, **result.summary()})
+        return poses, {"refine": done, **extra}
