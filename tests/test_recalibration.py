@@ -55,7 +55,8 @@ def _until_command(pipe, messages):
 
 def test_injected_drift_calls_the_drone_back_and_a_new_session_starts_at_the_origin(flight_a, tmp_path):
     scene, fl, messages = flight_a
-    pipe = ReconstructionPipeline(tmp_path, _config(scene, inject_drift={"start_t": DRIFT_FROM, "velocity": [0.0, 0.5, 0.0]}))
+    pipe = ReconstructionPipeline(tmp_path, _config(scene, inject_drift={"start_t": DRIFT_FROM, "velocity": [0.0, 0.5, 0.0]},
+                                                   refine={"online": True}))
     msg, command = _until_command(pipe, messages)
     assert command is not None and command["cmd"] == "return_to_origin"
     t_fire, onset = msg["t"], command["last_good_t"]

@@ -92,6 +92,25 @@ def _on_instantaneous_sweeps(world, plan, start, duration: float) -> dict:
     return run_estimators({"lio": Odometry(OdometryConfig(), start_pose=start, plan=plan)}, flight.frames(), flight.trajectory())["lio"]
 
 
+def _refined(odometry, truth: Trajectory) -> dict:
+    """Ours after the session's refinement, built during the flight (online, the pose graph a pass
+    per keyframe) and all at the end, as the cloud assembles the model."""
+    from aerotraj.slam.refine import RefineConfig, correct_poses, refine_keyframes
+    from aerotraj.slam.refine_online import SessionRefiner
+
+    keyframes, online = odometry.keyframes, odometry.trajectory
+
+    def refined(result) -> dict:
+        poses = correct_poses(online.t, online.poses, [k.t for k in keyframes], np.array([k.pose for k in keyframes]), result.poses)
+        return {**drift_figures(Trajectory(online.t, poses), truth), "refine": result.summary()}
+
+    refiner = SessionRefiner(RefineConfig(online=True))
+    for k in keyframes:
+        refiner.add(k)
+    return {"aerotraj_lio_refined": refined(refiner.finish()),
+            "aerotraj_lio_refined_at_end": refined(refine_keyframes(keyframes, RefineConfig(online=False)))}
+
+
 def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     """The `bench slam` figures on `duration` s of the flight (default: the 5-minute collection flight).
 
@@ -103,8 +122,6 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     from aerotraj.sim.flight import SimConfig, fly
     from aerotraj.slam.baselines import GpsOdometry, KissIcpOdometry
     from aerotraj.slam.odometry import Odometry, OdometryConfig
-    from aerotraj.slam.refine import RefineConfig, correct_poses, refine_keyframes
-    from aerotraj.slam.refine_online import SessionRefiner
     from aerotraj.world.presets import scene_preset
 
     world = scene_preset("small-rect")
@@ -124,17 +141,7 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     n = results["kiss_icp_unmodified"]["frames"]
     results[f"aerotraj_lio_first_{kiss_duration:g}s"] = drift_figures(estimators["aerotraj_lio"].trajectory.select(slice(0, n)), truth)
     odometry = estimators["aerotraj_lio"]
-    keyframes, online = odometry.keyframes, odometry.trajectory
-
-    def refined(result) -> dict:
-        poses = correct_poses(online.t, online.poses, [k.t for k in keyframes], np.array([k.pose for k in keyframes]), result.poses)
-        return {**drift_figures(Trajectory(online.t, poses), truth), "refine": result.summary()}
-
-    refiner = SessionRefiner(RefineConfig())
-    for k in keyframes:
-        refiner.add(k)
-    results["aerotraj_lio_refined"] = refined(refiner.finish())
-    results["aerotraj_lio_refined_at_end"] = refined(refine_keyframes(keyframes, RefineConfig(online=False)))
+    results.update(_refined(odometry, truth))
     ours = results["aerotraj_lio"]
     ours["deskew_ms_per_frame"] = odometry.summary()["deskew_ms_per_frame"]
     results["aerotraj_lio_instantaneous_sweeps"] = _on_instantaneous_sweeps(world, plan, start, min(duration, kiss_duration))
