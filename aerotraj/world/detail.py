@@ -67,6 +67,17 @@ def boxes_mesh(boxes: list[Box], max_edge: float = 4.0) -> SceneMesh:
     return SceneMesh(np.vstack(verts), np.vstack(tris), np.concatenate(labels))
 
 
+def wall_frames(b: Building):
+    """(ring, k, unit direction u, outward normal n, length) of each wall: edge k of the footprint's
+    ring and of each hole's, the frame the facade, parapet and curtain-wall boxes are laid out in."""
+    for ring in (b.footprint, *b.holes):
+        for k in range(len(ring)):
+            d = ring[(k + 1) % len(ring)] - ring[k]
+            L = float(np.linalg.norm(d))
+            u = np.array([d[0] / L, d[1] / L, 0.0])
+            yield ring, k, u, np.array([u[1], -u[0], 0.0]), L
+
+
 def _box(origin, u, n, u0, u1, z0, z1, d0, d1, label, open_face=None) -> Box:
     """Box in a wall's frame: along u in [u0,u1], height [z0,z1], outwards along n in [d0,d1]."""
     axes = np.array([u, n, [0.0, 0.0, 1.0]])
@@ -78,51 +89,47 @@ def facade_boxes(b: Building, rng: np.random.Generator) -> list[Box]:
     """Ledges, pilasters and window frames on every wall, below the wall's lowest top."""
     boxes = []
     storey = rng.uniform(3.0, 4.0)
-    for ring in (b.footprint, *b.holes):
+    for ring, k, u, n, L in wall_frames(b):
         m = len(ring)
-        for k in range(m):
-            p, q = ring[k], ring[(k + 1) % m]
-            d = q - p
-            L = float(np.linalg.norm(d))
-            u = np.array([d[0] / L, d[1] / L, 0.0])
-            n = np.array([u[1], -u[0], 0.0])
-            # Right turn (material on the left) = inner corner: keep boxes clear of the other wall.
-            prev, nxt = ring[k - 1], ring[(k + 2) % m]
-            cross = lambda a, c: a[0] * c[1] - a[1] * c[0]  # noqa: E731
-            start = 0.45 if cross(p - prev, d) < 0 else 0.0
-            end = L - (0.45 if cross(d, nxt - q) < 0 else 0.0)
-            top = min(b.roof_z(p[0], p[1]), b.roof_z(q[0], q[1]), b.eave) - b.base
-            o = np.array([p[0], p[1], b.base])
-            depth = rng.uniform(0.25, 0.35)
-            levels = [lv * storey + rng.uniform(-0.1, 0.1) for lv in range(1, int((top - 0.8) / storey) + 1)]
-            for z in levels:
-                boxes.append(_box(o, u, n, start, end, z, z + 0.25, 0.0, depth, FACADE_DETAIL, 3))
-            if L < 3.0:
+        p, q = ring[k], ring[(k + 1) % m]
+        d = q - p
+        # Right turn (material on the left) = inner corner: keep boxes clear of the other wall.
+        prev, nxt = ring[k - 1], ring[(k + 2) % m]
+        cross = lambda a, c: a[0] * c[1] - a[1] * c[0]  # noqa: E731
+        start = 0.45 if cross(p - prev, d) < 0 else 0.0
+        end = L - (0.45 if cross(d, nxt - q) < 0 else 0.0)
+        top = min(b.roof_z(p[0], p[1]), b.roof_z(q[0], q[1]), b.eave) - b.base
+        o = np.array([p[0], p[1], b.base])
+        depth = rng.uniform(0.25, 0.35)
+        levels = [lv * storey + rng.uniform(-0.1, 0.1) for lv in range(1, int((top - 0.8) / storey) + 1)]
+        for z in levels:
+            boxes.append(_box(o, u, n, start, end, z, z + 0.25, 0.0, depth, FACADE_DETAIL, 3))
+        if L < 3.0:
+            continue
+        bands = list(zip([0.0] + [z + 0.25 for z in levels], levels + [top - 0.3]))
+        bay = rng.uniform(3.5, 6.0)
+        nbay = max(1, int((end - start - 1.2) / bay))
+        edges = np.linspace(start + 0.6, end - 0.6, nbay + 1) + np.r_[0, rng.uniform(-0.3, 0.3, nbay - 1), 0]
+        pil_d = rng.uniform(0.15, 0.25)
+        for z0, z1 in bands:
+            if z1 - z0 < 1.0:
                 continue
-            bands = list(zip([0.0] + [z + 0.25 for z in levels], levels + [top - 0.3]))
-            bay = rng.uniform(3.5, 6.0)
-            nbay = max(1, int((end - start - 1.2) / bay))
-            edges = np.linspace(start + 0.6, end - 0.6, nbay + 1) + np.r_[0, rng.uniform(-0.3, 0.3, nbay - 1), 0]
-            pil_d = rng.uniform(0.15, 0.25)
-            for z0, z1 in bands:
-                if z1 - z0 < 1.0:
+            for e in edges:
+                w = rng.uniform(0.2, 0.3)
+                boxes.append(_box(o, u, n, e - w, e + w, z0, z1, 0.0, pil_d, FACADE_DETAIL, 3))
+            for a, c in zip(edges[:-1], edges[1:]):
+                if z1 - z0 < 2.4 or rng.random() < 0.2:
                     continue
-                for e in edges:
-                    w = rng.uniform(0.2, 0.3)
-                    boxes.append(_box(o, u, n, e - w, e + w, z0, z1, 0.0, pil_d, FACADE_DETAIL, 3))
-                for a, c in zip(edges[:-1], edges[1:]):
-                    if z1 - z0 < 2.4 or rng.random() < 0.2:
-                        continue
-                    w = (c - a) * rng.uniform(0.35, 0.55) / 2
-                    mid = (a + c) / 2 + rng.uniform(-0.2, 0.2)
-                    lo, hi = z0 + rng.uniform(0.7, 1.0), z1 - rng.uniform(0.4, 0.6)
-                    fd, bar = rng.uniform(0.06, 0.12), 0.1
-                    boxes += [
-                        _box(o, u, n, mid - w, mid + w, lo - bar, lo, 0.0, fd + 0.05, FACADE_DETAIL, 3),  # sill
-                        _box(o, u, n, mid - w, mid + w, hi, hi + bar, 0.0, fd, FACADE_DETAIL, 3),
-                        _box(o, u, n, mid - w, mid - w + bar, lo, hi, 0.0, fd, FACADE_DETAIL, 3),
-                        _box(o, u, n, mid + w - bar, mid + w, lo, hi, 0.0, fd, FACADE_DETAIL, 3),
-                    ]
+                w = (c - a) * rng.uniform(0.35, 0.55) / 2
+                mid = (a + c) / 2 + rng.uniform(-0.2, 0.2)
+                lo, hi = z0 + rng.uniform(0.7, 1.0), z1 - rng.uniform(0.4, 0.6)
+                fd, bar = rng.uniform(0.06, 0.12), 0.1
+                boxes += [
+                    _box(o, u, n, mid - w, mid + w, lo - bar, lo, 0.0, fd + 0.05, FACADE_DETAIL, 3),  # sill
+                    _box(o, u, n, mid - w, mid + w, hi, hi + bar, 0.0, fd, FACADE_DETAIL, 3),
+                    _box(o, u, n, mid - w, mid - w + bar, lo, hi, 0.0, fd, FACADE_DETAIL, 3),
+                    _box(o, u, n, mid + w - bar, mid + w, lo, hi, 0.0, fd, FACADE_DETAIL, 3),
+                ]
     return boxes
 
 
@@ -134,14 +141,8 @@ def roof_boxes(b: Building, rng: np.random.Generator) -> list[Box]:
     ez = np.array([0.0, 0.0, 1.0])
     if b.roof_shape == "flat":
         hp, t = rng.uniform(0.8, 1.2), 0.3
-        for ring in (b.footprint, *b.holes):
-            for k in range(len(ring)):
-                p, q = ring[k], ring[(k + 1) % len(ring)]
-                d = q - p
-                L = float(np.linalg.norm(d))
-                u = np.array([d[0] / L, d[1] / L, 0.0])
-                n = np.array([u[1], -u[0], 0.0])
-                boxes.append(_box(np.array([p[0], p[1], b.eave]), u, n, 0.0, L, 0.0, hp, -t, 0.0, ROOF_CLUTTER, 5))
+        for ring, k, u, n, L in wall_frames(b):
+            boxes.append(_box(np.array([ring[k][0], ring[k][1], b.eave]), u, n, 0.0, L, 0.0, hp, -t, 0.0, ROOF_CLUTTER, 5))
         zone = b.polygon.buffer(-3.0)
         count = int(np.clip(b.polygon.area / 500, 1, 8))
         taken = []

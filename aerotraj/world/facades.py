@@ -19,7 +19,7 @@ import numpy as np
 
 from aerotraj.errors import require
 from aerotraj.world.building import Building
-from aerotraj.world.detail import Box, _box
+from aerotraj.world.detail import Box, _box, wall_frames
 from aerotraj.world.mesh import FACADE_DETAIL, GLASS, INTERIOR, WALL, SceneMesh
 
 DETAILED, CURTAIN_WALL, PLAIN = "detailed", "curtain-wall", "plain"
@@ -38,13 +38,8 @@ def wall_label(style: str) -> int:
 
 def _walls(b: Building):
     """(origin at the wall's start on the base, unit direction u, outward normal n, length) per wall."""
-    for ring in (b.footprint, *b.holes):
-        for k in range(len(ring)):
-            p, q = ring[k], ring[(k + 1) % len(ring)]
-            d = q - p
-            L = float(np.linalg.norm(d))
-            u = np.array([d[0] / L, d[1] / L, 0.0])
-            yield np.array([p[0], p[1], b.base]), u, np.array([u[1], -u[0], 0.0]), L
+    for ring, k, u, n, L in wall_frames(b):
+        yield np.array([ring[k][0], ring[k][1], b.base]), u, n, L
 
 
 def storeys(b: Building) -> np.ndarray:
