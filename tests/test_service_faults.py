@@ -2,8 +2,8 @@
 log writes, invalid frames, path escapes, registry changes while running, failed-hello storms,
 finished sessions, session limits, the client's reconnect.
 
-Most sessions here run `EchoPipeline` (below: decodes the payload, keeps the seqs it saw) in the
-service's worker processes, so a service restart costs a second, not a SLAM pipeline's start-up."""
+Most sessions here run `EchoPipeline` (aerotraj.eval.faulty_service: decodes the payload, keeps the
+seqs it saw) in the service's worker processes, so a service restart costs a second, not a SLAM pipeline's start-up."""
 
 from __future__ import annotations
 
@@ -33,25 +33,7 @@ from aerotraj.cloud.log import MAGIC, LogCorrupt, LogError, SessionLog, encode_r
 from aerotraj.cloud.server import ServiceConfig
 
 AEROTRAJ = str(Path(sys.executable).with_name("aerotraj"))
-ECHO = {"collection": "test_service_faults:EchoPipeline"}
-
-
-class EchoPipeline:
-    """A stand-in pipeline: decodes each payload (an undecodable one raises, as the real one
-    does) and keeps the seqs it processed; `finish` returns them."""
-
-    def __init__(self, session_dir, config):
-        self.seqs: list[int] = []
-
-    def process(self, msg: dict) -> dict:
-        from aerotraj.compress.codec import decode
-
-        decode(msg["payload"])
-        self.seqs.append(msg["seq"])
-        return {"seq": msg["seq"]}
-
-    def finish(self) -> dict:
-        return {"seqs": self.seqs}
+ECHO = {"collection": "aerotraj.eval.faulty_service:EchoPipeline"}  # decodes, keeps the seqs it saw
 
 
 @pytest.fixture(scope="module")
