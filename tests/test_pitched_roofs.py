@@ -150,8 +150,8 @@ def test_flight_on_the_l_shaped_hipped_house_covers_every_roof_face_and_keeps_th
     assert len(roof_graph.charts) == len(b.roof_faces()) and not any(g.unreachable for g in run.graphs)
     for k, chart in enumerate(roof_graph.charts):
         assert cells_cover(chart, [c for c in roof_graph.cells if c.chart == k])
-    best = analytic_coverage(run.plan, b, spec, step=0.5)
-    pts, normals = surface_samples(b)
+    best = analytic_coverage(run.plan, b.faces(), spec, step=0.5)
+    pts, normals = surface_samples(b.faces())
     roof = normals[:, 2] > 1e-6
     assert roof.sum() > 400 and best[roof].min() >= cfg.density and best.min() >= cfg.density
 

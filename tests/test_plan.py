@@ -78,7 +78,7 @@ def test_every_preset_plans_safely_with_a_fixed_mount_per_tour(name):
 @pytest.mark.parametrize("name", ["small-rect", "gabled", "l-shape", "hipped", "mansard"])
 def test_every_surface_cell_gets_the_density_in_one_frame_analytically(name):
     b = building_preset(name)
-    best = analytic_coverage(_run(name).plan, b, SPEC, step=0.5)
+    best = analytic_coverage(_run(name).plan, b.faces(), SPEC, step=0.5)
     assert len(best) > 500
     assert best.min() >= CFG.density, f"{(best < CFG.density).sum()} of {len(best)} cells below the density"
 
@@ -146,7 +146,7 @@ def test_rectilinear_baseline_meets_density_but_flies_longer():
     b = building_preset("small-rect")
     base = plan_rectilinear(b, SPEC)
     assert min_clearance(base, b) >= CFG.distance - CFG.margin - 1e-6
-    assert analytic_coverage(base, b, SPEC, step=0.5).min() >= CFG.density
+    assert analytic_coverage(base, b.faces(), SPEC, step=0.5).min() >= CFG.density
     assert base.length > _run("small-rect").plan.length
 
 

@@ -350,12 +350,13 @@ def plan_collection(
 
 # ------------------------------------------------------------------------------------- coverage
 
-def surface_samples(building, cell: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Centres (and normals) of the cell x cell ground-truth cells on every face."""
+def surface_samples(faces: list, cell: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (and normals) of the cell x cell cells on every one of `faces` (a building's `faces()`,
+    or a part's)."""
     import shapely
 
     pts, normals = [], []
-    for f in building.faces():
+    for f in faces:
         o, B, n, poly = face_plane(f)
         lo, hi = np.asarray(poly.bounds[:2]), np.asarray(poly.bounds[2:])
         gu, gv = np.meshgrid(np.arange(lo[0] + cell / 2, hi[0], cell), np.arange(lo[1] + cell / 2, hi[1], cell), indexing="ij")
@@ -366,12 +367,12 @@ def surface_samples(building, cell: float = 1.0) -> tuple[np.ndarray, np.ndarray
     return np.vstack(pts), np.vstack(normals)
 
 
-def analytic_coverage(plan: FlightPlan, building, lidar: LidarSpec, step: float | None = None, cell: float = 1.0) -> np.ndarray:
-    """Best single-frame density each 1 m² surface cell gets along the plan (no occlusion).
+def analytic_coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, step: float | None = None, cell: float = 1.0) -> np.ndarray:
+    """Best single-frame density each 1 m² cell of `faces` gets along the plan (no occlusion).
 
     Frames are taken every `step` m along the legs (default: the LiDAR's frame spacing at the speed).
     """
-    pts, normals = surface_samples(building, cell)
+    pts, normals = surface_samples(faces, cell)
     best = np.zeros(len(pts))
     for t in plan.tours:
         R = t.rotation()

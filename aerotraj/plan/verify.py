@@ -17,18 +17,8 @@ from aerotraj.plan.flightplan import FlightPlan
 STEP = 0.5  # m between the frames the coverage is evaluated at (fewer than the LiDAR takes: a lower bound)
 
 
-class _Faces:
-    """Faces standing in for a building where only its faces are asked for."""
-
-    def __init__(self, faces: list):
-        self._faces = faces
-
-    def faces(self) -> list:
-        return self._faces
-
-
 def _coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, density: float) -> dict:
-    best = analytic_coverage(plan, _Faces(faces), lidar, step=STEP) if faces else np.zeros(0)
+    best = analytic_coverage(plan, faces, lidar, step=STEP) if faces else np.zeros(0)
     return {"cells": int(len(best)), "below_density": int(np.sum(best < density)),
             "min_density": round(float(best.min()), 3) if len(best) else None}
 
