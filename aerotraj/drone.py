@@ -181,7 +181,7 @@ class Streamer:
         else:
             if self.max_lag_frames is not None:  # paced: every frame's result (and command) before the flight ends
                 self._wait_processed(self.last_seq)
-                pending = self._take_commands(pending + self.client.poll_commands(), out, on_command, every=True)
+                self._take_commands(pending + self.client.poll_commands(), out, on_command, every=True)
         return out
 
     def _take_commands(self, pending: list[dict], out: Streamed, on_command, every: bool = False) -> list[dict]:
