@@ -104,6 +104,7 @@ class Mission:
     def collect(self, endpoint, drone: SimulatedDrone, building, index: int) -> BuildingResult:
         """Model collection of one building: its plan flown in SLAM sessions; on a drift command the
         drone returns to the origin and the cells not yet covered are re-planned (paper, Fig. 13)."""
+        from aerotraj.model.interior import with_solids
         from aerotraj.plan.baseline import plan_rectilinear
         from aerotraj.plan.collection import PlannerConfig, default_origin, run_collection
         from aerotraj.plan.replan import Replanner
@@ -117,7 +118,7 @@ class Mission:
         # AeroTraj-st flies the rectilinear plan first; its re-plans are AeroTraj's.
         plan = run.plan if c.planner == "aerotraj" else plan_rectilinear(building, self.spec, cfg.density, cfg.distance, cfg.speed, origin=pad)
         plans, recalibrations, slam_session, start_clock = [plan], [], 0, drone.clock
-        client = drone.connect(endpoint, f"building-{index}", "collection", self.session_settings())
+        client = drone.connect(endpoint, f"building-{index}", "collection", with_solids(self.session_settings(), building))
         try:
             while plan is not None:
                 flight_start = drone.clock
@@ -164,7 +165,7 @@ class Mission:
 
         self.dir.mkdir(parents=True, exist_ok=True)
         drone = SimulatedDrone(self.scene, self.spec, self.config.seed, self.config.max_cloud_lag_frames, self.progress,
-                               self.on_flight, self.config.lte, sim_config(self.config.conditions, sweep=self.config.sweep))
+                               self.on_flight, self.config.lte, sim_config(self.config.conditions, self.config.gnss, sweep=self.config.sweep))
         with LocalService(self.dir / "cloud", self.service_settings()) as service:
             endpoint = SimpleNamespace(url=service.url, token=service.token)  # what a drone client needs
             recon_plan, recon_summary = None, {}

@@ -217,3 +217,39 @@ def test_the_hard_table_is_opt_in_and_judges_the_goal():
     assert v.startswith("does NOT hold: recalibration improves accuracy by >= 30 % on 1 of 2")
     assert "glass-tower: 0.500 -> 0.200 m (60 %), flight +30 %, 2 recalibration(s)" in v and "warehouse" in v and "did not fire" in v
     assert hard.verdict({k: v for k, v in res.items() if k.startswith("glass")}).startswith("holds")
+
+
+def test_returns_behind_the_glass_leave_the_model_and_the_facade_stays(tower, tmp_path):
+    """A scan of the curtain wall 20 m off its south face: the interior's returns and the mirror
+    ghosts behind the panes leave the model; no point of the truth (the facade and the roof) does."""
+    from aerotraj.cloud.frameloop import FrameLoop, PipelineConfig
+    from aerotraj.model.interior import InteriorConfig, interior_mask, solids_of
+
+    b = tower.buildings[0]
+    cfg = InteriorConfig(solids=solids_of(b))
+    pose = np.eye(4)
+    pose[:3, 3] = [0.0, -30.0, 20.0]  # the footprint is 20 x 20 about the origin
+    scan = Raycaster(tower.mesh()).scan(pose, SPEC, np.random.default_rng(3))
+    world = scan.points @ pose[:3, :3].T + pose[:3, 3]
+    drop = interior_mask(world, cfg)
+    deep = (np.abs(world[:, :2]).max(axis=1) < 10.0 - 1.0) & (world[:, 2] < b.top - 1.0)  # over 1 m behind the facade
+    assert deep.sum() > 100 and drop[deep].all()
+    assert not interior_mask(tower.truth_points(0.5), cfg).any()
+    assert not interior_mask(world, cfg.model_copy(update={"enabled": False})).any()
+    # The hook: the frame loop's model at the end, in the pipeline's config (on by default).
+    loop = FrameLoop(PipelineConfig(positioning="gps", interior={"solids": solids_of(b)}), tmp_path)
+    loop.assembler.add(world, np.eye(4))
+    result = loop.finish()
+    assert result.extra["interior_points_dropped"] == int(drop.sum()) and len(result.model) == len(world) - drop.sum()
+
+
+def test_a_part_raised_on_another_bounds_its_interior_below():
+    from aerotraj.model.interior import InteriorConfig, interior_mask, solids_of
+    from aerotraj.world.parts import PartedBuilding
+
+    parted = PartedBuilding("t", (Building("podium", rect(30, 20), 8.0), Building("tower", rect(10, 10), 20.0, base=8.0)))
+    cfg = InteriorConfig(solids=solids_of(parted))
+    pts = np.array([[0, 0, 4.0], [0, 0, 15.0], [12, 0, 4.0], [12, 0, 8.0], [12, 0, 12.0], [0, 0, 28.0], [0, 0, -3.0]])
+    assert interior_mask(pts, cfg).tolist() == [True, True, True, False, False, False, True]
+    with pytest.raises(ValueError, match="eave"):
+        InteriorConfig(solids=[{"footprint": [[0, 0], [1, 0], [1, 1]], "base": 5.0, "eave": 2.0}])

@@ -24,6 +24,7 @@ from aerotraj.defaults import DEFAULT_DENSITY
 from aerotraj.errors import InputError
 from aerotraj.frame import Frame
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
+from aerotraj.model.interior import InteriorConfig
 from aerotraj.slam.backends import Context, PositioningConfig, make_positioning, positioning_names
 from aerotraj.slam.drift import DriftConfig
 from aerotraj.slam.revisit import RevisitConfig
@@ -44,6 +45,7 @@ class PipelineConfig(PositioningConfig):
     recalibrate: bool = True
     drift: DriftConfig = Field(default_factory=DriftConfig)
     revisit: RevisitConfig = Field(default_factory=RevisitConfig, description="the SLAM-side drift trigger (aerotraj.slam.revisit)")
+    interior: InteriorConfig = Field(default_factory=InteriorConfig, description="returns from inside the known buildings leave the model (aerotraj.model.interior)")
     write_model: bool = True
     epsg: int | None = None  # model CRS; default: the origin's UTM zone
     rerun: str | None = None  # live view (aerotraj.viz.view_target): "spawn", a viewer URL or FILE.rrd ({session} = session folder)
@@ -255,6 +257,7 @@ class FrameLoop:
         backend's kept frames placed by them, an online model turned with them."""
         from dataclasses import replace
 
+        from aerotraj.model.interior import drop_interior
         from aerotraj.slam.heading import turn_about, turn_points
 
         extra, turn = {}, None
@@ -279,7 +282,8 @@ class FrameLoop:
         model = self.assembler.model()
         if turn is not None and len(model):
             model = replace(model, xyz=turn_points(model.xyz, *turn))
-        return LoopResult(model, self.poses, {**self.positioning.summary(), **extra})
+        model, interior = drop_interior(model, self.config.interior)
+        return LoopResult(model, self.poses, {**self.positioning.summary(), **extra, "interior_points_dropped": interior})
 
     def _heading(self, t: np.ndarray, poses: np.ndarray):
         """The heading correction from the GPS fixes (aerotraj.slam.heading), when asked for and the
