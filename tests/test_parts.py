@@ -72,6 +72,19 @@ def test_the_podium_roof_is_cut_by_the_tower_and_the_tower_wall_by_the_podium():
     assert e.value.field == "parts" and "must touch or overlap" in e.value.limit
 
 
+def test_a_building_answers_as_a_building_of_one_part():
+    """What callers ask a PartedBuilding, a Building answers as its only part."""
+    b = building_preset("hipped")
+    assert b.parts == (b,) and b.part_faces() == [b.faces()] and b.undersides() == []
+    assert b.to_geojson_features(DEFAULT_ORIGIN) == [b.to_geojson_feature(DEFAULT_ORIGIN)]
+    m = b.map_parts(lambda p: p.moved(3.0, -2.0))
+    assert np.array_equal(m.footprint, b.footprint + [3.0, -2.0]) and (m.name, m.roof_shape, m.top, m.ridge) == (b.name, b.roof_shape, b.top, b.ridge)
+    t = building_preset("tower-on-podium")
+    mt = t.moved(3.0, -2.0)
+    assert isinstance(mt, PartedBuilding) and mt.name == t.name and len(mt.parts) == 2
+    assert all(np.array_equal(q.footprint, p.footprint + [3.0, -2.0]) and q.base == p.base for p, q in zip(t.parts, mt.parts))
+
+
 def test_the_scene_shows_only_the_exposed_surface():
     import open3d as o3d
     import shapely

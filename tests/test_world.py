@@ -15,7 +15,7 @@ from aerotraj.geo import DEFAULT_ORIGIN
 from aerotraj.world import (
     BUILDING_PRESETS, ROOF_SHAPES, SCENE_PRESETS, Building, building_preset, load_buildings, make_scene, scene_preset,
 )
-from aerotraj.world.building import newell_normal
+from aerotraj.world.solid import newell_normal
 from aerotraj.world.mesh import BUILDING_LABELS, FACADE_DETAIL, ROOF, ROOF_CLUTTER, TERRAIN, TREE, WALL
 from aerotraj.world.presets import PARTED_PRESETS, rect, regular_polygon
 from aerotraj.world.scene import ORIGIN_CLEARANCE, TREE_CLEARANCE

@@ -56,7 +56,7 @@ def recon(
     write_geojson(result, out / "buildings.geojson", origin)
     # A tiered roof's building of parts: each part its own LOD2 solid.
     write_cityjson(out / "buildings.city.json", [from_building(p, {"source": "recon", "reconRoofPlanes": len(e.planes)})
-                                                 for b, e in zip(result.buildings, result.roofs) for p in getattr(b, "parts", [b])], origin)
+                                                 for b, e in zip(result.buildings, result.roofs) for p in b.parts], origin)
     pts = np.vstack(shown) if shown else None
     plot(result, out / "recon.png", pts, gt)
     odo = f", odometry {result.odometry_ms_per_frame:.1f} ms per frame" if position == "odometry" else ""

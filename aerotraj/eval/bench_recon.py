@@ -69,7 +69,7 @@ def match(found, truth) -> list[dict]:
     buildings of parts (a tiered roof) are matched part by part."""
     from aerotraj.recon.metrics import boundary_scores
 
-    found, truth = ([p for b in bs for p in getattr(b, "parts", [b])] for bs in (found, truth))
+    found, truth = ([p for b in bs for p in b.parts] for bs in (found, truth))
     out = []
     for t in truth:
         best = max(found, key=lambda f: f.polygon.intersection(t.polygon).area, default=None)

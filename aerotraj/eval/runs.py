@@ -26,16 +26,13 @@ def case_scene(case: Case):
     from aerotraj.world.presets import building_preset, preset_facades
     from aerotraj.world.scene import make_scene
 
-    from aerotraj.world.parts import PartedBuilding
-
     def scaled(b: Building, s: float) -> Building:
         return Building(b.name, b.footprint * s, b.height * s, b.roof_shape, b.roof_height * s, b.ridge_direction, b.base * s,
                         tuple(h * s for h in b.holes))
 
     b = building_preset(case.building)
     if case.scale != 1.0:
-        b = (PartedBuilding(b.name, tuple(scaled(p, case.scale) for p in b.parts), b.osm_id) if isinstance(b, PartedBuilding)
-             else scaled(b, case.scale))
+        b = b.map_parts(lambda p: scaled(p, case.scale))
     return make_scene([b], b.name, facades=preset_facades(case.building))
 
 

@@ -19,8 +19,9 @@ from functools import cached_property
 import numpy as np
 
 from aerotraj.errors import require
-from aerotraj.world.building import Building, Face, bottom_face, solid_faces
+from aerotraj.world.building import Building
 from aerotraj.world.mesh import ROOF, WALL, SceneMesh, faces_to_mesh
+from aerotraj.world.solid import Face, bottom_face, solid_faces
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,7 +95,7 @@ class Lod2:
 
 def from_building(b: Building, figures: dict | None = None) -> Lod2:
     """The LOD2 solid of a `Building` (the same faces as `Building.faces()` and its bottom)."""
-    require(not hasattr(b, "parts"), "building", b.name, "a building of parts has no one LOD2 solid: take each of its parts'")
+    require(b.parts == (b,), "building", b.name, "a building of several parts has no one LOD2 solid: take each of its parts'")
     return Lod2(b.name, b.footprint, b.holes, b.base, b.planes, b.roof_shape, dict(figures or {}))
 
 

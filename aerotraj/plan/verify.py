@@ -1,8 +1,8 @@
 """What a collection plan achieves on its building, as `aerotraj plan` reports it: the closest
 approach to the surface (`clearance.min_clearance`) and the best one-frame density on every 1 m²
 cell of every face (`collection.analytic_coverage`: the planner's density model, no occlusion), in
-total and, for a building of parts (`aerotraj.world.parts.PartedBuilding`, read here by its `parts`
-and `part_faces()`), per part: its clearance from the whole part, its exposed faces' coverage.
+total and, for a building of several parts (`aerotraj.world.parts.PartedBuilding`), per part: its
+clearance from the whole part, its exposed faces' coverage.
 """
 
 from __future__ import annotations
@@ -25,16 +25,15 @@ def _coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, density: float) -
 
 def verify_plan(plan: FlightPlan, building, lidar: LidarSpec, density: float) -> dict:
     """{"min_clearance_m", "coverage": {step_m, density, cells, below_density, min_density}} and,
-    for a building of parts, "parts": one row per part (name, id, base_m, top_m, roof_shape, faces,
+    for a building of several parts, "parts": one row per part (name, id, base_m, top_m, roof_shape, faces,
     min_clearance_m and its coverage)."""
-    parts = getattr(building, "parts", None)
-    covered = [_coverage(plan, faces, lidar, density) for faces in (building.part_faces() if parts else [building.faces()])]
+    covered = [_coverage(plan, faces, lidar, density) for faces in building.part_faces()]
     mins = [c["min_density"] for c in covered if c["min_density"] is not None]
     out = {"min_clearance_m": min_clearance(plan, building),
            "coverage": {"step_m": STEP, "density": density, "cells": sum(c["cells"] for c in covered),
                         "below_density": sum(c["below_density"] for c in covered), "min_density": min(mins) if mins else None}}
-    if parts:
+    if len(building.parts) > 1:
         out["parts"] = [{"name": p.name, "id": p.osm_id, "base_m": round(p.base, 3), "top_m": round(p.top, 3), "roof_shape": p.roof_shape,
                          "faces": len(faces), "min_clearance_m": round(min_clearance(plan, p), 3), **c}
-                        for p, faces, c in zip(parts, building.part_faces(), covered)]
+                        for p, faces, c in zip(building.parts, building.part_faces(), covered)]
     return out

@@ -320,13 +320,11 @@ class ReconPipeline:
         pad, yaw = self._pad, fix.correction
 
         def turn(b):
-            if hasattr(b, "parts"):
-                return replace(b, parts=tuple(map(turn, b.parts)))
             return replace(b, footprint=turn_points(np.column_stack([b.footprint, np.zeros(len(b.footprint))]), pad, yaw)[:, :2],
                            holes=tuple(turn_points(np.column_stack([h, np.zeros(len(h))]), pad, yaw)[:, :2] for h in b.holes),
                            ridge_direction=None if b.ridge_direction is None else b.ridge_direction + yaw)
 
-        return [turn(b) for b in buildings], fix.to_dict()
+        return [b.map_parts(turn) for b in buildings], fix.to_dict()
 
 
 def subsample(frames, every: int):
@@ -379,7 +377,7 @@ def write_geojson(result: ReconResult, path, frame: LocalFrame) -> Path:
     fc = {
         "type": "FeatureCollection",
         "properties": {"message": result.message, "frames": result.frames},
-        "features": [f for b in result.buildings for f in (b.to_geojson_features(frame) if hasattr(b, "parts") else [b.to_geojson_feature(frame)])],
+        "features": [f for b in result.buildings for f in b.to_geojson_features(frame)],
     }
     path.write_text(json.dumps(fc, indent=1))
     return path

@@ -115,7 +115,7 @@ def _angle_diff(a: float, b: float) -> float:
 
 def _long_axis(polygon) -> float:
     """Direction (rad, [0, pi)) of the footprint's minimum rotated rectangle's long side."""
-    from aerotraj.world.building import default_ridge
+    from aerotraj.world.solid import default_ridge
 
     return default_ridge(np.asarray(polygon.exterior.coords)[:-1])
 

@@ -2,7 +2,10 @@
 
 Uses shapely, pyproj through `LocalFrame` (GeoJSON lon/lat <-> ENU), the roof envelope in `roofs.py`
 (convex footprints) and the straight skeleton in `skeleton.py` (L, T, U shapes, courtyards). The
-surface is planar polygons (walls, roof faces, the bottom); `mesh.faces_to_mesh` triangulates them.
+surface is planar polygons (walls, roof faces, the bottom: `solid.py`); `mesh.faces_to_mesh`
+triangulates them. A `Building` is a building of one part, itself: it answers `parts`,
+`part_faces`, `undersides`, `map_parts` and `to_geojson_features` as a
+`aerotraj.world.parts.PartedBuilding` does, so callers need not tell the two apart.
 
 Files follow OSM tagging, read by `aerotraj.world.osm` (units, levels, roof shapes and their
 fallbacks, .osm XML, overpass-turbo GeoJSON, building parts): `height` is the total height from the
@@ -23,7 +26,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import NamedTuple
@@ -33,36 +36,13 @@ import numpy as np
 from aerotraj.errors import InputError, require
 from aerotraj.geo import LocalFrame, frame_for_geojson, position_problem
 from aerotraj.limits import check_footprint, check_height
-from aerotraj.world.mesh import ROOF, WALL, SceneMesh, _plane_basis, faces_to_mesh  # noqa: F401  (scene.py imports them from here)
-from aerotraj.world.roofs import envelope_regions, roof_planes
-from aerotraj.world.skeleton import RoofFace, free_roof, roof_height_at, vertex_heights
+from aerotraj.world.mesh import ROOF, WALL, SceneMesh, faces_to_mesh
+from aerotraj.world.roofs import roof_planes
+from aerotraj.world.skeleton import free_roof, roof_height_at
+from aerotraj.world.solid import VERTEX_TOL, Face, bottom_face, default_ridge, solid_faces
 
 ROOF_SHAPES = ("flat", "gabled", "hipped", "pyramidal", "skillion", "gambrel", "mansard")  # OSM roof:shape
 _SYMMETRIC = ("gabled", "gambrel")  # ridge direction only matters modulo pi
-_TOL = 1e-6  # metres: vertices closer than this are one vertex
-
-
-def newell_normal(polygon: np.ndarray) -> np.ndarray:
-    """Unit normal of a planar polygon (K,3), right-handed with its vertex order."""
-    p, q = polygon, np.roll(polygon, -1, axis=0)
-    n = np.array(
-        [
-            np.sum((p[:, 1] - q[:, 1]) * (p[:, 2] + q[:, 2])),
-            np.sum((p[:, 2] - q[:, 2]) * (p[:, 0] + q[:, 0])),
-            np.sum((p[:, 0] - q[:, 0]) * (p[:, 1] + q[:, 1])),
-        ]
-    )
-    return n / np.linalg.norm(n)
-
-
-@dataclass(frozen=True, eq=False)
-class Face:
-    """One planar polygon of a building's outer surface."""
-
-    polygon: np.ndarray  # (K,3) ENU metres, counter-clockwise seen from outside
-    normal: np.ndarray  # (3,) unit, pointing outwards
-    kind: str  # "wall" or "roof" ("bottom" for the closing face that only mesh() uses)
-    holes: tuple = ()  # (H,3) rings (flat roofs and bottoms of courtyard buildings)
 
 
 def _ring(points, field_name: str, dedupe: bool = True) -> np.ndarray:
@@ -79,7 +59,7 @@ def _ring(points, field_name: str, dedupe: bool = True) -> np.ndarray:
     if len(arr) > 1 and np.array_equal(arr[0], arr[-1]):
         arr = arr[:-1]
     if dedupe:
-        arr = arr[np.linalg.norm(arr - np.roll(arr, -1, axis=0), axis=1) > _TOL]
+        arr = arr[np.linalg.norm(arr - np.roll(arr, -1, axis=0), axis=1) > VERTEX_TOL]
     require(len(arr) >= 3, field_name, points.tolist() if isinstance(points, np.ndarray) else points, "needs at least 3 distinct points")
     return arr
 
@@ -213,6 +193,28 @@ class Building:
         inside = shapely.contains_xy(inner, pts[:, 0], pts[:, 1])
         return inside & (pts[:, 2] > self.base + margin) & (pts[:, 2] < self.roof_z(pts[:, 0], pts[:, 1]) - margin)
 
+    # --- as a building of parts (what `aerotraj.world.parts.PartedBuilding` answers too) ---------
+    @property
+    def parts(self) -> tuple[Building]:
+        """Its parts: itself alone."""
+        return (self,)
+
+    def part_faces(self) -> list[list[Face]]:
+        """Each part's exposed walls and roof faces: its `faces()`."""
+        return [self.faces()]
+
+    def undersides(self) -> list[Face]:
+        """Exposed bottoms above the building's ground: none (it stands on `base`)."""
+        return []
+
+    def map_parts(self, f) -> Building:
+        """The building with each part `p` made `f(p)`: here `f(self)`."""
+        return f(self)
+
+    def moved(self, dx: float, dy: float) -> Building:
+        """The same building shifted by (dx, dy) metres."""
+        return replace(self, footprint=self.footprint + [dx, dy], holes=tuple(h + [dx, dy] for h in self.holes))
+
     # --- GeoJSON ---------------------------------------------------------------------------
     @classmethod
     def from_geojson_feature(cls, feature: dict, frame: LocalFrame, index: int = 0, prefix: str | None = None,
@@ -247,62 +249,9 @@ class Building:
             "geometry": {"type": "Polygon", "coordinates": [lonlat(self.footprint)] + [lonlat(h) for h in self.holes]},
         }
 
-
-def solid_faces(footprint: np.ndarray, holes: tuple, base: float, planes: np.ndarray,
-                free: list[RoofFace] | None = None) -> tuple[list[Face], list[Face]]:
-    """(walls, roof faces) of the solid on `footprint` (CCW; holes CW) whose walls stand on `base`
-    and whose roof is the lower envelope of `planes` (P,3: z = a*x + b*y + c; one plane for a flat
-    or skillion roof, which may have holes; several need a convex footprint without holes); `free`: its faces instead."""
-    planes = np.asarray(planes, float).reshape(-1, 3)
-    roof_z = lambda xy: (planes[:, :2] @ xy.T + planes[:, 2:]).min(axis=0)  # noqa: E731
-    roofs = []
-    if free is not None:
-        roofs = [Face(f.ring, f.normal, "roof", f.holes) for f in free]
-        roof_z = vertex_heights(free)
-    elif len(planes) == 1:
-        lift = lambda r: np.column_stack([r, roof_z(r)])  # noqa: E731
-        top = lift(footprint)
-        normal = np.array([0.0, 0.0, 1.0]) if not planes[0, :2].any() else newell_normal(top)
-        roofs.append(Face(top, normal, "roof", tuple(lift(h) for h in holes)))
-    else:
-        for i, reg in envelope_regions(footprint, planes):
-            a, b, c = planes[i]
-            poly3 = np.column_stack([reg, reg @ [a, b] + c])
-            roofs.append(Face(poly3, newell_normal(poly3), "roof"))
-    roof_vertices = np.vstack([f.polygon for f in roofs])
-    walls = []
-    for ring in (footprint, *holes):
-        for k in range(len(ring)):
-            p, q = ring[k], ring[(k + 1) % len(ring)]
-            d = q - p
-            L = float(np.linalg.norm(d))
-            # Roof vertices on this side become the wall's top breakpoints (watertight seam).
-            rel = roof_vertices[:, :2] - p
-            t = rel @ d / L**2
-            off = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0]) / L
-            on = (off < _TOL) & (t > _TOL / L) & (t < 1 - _TOL / L)
-            ts = np.unique(np.round(t[on], 12))
-            top_xy = np.vstack([q, p + ts[::-1, None] * d, p])
-            top = np.column_stack([top_xy, roof_z(top_xy)])
-            poly3 = np.vstack([[p[0], p[1], base], [q[0], q[1], base], top])
-            walls.append(Face(poly3, np.array([d[1], -d[0], 0.0]) / L, "wall"))
-    return walls, roofs
-
-
-def bottom_face(footprint: np.ndarray, holes: tuple, base: float) -> Face:
-    """The face closing the solid at `base` (facing down)."""
-    lift = lambda r: np.column_stack([r[::-1], np.full(len(r), base)])  # noqa: E731
-    return Face(lift(footprint), np.array([0.0, 0.0, -1.0]), "bottom", tuple(lift(h) for h in holes))
-
-
-def default_ridge(footprint: np.ndarray) -> float:
-    """Direction (rad, [0, pi)) of the longest side of the minimum rotated rectangle."""
-    import shapely
-
-    rect = np.asarray(shapely.minimum_rotated_rectangle(shapely.Polygon(footprint)).exterior.coords)[:4]
-    e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
-    e = e1 if np.linalg.norm(e1) >= np.linalg.norm(e2) else e2
-    return math.atan2(e[1], e[0]) % math.pi
+    def to_geojson_features(self, frame: LocalFrame) -> list[dict]:
+        """Its Features (one), as `PartedBuilding.to_geojson_features` gives an outline's and its parts'."""
+        return [self.to_geojson_feature(frame)]
 
 
 def _short(v):

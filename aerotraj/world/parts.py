@@ -25,9 +25,10 @@ from functools import cached_property
 import numpy as np
 
 from aerotraj.errors import require
-from aerotraj.world.building import Building, Face, bottom_face
+from aerotraj.world.building import Building
 from aerotraj.world.mesh import ROOF, WALL, SceneMesh, faces_to_mesh
 from aerotraj.world.roofs import clip_halfplane
+from aerotraj.world.solid import Face, bottom_face
 
 _EPS = 1e-3  # m: how far outside a face another part is looked for (which side of a shared face it is on)
 _PLANE_TOL = 1e-3  # m: faces of the same normal closer than this coincide
@@ -277,14 +278,13 @@ class PartedBuilding:
         pts = np.asarray(points, float).reshape(-1, 3)
         return np.logical_or.reduce([p.contains(pts, margin) for p in self.parts])
 
+    def map_parts(self, f) -> PartedBuilding:
+        """The building with each part `p` made `f(p)` (moved, scaled, turned)."""
+        return PartedBuilding(self.name, tuple(map(f, self.parts)), self.osm_id)
+
     def moved(self, dx: float, dy: float) -> PartedBuilding:
         """The same building shifted by (dx, dy) metres."""
-        return PartedBuilding(self.name, tuple(_shifted(p, dx, dy) for p in self.parts), self.osm_id)
-
-
-def _shifted(b: Building, dx: float, dy: float) -> Building:
-    return Building(b.name, b.footprint + [dx, dy], b.height, b.roof_shape, b.roof_height, b.ridge_direction, b.base,
-                    tuple(h + [dx, dy] for h in b.holes), b.osm_id, b.part_of)
+        return self.map_parts(lambda p: p.moved(dx, dy))
 
 
 def connected_groups(parts: list[Building]) -> list[list[Building]]:

@@ -94,17 +94,12 @@ PARTED_PRESETS = ("tower-on-podium",)  # buildings of several parts (PartedBuild
 BUILDING_PRESETS = tuple(_BUILDINGS)
 
 
-def _moved(b: Building, dx: float, dy: float) -> Building:
-    return Building(b.name, b.footprint + [dx, dy], b.height, b.roof_shape, b.roof_height, b.ridge_direction, b.base,
-                    tuple(h + [dx, dy] for h in b.holes))
-
-
 def _campus() -> Scene:
     bs = [
-        _moved(building_preset("l-shape"), -135.0, 0.0),
+        building_preset("l-shape").moved(-135.0, 0.0),
         building_preset("gabled"),
-        _moved(building_preset("hipped"), 120.0, 0.0),
-        _moved(building_preset("pentagon"), 0.0, 130.0),
+        building_preset("hipped").moved(120.0, 0.0),
+        building_preset("pentagon").moved(0.0, 130.0),
     ]
     return make_scene(bs, "campus")
 
@@ -116,12 +111,12 @@ def _demo_campus() -> Scene:
     office = Building("office", np.array([[-20, -20], [20, -20], [20, 0], [0, 0], [0, 20], [-20, 20]], float), 12.0)
     hall = Building("hall", rect(40, 24), 10.0, "gabled", 6.0)
     house = Building("house", rect(30, 20), 8.0, "hipped", 5.0)
-    return make_scene([_moved(office, -105.0, 0.0), hall, _moved(house, 100.0, 0.0)], "demo-campus")
+    return make_scene([office.moved(-105.0, 0.0), hall, house.moved(100.0, 0.0)], "demo-campus")
 
 
 def _neighbourhood() -> Scene:
     """Three houses with pitched roofs on L, T and U footprints, far enough apart for trees."""
-    bs = [_moved(building_preset("l-hipped"), -106.0, 0.0), building_preset("t-gabled"), _moved(building_preset("u-hipped"), 111.0, 0.0)]
+    bs = [building_preset("l-hipped").moved(-106.0, 0.0), building_preset("t-gabled"), building_preset("u-hipped").moved(111.0, 0.0)]
     return make_scene(bs, "neighbourhood")
 
 

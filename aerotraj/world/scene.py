@@ -32,10 +32,10 @@ import numpy as np
 
 from aerotraj.errors import require
 from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
-from aerotraj.world.building import Building, _plane_basis, faces_to_mesh, read_buildings
+from aerotraj.world.building import Building, read_buildings
 from aerotraj.world.detail import Box, boxes_mesh, facade_boxes, roof_boxes
 from aerotraj.world.facades import DETAILED, FACADE_STYLES, interior_mesh, styled_boxes, wall_label
-from aerotraj.world.mesh import ROOF, TERRAIN, TREE, SceneMesh
+from aerotraj.world.mesh import ROOF, TERRAIN, TREE, SceneMesh, _plane_basis, faces_to_mesh
 from aerotraj.world.parts import PartedBuilding
 
 MARGIN = 150.0  # terrain beyond the buildings' bounding box, metres
@@ -137,7 +137,7 @@ class Scene:
         if "mesh" not in self._cache:
             parts = [self._terrain_mesh()]
             for b in self.buildings:
-                faces = b.faces() + (b.undersides() if isinstance(b, PartedBuilding) else [])
+                faces = b.faces() + b.undersides()
                 parts.append(faces_to_mesh(faces, [ROOF if f.kind == "roof" else wall_label(self.facade(b)) for f in faces]))
                 if (inside := interior_mesh(b, self.facade(b))) is not None:
                     parts.append(inside)
@@ -215,16 +215,13 @@ class Scene:
 
 
 def _detail(b, rng: np.random.Generator, style: str = DETAILED) -> list[Box]:
-    """Facade detail (of the building's style) and roof clutter of a building; of a parted one,
-    each part's, less the boxes that reach into another part (the wall it shares, the podium's
-    roof under its tower)."""
-    if not isinstance(b, PartedBuilding):
-        return (facade_boxes(b, rng) if style == DETAILED else styled_boxes(b, style, rng)) + roof_boxes(b, rng)
+    """Facade detail (of the building's style) and roof clutter of each part of a building, less
+    the boxes that reach into another part (the wall it shares, the podium's roof under its tower)."""
     out = []
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
     for p in b.parts:
         others = [q for q in b.parts if q is not p]
-        for bx in facade_boxes(p, rng) + roof_boxes(p, rng):
+        for bx in (facade_boxes(p, rng) if style == DETAILED else styled_boxes(p, style, rng)) + roof_boxes(p, rng):
             corners = bx.center + (signs * bx.half) @ bx.axes
             if not any(q.contains(corners).any() for q in others):
                 out.append(bx)
@@ -295,7 +292,7 @@ def make_scene(buildings, name: str = "", seed: int = 0, terrain: bool = True, t
     facades = dict(facades or {})
     for bname, style in facades.items():
         require(style in FACADE_STYLES, f"facades.{bname}", style, f"must be one of {list(FACADE_STYLES)}")
-        require(any(b.name == bname and (style == DETAILED or isinstance(b, Building)) for b in buildings), f"facades.{bname}", style,
+        require(any(b.name == bname and (style == DETAILED or len(b.parts) == 1) for b in buildings), f"facades.{bname}", style,
                 "names no building of the scene (a building of several parts keeps the detailed style)")
     scene = Scene(name or "+".join(b.name for b in buildings), buildings, np.zeros(3), frame, seed, terrain, trees, detail, facades=facades)
     scene.origin = np.array([ox, oy, float(scene.ground_height(ox, oy))])
