@@ -54,6 +54,7 @@ class MissionConfig(BaseModel):
     copc: bool = Field(False, description="the merged model also as COPC (model.copc.laz): viewers stream a big area by region and detail")
     cloud: dict = Field(default_factory=dict, description="further PipelineConfig sections for every cloud session")
     conditions: tuple[str, ...] = Field((), description="simulation: named flight conditions (aerotraj.sim.conditions: windy, gps-multipath)")
+    gnss: Literal["code", "rtk"] = Field("code", description="simulation: the drone's GNSS receiver (aerotraj.sim.sensors.RECEIVERS): single-frequency code, or RTK as survey drones carry")
 
     @field_validator("conditions")
     @classmethod

@@ -165,7 +165,7 @@ class Mission:
 
         self.dir.mkdir(parents=True, exist_ok=True)
         drone = SimulatedDrone(self.scene, self.spec, self.config.seed, self.config.max_cloud_lag_frames, self.progress,
-                               self.on_flight, self.config.lte, sim_config(self.config.conditions, sweep=self.config.sweep))
+                               self.on_flight, self.config.lte, sim_config(self.config.conditions, self.config.gnss, sweep=self.config.sweep))
         with LocalService(self.dir / "cloud", self.service_settings()) as service:
             endpoint = SimpleNamespace(url=service.url, token=service.token)  # what a drone client needs
             recon_plan, recon_summary = None, {}

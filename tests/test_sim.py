@@ -10,6 +10,8 @@ from aerotraj.frame import IMU_COLUMNS
 from aerotraj.geo import DEFAULT_ORIGIN
 from aerotraj.lidar import preset
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
+from aerotraj.errors import InputError
+from aerotraj.sim.conditions import sim_config
 from aerotraj.sim.flight import SimConfig, fly
 from aerotraj.sim.kinematics import GRAVITY, KinematicsConfig, simulate_motion
 from aerotraj.sim.sensors import GpsConfig, GpsJump, ImuConfig, gps_errors, simulate_gps, simulate_imu, true_imu
@@ -83,8 +85,9 @@ def test_mount_changes_only_at_the_shared_waypoint():
     assert set(m.leg[m.tour == 1]) == {2}
 
 
-def test_gps_error_statistics_match_the_documented_model():
-    cfg = GpsConfig()
+@pytest.mark.parametrize("gnss", ["code", "rtk"])
+def test_gps_error_statistics_match_the_documented_model(gnss):
+    cfg = sim_config((), gnss).gps
     t = np.arange(500_000) / cfg.rate_hz  # ~230 hours: ~7000 bias correlation times
     err = gps_errors(cfg, t, np.random.default_rng(0))
     expected = np.array([math.hypot(cfg.bias_h, cfg.noise_h)] * 2 + [math.hypot(cfg.bias_v, cfg.noise_v)])
@@ -93,6 +96,17 @@ def test_gps_error_statistics_match_the_documented_model():
     lag = int(cfg.tau * cfg.rate_hz)  # the bias decorrelates to 1/e over tau
     rho = np.corrcoef(err[:-lag, 0], err[lag:, 0])[0, 1]
     assert rho == pytest.approx(math.exp(-1) * cfg.bias_h**2 / expected[0] ** 2, abs=0.05)
+
+
+def test_rtk_fixes_report_their_status_and_sigma_and_multipath_still_applies():
+    plan = FlightPlan(waypoints=[[0, 0, 10], [100, 0, 10]], speed=2.0)
+    m = simulate_motion(plan, KinematicsConfig(), np.random.default_rng(0))
+    rtk, beside_walls = sim_config((), "rtk").gps, sim_config(("gps-multipath",), "rtk").gps
+    fixes = simulate_gps(rtk, m, DEFAULT_ORIGIN, np.random.default_rng(0))
+    assert {f.status for f in fixes} == {2} and fixes[0].std_h == pytest.approx(math.hypot(0.01, 0.008))
+    assert beside_walls.multipath.enabled and beside_walls.status == 2 and beside_walls.bias_h == rtk.bias_h
+    with pytest.raises(InputError, match="gnss"):
+        sim_config((), "dgps")
 
 
 def test_gps_fixes_in_wgs84_with_outage_and_jump():

@@ -40,7 +40,8 @@ class PipelineConfig(PositioningConfig):
     model_every: int = Field(1, ge=1, description="only every k-th frame (by seq) goes into the model; positioning sees them all")
     positioning: str = Field("slam", description=f"a positioning backend: {', '.join(positioning_names())}")
     detect_drift: bool = Field(True, description="run Algorithm 1 against GPS; off for runs that judge the odometry alone")
-    gps_heading: bool = Field(True, description="refine the take-off heading from the GPS track at the end (aerotraj.slam.heading)")
+    gps_heading: bool = Field(True, description="refine the take-off placement from the GPS track at the end (aerotraj.slam.placement): the heading, and the tilt and position where the receiver is good enough (RTK)")
+    take_off_tilt_sigma_deg: float = Field(0.5, gt=0, description="1-sigma of the take-off roll and pitch from gravity at rest (an accelerometer bias of 0.05 m/s² tilts it 0.3 deg)")
     gps_bias_tau_s: float = Field(120.0, gt=0, description="correlation time of the receiver's bias: fixes count as independent once per this")
     recalibrate: bool = True
     drift: DriftConfig = Field(default_factory=DriftConfig)
@@ -91,8 +92,8 @@ class FrameLoop:
         self._dropped_after: dict[int, float] = {}  # stored frames: session -> drift onset
         self._last_check = (None, 0.0)  # the detector's latest report (handled once) and its worst RMSE
         self._last_fix_t = -np.inf
-        self._fixes: list[tuple[float, float, float, float]] = []  # each valid GPS fix once: t, east, north, std_h
-        self._heading_sigma: float | None = None  # the take-off heading's 1-sigma (rad); None: given, not measured
+        self._fixes: list[tuple[float, ...]] = []  # each valid GPS fix once: t, east, north, up, std_h, std_v
+        self._take_off_sigmas: tuple[float, float] | None = None  # the take-off heading's (rad) and pad's (m) 1-sigma; None: given, not measured
         self._last_t, self._last_seq = -np.inf, -1
         self._mount = np.eye(4)
 
@@ -141,7 +142,7 @@ class FrameLoop:
             # The take-off pose defines the map frame.
             start = start_pose if start_pose is not None else session_start_pose(frame, self.frame)
             if start_pose is None:
-                self._heading_sigma = frame.take_off.yaw_sigma if frame.take_off is not None else math.pi
+                self._take_off_sigmas = (frame.take_off.yaw_sigma, frame.take_off.position_sigma) if frame.take_off is not None else (math.pi, 1e3)
             self.anchor.set(start, frame.mount)
             self.positioning.start_session(index, frame, start, anchored=True)
         else:
@@ -196,8 +197,8 @@ class FrameLoop:
             return []
         self._last_fix_t = g.t
         if g.valid:
-            e, n, _ = self.frame.to_enu(g.lat, g.lon, g.alt)[0]
-            self._fixes.append((float(g.t), float(e), float(n), float(g.std_h)))
+            e, n, u = self.frame.to_enu(g.lat, g.lon, g.alt)[0]
+            self._fixes.append((float(g.t), float(e), float(n), float(u), float(g.std_h), float(g.std_v)))
         return [g]
 
     def _keep(self, frame: Frame, pose: np.ndarray, index: int, t: float) -> None:
@@ -253,12 +254,11 @@ class FrameLoop:
 
     # ---- the end ---------------------------------------------------------------------------
     def finish(self) -> LoopResult:
-        """The backend's final poses, turned by the GPS track's heading correction; a deferred
-        backend's kept frames placed by them, an online model turned with them."""
+        """The backend's final poses, moved by the GPS track's placement correction; a deferred
+        backend's kept frames placed by them, an online model moved with them."""
         from dataclasses import replace
 
         from aerotraj.model.interior import drop_interior
-        from aerotraj.slam.heading import turn_about, turn_points
 
         extra, turn = {}, None
         if self.poses or self.positioning.deferred:
@@ -266,11 +266,10 @@ class FrameLoop:
             sessions = np.array([p[1] for p in self.poses], dtype=int)
             online = np.array([p[2] for p in self.poses]).reshape(-1, 4, 4)
             final, extra = self.positioning.finish(t, sessions, online)
-            heading = self._heading(t, final)
-            if heading is not None:
-                turn = (self.anchor.pose[:3, 3].copy(), heading.correction)
-                final = turn_about(final, *turn)
-                extra = {**extra, "heading": heading.to_dict()}
+            turn = self._placement(t, final)
+            if turn is not None:
+                final = turn.poses(final)
+                extra = {**extra, "placement": turn.to_dict()}
             self.poses = [(float(a), int(b), P) for a, b, P in zip(t, sessions, final)]
         if self.store is not None:
             for key, session, t, points, intensity in self.store.frames():
@@ -281,17 +280,17 @@ class FrameLoop:
             turn = None  # placed by the turned poses already
         model = self.assembler.model()
         if turn is not None and len(model):
-            model = replace(model, xyz=turn_points(model.xyz, *turn))
+            model = replace(model, xyz=turn.points(model.xyz))
         model, interior = drop_interior(model, self.config.interior)
         return LoopResult(model, self.poses, {**self.positioning.summary(), **extra, "interior_points_dropped": interior})
 
-    def _heading(self, t: np.ndarray, poses: np.ndarray):
-        """The heading correction from the GPS fixes (aerotraj.slam.heading), when asked for and the
-        take-off heading was measured (not given by the evaluator)."""
-        from aerotraj.slam.heading import refine_heading
+    def _placement(self, t: np.ndarray, poses: np.ndarray):
+        """The placement correction from the GPS fixes (aerotraj.slam.placement), when asked for and
+        the take-off state was measured (not given by the evaluator)."""
+        from aerotraj.slam.placement import Priors, refine_placement
 
-        if not (self.config.gps_heading and self.positioning.gps_heading and self._heading_sigma is not None and self._fixes):
+        if not (self.config.gps_heading and self.positioning.gps_heading and self._take_off_sigmas is not None and self._fixes):
             return None
-        f = np.array(self._fixes)
-        return refine_heading(t, poses[:, :2, 3], f[:, 0], f[:, 1:3], self._heading_sigma, bias_sigma=float(np.median(f[:, 3])),
-                              tau=self.config.gps_bias_tau_s)
+        heading, pad = self._take_off_sigmas
+        priors = Priors(heading, math.radians(self.config.take_off_tilt_sigma_deg), pad)
+        return refine_placement(t, poses[:, :3, 3], np.array(self._fixes), self.anchor.pose[:3, 3], priors, tau=self.config.gps_bias_tau_s)

@@ -153,4 +153,4 @@ class ReconCloudPipeline:
         result = self.recon.result()
         path = write_geojson(result, self.dir / "buildings.geojson", self.frame)
         return {"buildings_geojson": str(path), "buildings": len(result.buildings), "message": result.message,
-                "ms_per_frame": result.ms_per_frame, "frames": result.frames, "heading": result.heading}
+                "ms_per_frame": result.ms_per_frame, "frames": result.frames, "placement": result.placement}

@@ -20,7 +20,7 @@ import aerotraj.model.assemble  # noqa: F401
 import aerotraj.model.io  # noqa: F401
 import aerotraj.recon.pipeline  # noqa: F401
 import aerotraj.slam.backends.lio  # noqa: F401  the default positioning, resolved by name
-import aerotraj.slam.heading  # noqa: F401
+import aerotraj.slam.placement  # noqa: F401
 import aerotraj.slam.refine  # noqa: F401
 
 gc.freeze()

@@ -17,7 +17,7 @@ BENCHMARKS: dict[str, str] = {
     "compress": "aerotraj.eval.bench_compress:run",
     "drift": "aerotraj.eval.bench_drift:run",
     "faults": "aerotraj.eval.bench_faults:run",
-    "heading": "aerotraj.eval.bench_heading:run",
+    "placement": "aerotraj.eval.bench_placement:run",
     "plan": "aerotraj.eval.bench_plan:run",
     "posegraph": "aerotraj.eval.bench_posegraph:run",
     "recon": "aerotraj.eval.bench_recon:run",

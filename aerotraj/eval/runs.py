@@ -91,7 +91,7 @@ def run_mission(case: Case, work: Path, progress) -> dict:
 
     def keep(plan, flight):  # the flights, whose truth the cloud's trajectory is compared with
         if case.replay_s is not None and not flights:  # the same flight (seed), stopped after replay_s
-            flight = fly(scene, plan, flight.spec, seed=flight.seed, config=sim_config(config.conditions, duration=case.replay_s, sweep=config.sweep))
+            flight = fly(scene, plan, flight.spec, seed=flight.seed, config=sim_config(config.conditions, config.gnss, duration=case.replay_s, sweep=config.sweep))
         flights.append(flight)
         return flight
 
@@ -186,7 +186,7 @@ def run_replay(case: Case, work: Path, progress) -> dict:
     spec = preset(cfg.lidar)
     building = scene.buildings[0]
     plan = run_collection(building, spec, PlannerConfig(density=cfg.density, distance=cfg.distance, speed=cfg.speed)).plan
-    flight = fly(scene, plan, spec, seed=cfg.seed * 1000 + 1, config=sim_config(cfg.conditions, sweep=cfg.sweep))
+    flight = fly(scene, plan, spec, seed=cfg.seed * 1000 + 1, config=sim_config(cfg.conditions, cfg.gnss, sweep=cfg.sweep))
     pipe = PipelineConfig(density=cfg.density, positioning=case.method, detect_drift=False)
     loop = FrameLoop(pipe)
     n = len(flight) if case.replay_s is None else min(len(flight), int(np.floor(case.replay_s * spec.rate_hz + 1e-9)) + 1)

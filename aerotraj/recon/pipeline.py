@@ -96,7 +96,7 @@ class ReconResult:
     message: str
     odometry_ms_per_frame: float = 0.0
     gps_minus_odometry_m: list | None = None  # mean GPS - odometry position (E, N) over the flight
-    heading: dict | None = None  # the take-off heading's correction from the GPS track (aerotraj.slam.heading)
+    placement: dict | None = None  # the take-off placement's correction from the GPS track (aerotraj.slam.placement)
 
 
     @property
@@ -188,11 +188,11 @@ class ReconPipeline:
         self.odometry_seconds = 0.0
         self.odometry_frames = 0
         self._gps_offsets: list[np.ndarray] = []
-        self._track: list[tuple[float, float, float]] = []  # odometry: t, east, north of each frame
-        self._fixes: dict[float, tuple[float, float, float]] = {}  # each GPS fix once: t -> east, north, std_h
+        self._track: list[tuple[float, float, float, float]] = []  # odometry: t, east, north, up of each frame
+        self._fixes: dict[float, tuple[float, ...]] = {}  # each GPS fix once: t -> east, north, up, std_h, std_v
         self._pad_bias: tuple[np.ndarray, float] | None = None
         self._pad = np.zeros(3)
-        self._take_off_sigma: float | None = None  # the take-off heading's 1-sigma (rad), odometry placement
+        self._take_off_sigmas: tuple[float, float] | None = None  # the take-off heading's (rad) and pad's (m) 1-sigma, odometry placement
         self.gyro = PadGyroBias() if self.config.pad_gyro_calibration else None
         self._fed = False
         self._last_position: tuple[float, np.ndarray] | None = None  # "true"/"gps": the last frame's (t, position)
@@ -223,7 +223,7 @@ class ReconPipeline:
             # The take-off pose: the surveyed pad, the compass heading and gravity.
             start = session_start_pose(frame, self.origin)
             self._pad = start[:3, 3].copy()
-            self._take_off_sigma = frame.take_off.yaw_sigma if frame.take_off is not None else math.pi
+            self._take_off_sigmas = (frame.take_off.yaw_sigma, frame.take_off.position_sigma) if frame.take_off is not None else (math.pi, 1e3)
             self.odometry = Odometry(OdometryConfig(**self.config.odometry), start_pose=start)
         t0 = time.process_time()
         T = self.odometry.register_frame(frame if self.gyro is None else replace(frame, imu=self.gyro.correct(frame.imu)))
@@ -231,11 +231,11 @@ class ReconPipeline:
         self.odometry_frames += 1
         if frame.point_time is not None:  # the odometry deskewed the sweep
             frame.points, frame.point_time = self.odometry.last_points, None
-        self._track.append((float(frame.t), float(T[0, 3]), float(T[1, 3])))
+        self._track.append((float(frame.t), float(T[0, 3]), float(T[1, 3]), float(T[2, 3])))
         g = frame.gps
         if g is not None and g.valid and g.t not in self._fixes:
-            e, n, _ = self.origin.to_enu(g.lat, g.lon, g.alt)[0]
-            self._fixes[g.t] = (float(e), float(n), float(g.std_h))
+            e, n, u = self.origin.to_enu(g.lat, g.lon, g.alt)[0]
+            self._fixes[g.t] = (float(e), float(n), float(u), float(g.std_h), float(g.std_v))
             self._gps_offsets.append(np.array([e, n]) - T[:2, 3])
         return T
 
@@ -298,33 +298,35 @@ class ReconPipeline:
             buildings.append(b)
             kept.append(c)
             roofs.append(est)
-        buildings, heading = self._turned_by_gps_heading(buildings)
+        buildings, placement = self._placed_by_gps(buildings)
         ms = 1000.0 * self.seconds / max(self.frames, 1)
         msg = f"{len(buildings)} building(s) found in {self.frames} frames" if buildings else f"{EMPTY_MESSAGE} ({self.frames} frames)"
         odo_ms = 1000.0 * self.odometry_seconds / max(self.odometry_frames, 1)
         offset = np.mean(self._gps_offsets, axis=0).round(3).tolist() if self._gps_offsets else None
-        return ReconResult(buildings, kept, roofs, self.frames, ms, self.tree_patches, msg, odo_ms, offset, heading)
+        return ReconResult(buildings, kept, roofs, self.frames, ms, self.tree_patches, msg, odo_ms, offset, placement)
 
-    def _turned_by_gps_heading(self, buildings: list) -> tuple[list, dict | None]:
-        """Odometry placement: the buildings turned about the pad by the take-off heading's
-        correction from the GPS track (aerotraj.slam.heading), as the collection sessions are."""
-        from aerotraj.slam.heading import refine_heading, turn_points
+    def _placed_by_gps(self, buildings: list) -> tuple[list, dict | None]:
+        """Odometry placement: the footprints moved by the take-off placement's correction from the
+        GPS track (aerotraj.slam.placement), as the collection sessions are: its heading and
+        horizontal shift (the footprints are 2D)."""
+        from aerotraj.slam.placement import Priors, refine_placement
 
-        if self.odometry is None or not self._track or not self._fixes or self._take_off_sigma is None:
+        if self.odometry is None or not self._track or not self._fixes or self._take_off_sigmas is None:
             return buildings, None
         track, fixes = np.array(self._track), np.array([(t, *v) for t, v in sorted(self._fixes.items())])
-        fix = refine_heading(track[:, 0], track[:, 1:], fixes[:, 0], fixes[:, 1:3], self._take_off_sigma,
-                             bias_sigma=float(np.median(fixes[:, 3])), tau=self.config.gps_bias_tau)
+        heading, pad_sigma = self._take_off_sigmas
+        fix = refine_placement(track[:, 0], track[:, 1:], fixes, self._pad, Priors(heading, position=pad_sigma), tau=self.config.gps_bias_tau)
         if fix is None:
             return buildings, None
-        pad, yaw = self._pad, fix.correction
 
-        def turn(b):
-            return replace(b, footprint=turn_points(np.column_stack([b.footprint, np.zeros(len(b.footprint))]), pad, yaw)[:, :2],
-                           holes=tuple(turn_points(np.column_stack([h, np.zeros(len(h))]), pad, yaw)[:, :2] for h in b.holes),
-                           ridge_direction=None if b.ridge_direction is None else b.ridge_direction + yaw)
+        def move(ring: np.ndarray) -> np.ndarray:
+            return fix.points(np.column_stack([ring, np.full(len(ring), self._pad[2])]))[:, :2]
 
-        return [b.map_parts(turn) for b in buildings], fix.to_dict()
+        def place(b):
+            return replace(b, footprint=move(b.footprint), holes=tuple(move(h) for h in b.holes),
+                           ridge_direction=None if b.ridge_direction is None else b.ridge_direction + fix.yaw)
+
+        return [b.map_parts(place) for b in buildings], fix.to_dict()
 
 
 def subsample(frames, every: int):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from aerotraj.errors import require
 from aerotraj.sim.flight import SimConfig
+from aerotraj.sim.sensors import RECEIVERS
 
 CONDITIONS: dict[str, dict] = {
     "windy": {"kinematics": {"wind": {"speed": 11.0, "from_deg": 270.0}}},
@@ -34,9 +35,11 @@ def check_conditions(names) -> tuple[str, ...]:
     return names
 
 
-def sim_config(conditions=(), **fields) -> SimConfig:
-    """The simulated flight's settings under the named `conditions`, plus SimConfig `fields`."""
-    merged: dict = {}
+def sim_config(conditions=(), gnss: str = "code", **fields) -> SimConfig:
+    """The simulated flight's settings with the `gnss` receiver (aerotraj.sim.sensors.RECEIVERS)
+    under the named `conditions`, plus SimConfig `fields`."""
+    require(gnss in RECEIVERS, "gnss", gnss, f"unknown GNSS receiver; one of {list(RECEIVERS)}")
+    merged: dict = {"gps": dict(RECEIVERS[gnss])}
     for n in check_conditions(conditions):
         merged = _merge(merged, CONDITIONS[n])
     return SimConfig.model_validate({**merged, **fields})

@@ -10,6 +10,11 @@ fix = truth + bias(t) + white noise, at `rate_hz` (default 5 Hz; 5-10 Hz in rece
 * white noise: `noise_h` = 0.3 m per horizontal axis, `noise_v` = 0.5 m vertical;
 * outages: intervals [start, end) with no fix (status -1, NaN coordinates);
 * jumps: at time t the bias steps by (de, dn, du) metres and stays (a satellite change or relock);
+* RTK (`RECEIVERS["rtk"]`, `MissionConfig.gnss`): a survey drone's carrier-phase receiver with a
+  fixed solution against a base station or network, 1 cm + 1 ppm horizontal and 1.5 cm + 1 ppm
+  vertical as their datasheets give (DJI M350 RTK, Emlid Reach M2): bias 1 cm / 1.5 cm with a
+  60 s correlation time (multipath, the base's atmosphere), white noise 0.8 / 1.2 cm, reported as
+  NavSatStatus GBAS_FIX (2);
 * beside tall walls (`multipath.enabled`, off by default): the sky the buildings hide and the
   facades' reflections, from the scene's geometry (aerotraj.sim.multipath): the error above scaled
   by the dilution of precision of the satellites left, plus the reflections' error; no fix with
@@ -70,6 +75,13 @@ class GpsConfig(BaseModel):
     outages: list[tuple[float, float]] = Field(default_factory=list, description="[start, end) s without fix")
     jumps: list[GpsJump] = Field(default_factory=list)
     multipath: MultipathConfig = Field(default_factory=MultipathConfig)
+    status: int = Field(0, ge=0, le=2, description="the NavSatStatus a fix reports: 0 fix (code), 1 SBAS, 2 GBAS (RTK)")
+
+
+RECEIVERS: dict[str, dict] = {  # GpsConfig fields per kind of receiver (module docstring)
+    "code": {},
+    "rtk": {"bias_h": 0.01, "bias_v": 0.015, "tau": 60.0, "noise_h": 0.008, "noise_v": 0.012, "status": 2},
+}
 
 
 class ImuConfig(BaseModel):
@@ -132,7 +144,7 @@ def simulate_gps(cfg: GpsConfig, motion: Motion, frame: LocalFrame, rng: np.rand
         out |= (t >= a) & (t < b)
     nan = float("nan")
     return [
-        GpsFix(float(ti), nan, nan, nan, float(sh), float(sv), -1) if o else GpsFix(float(ti), float(la), float(lo), float(al), float(sh), float(sv), 0)
+        GpsFix(float(ti), nan, nan, nan, float(sh), float(sv), -1) if o else GpsFix(float(ti), float(la), float(lo), float(al), float(sh), float(sv), cfg.status)
         for ti, la, lo, al, sh, sv, o in zip(t, lat, lon, alt, std_h, std_v, out)
     ]
 

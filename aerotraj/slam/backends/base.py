@@ -64,7 +64,7 @@ class Positioning:
     name: ClassVar[str] = ""
     deferred: ClassVar[bool] = False  # poses move at `finish`: the loop assembles the model then
     drift_recalibrates: ClassVar[bool] = True  # False: drift is measured but never acted on (GPS against GPS)
-    gps_heading: ClassVar[bool] = True  # the loop turns the result by the GPS track's heading (False: the backend uses GPS itself)
+    gps_heading: ClassVar[bool] = True  # the loop moves the result by the GPS track's placement correction (False: the backend uses GPS itself)
 
     def __init__(self, config: PositioningConfig, context: Context):
         self.config, self.context = config, context

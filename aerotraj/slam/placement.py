@@ -1,0 +1,142 @@
+"""A session's placement in the world, refined from the GNSS track.
+
+The odometry starts each flight from the take-off state (the surveyed pad, the compass heading,
+roll and pitch from gravity at rest; aerotraj.frame.TakeOff) and cannot see its errors: a heading
+off by 1.7 degrees turns the whole session about the pad (0.9 m at 30 m), a tilt of 0.2 degrees
+(an accelerometer bias of 0.03 m/s² on the pad) tips it (7 cm at 20 m), and nothing in the
+flight corrects either. GNSS sees them. Against the odometry's positions s_i the fixes are
+g_i = R (s_i - p) + p + t + b_i + e_i, with p the pad, (R, t) the placement's correction, b_i the
+receiver's bias (wandering over its correlation time tau) and e_i its white noise.
+
+The estimate is the maximum a posteriori (R, t) under Gaussian priors from the take-off's own
+sigmas (compass heading, tilt at rest, the pad's survey): Gauss-Newton from the GPS-only heading
+(a 2D Procrustes fit, exact at any angle), rotations as left perturbations. The fixes' shape about
+their mean (the centred residuals) sees the rotation, counted as independent only once per tau;
+their mean sees t + b, with the bias's whole sigma. So a code receiver (1.5 m bias, 3 m vertical)
+refines the heading to a fraction of a degree and leaves tilt and position to their priors, while
+RTK (centimetres, aerotraj.sim.sensors) pins all six. Written here: a closed-form linear least
+squares of a few lines with this error model, which no library offers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class Placement:
+    """The correction x -> R (x - pivot) + pivot + t of a session's world positions, its 1-sigmas
+    (rotation about east, north, up in rad; translation in m), the GPS-only heading beside it."""
+
+    rotation: np.ndarray  # (3, 3)
+    translation: np.ndarray  # (3,)
+    pivot: np.ndarray  # (3,) the pad
+    rotation_sigma: np.ndarray  # (3,) rad
+    translation_sigma: np.ndarray  # (3,) m
+    gps_heading: float  # rad, the GPS-only heading correction
+    gps_heading_sigma: float  # rad
+    fixes: int
+
+    @property
+    def yaw(self) -> float:
+        """The heading correction (rad, counter-clockwise about up)."""
+        return math.atan2(self.rotation[1, 0], self.rotation[0, 0])
+
+    def points(self, xyz: np.ndarray) -> np.ndarray:
+        """(N, 3) world points moved by the correction."""
+        return (np.asarray(xyz, float) - self.pivot) @ self.rotation.T + self.pivot + self.translation
+
+    def poses(self, poses: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) world <- sensor poses moved by the correction."""
+        out = np.array(poses, float, copy=True)
+        out[:, :3, :3] = self.rotation @ out[:, :3, :3]
+        out[:, :3, 3] = self.points(out[:, :3, 3])
+        return out
+
+    def to_dict(self) -> dict:
+        tilt = Rotation.from_matrix(self.rotation).as_rotvec()
+        return {"heading_deg": round(math.degrees(self.yaw), 4), "tilt_deg": [round(math.degrees(v), 4) for v in tilt[:2]],
+                "translation_m": [round(float(v), 4) for v in self.translation],
+                "sigma_deg": [round(math.degrees(v), 4) for v in self.rotation_sigma],
+                "translation_sigma_m": [round(float(v), 4) for v in self.translation_sigma],
+                "gps_heading_deg": round(math.degrees(self.gps_heading), 4), "gps_heading_sigma_deg": round(math.degrees(self.gps_heading_sigma), 4),
+                "fixes": self.fixes}
+
+
+@dataclass(frozen=True)
+class Priors:
+    """The take-off state's 1-sigmas: the compass heading and the tilt at rest (rad), the pad (m)."""
+
+    heading: float
+    tilt: float = math.radians(0.5)
+    position: float = 0.03
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1), np.stack([v[:, 2], z, -v[:, 0]], -1), np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+
+
+def _gps_heading(q: np.ndarray, r: np.ndarray) -> float:
+    """The 2D Procrustes rotation of the centred horizontal track q onto the fixes r."""
+    ds, dg = q[:, :2] - q[:, :2].mean(axis=0), r[:, :2] - r[:, :2].mean(axis=0)
+    return math.atan2(float(np.sum(ds[:, 0] * dg[:, 1] - ds[:, 1] * dg[:, 0])), float(np.sum(ds * dg)))
+
+
+def refine_placement(slam_t, slam_xyz, fixes, pivot, priors: Priors, tau: float = 120.0, min_spread: float = 5.0,
+                     iterations: int = 5) -> Placement | None:
+    """The placement correction from GPS `fixes` (N, 6: t, east, north, up, std_h, std_v; up and
+    std_v NaN in any fix: horizontal only) against the SLAM track (times, xyz), about `pivot`. None when
+    the fixes within the track are too few or too close together (horizontal RMS spread under
+    `min_spread` m) to see a rotation."""
+    slam_t, slam_xyz = np.asarray(slam_t, float), np.asarray(slam_xyz, float).reshape(-1, 3)
+    f = np.asarray(fixes, float).reshape(-1, 6)
+    inside = np.isfinite(f[:, 1:3]).all(axis=1) & (f[:, 0] >= slam_t[0]) & (f[:, 0] <= slam_t[-1]) if len(slam_t) >= 2 else np.zeros(len(f), bool)
+    if inside.sum() < 10:
+        return None
+    f = f[inside]
+    t, pivot = f[:, 0], np.asarray(pivot, float).reshape(3)
+    q = np.column_stack([np.interp(t, slam_t, slam_xyz[:, k]) for k in range(3)]) - pivot
+    g = f[:, 1:4] - pivot
+    spread2 = float(np.sum((q[:, :2] - q[:, :2].mean(axis=0)) ** 2))
+    if spread2 / len(t) < min_spread**2:
+        return None
+    vertical = bool((np.isfinite(f[:, 3]) & np.isfinite(f[:, 5]) & (f[:, 5] > 0)).all())  # else horizontal only
+    if not vertical:
+        g[:, 2] = q[:, 2]
+    sigma = np.column_stack([f[:, 4], f[:, 4], f[:, 5] if vertical else np.full(len(t), np.inf)])
+    n_eff = max(1.0, (t[-1] - t[0]) / tau)
+    w_shape = (n_eff / len(t)) / sigma**2  # the centred residuals, once per correlation time
+    w_mean = 1.0 / np.median(sigma, axis=0) ** 2  # the mean: t + bias, the bias's whole sigma
+    prior = np.concatenate([[priors.tilt, priors.tilt, priors.heading], [priors.position] * 3]) ** -2.0
+
+    yaw0 = _gps_heading(q, g)
+    R, tr = Rotation.from_rotvec([0.0, 0.0, yaw0]).as_matrix(), np.zeros(3)
+    for _ in range(iterations):
+        Rq = q @ R.T
+        r = g - (Rq + tr)
+        J = -_skew(Rq - Rq.mean(axis=0))  # (N, 3, 3): d(centred prediction) / d(rotation)
+        rc = r - r.mean(axis=0)
+        A = np.zeros((6, 6))
+        b = np.zeros(6)
+        A[:3, :3] = np.einsum("nki,nk,nkj->ij", J, w_shape, J)
+        b[:3] = np.einsum("nki,nk,nk->i", J, w_shape, rc)
+        Jm = np.hstack([-_skew(Rq.mean(axis=0)[None])[0], np.eye(3)])  # (3, 6): the mean's
+        A += Jm.T @ (w_mean[:, None] * Jm)
+        b += Jm.T @ (w_mean * r.mean(axis=0))
+        x = np.concatenate([Rotation.from_matrix(R).as_rotvec(), tr])
+        A += np.diag(prior)
+        b -= prior * x
+        step = np.linalg.solve(A, b)
+        R, tr = Rotation.from_rotvec(step[:3]).as_matrix() @ R, tr + step[3:]
+        if np.abs(step).max() < 1e-9:
+            break
+    cov = np.linalg.inv(A)
+    s_h = float(np.median(f[:, 4]))
+    gps_sigma = s_h * math.sqrt(len(t) / n_eff / spread2)
+    return Placement(R, tr, pivot, np.sqrt(np.diag(cov)[:3]), np.sqrt(np.diag(cov)[3:]), yaw0, gps_sigma, int(len(t)))
