@@ -16,9 +16,11 @@ from pyproj import Transformer
 from aerotraj.errors import InputError
 from aerotraj.geo import DEFAULT_ORIGIN
 from aerotraj.model.cityjson import ROOF_TYPE, city_json, write_cityjson
-from aerotraj.model.lod2 import from_building, rms, sample_faces, surface_distances
+from aerotraj.model.lod2 import from_building, lod2_models, rms, sample_faces, surface_distances
 from aerotraj.model.lod2_fit import FitConfig, refine, trimmed_fit
 from aerotraj.world.building import Building
+from aerotraj.world.parts import PartedBuilding
+from aerotraj.world.presets import building_preset, rect
 
 FLAT = Building("flat", [[0, 0], [30, 0], [30, 20], [0, 20]], 12.0, base=2.0)
 GABLED = Building("gabled", [[40, 0], [60, 0], [60, 12], [40, 12]], 6.0, "gabled", 4.0)
@@ -75,38 +77,84 @@ def test_buildings_read_back_with_cjio_as_closed_semantic_solids(tmp_path):
     assert used == set(range(len(ints)))  # no orphans, no index out of range
     assert set(j["CityObjects"]) == {b.name for b in BUILDINGS}
     cm.decompress()
-    crs = np.array(cm.j["vertices"], float)
-    lon, lat = Transformer.from_crs(f"EPSG:{cm.get_epsg()}", "EPSG:4326", always_xy=True).transform(crs[:, 0], crs[:, 1])
-    enu = DEFAULT_ORIGIN.to_enu(lat, lon, crs[:, 2])
+    crs, enu = _enu(cm)
     for b in BUILDINGS:
         o = cm.j["CityObjects"][b.name]
-        assert o["type"] == "Building" and [g["lod"] for g in o["geometry"]] == ["1", "2"]
+        assert o["type"] == "Building"
         a = o["attributes"]
         assert a["roofType"] == ROOF_TYPE[b.roof_shape] and a["roofShape"] == b.roof_shape and a["source"] == "test"
         assert a["measuredHeight"] == pytest.approx(b.top - b.base, abs=1e-3) and a["eaveHeight"] == pytest.approx(b.height, abs=1e-3)
-        truth = trimesh.Trimesh(b.mesh().vertices, b.mesh().triangles, process=False)
-        assert truth.is_watertight
-        for g in o["geometry"]:
-            assert g["type"] == "Solid" and len(g["boundaries"]) == 1
-            (shell,) = g["boundaries"]
-            kinds = [g["semantics"]["surfaces"][i]["type"] for i in g["semantics"]["values"][0]]
-            assert len(kinds) == len(shell) and set(kinds) == {"WallSurface", "RoofSurface", "GroundSurface"}
-            assert _shell_is_closed(shell), (b.name, g["lod"])
-            assert max(_off_plane(face, crs) for face in shell) < 0.01  # val3dity's planarity tolerance, in the file's CRS
-            # Both solids hold the building's volume (LOD1 by construction), read back in ENU.
-            assert _volume(shell, enu) == pytest.approx(truth.volume, rel=2e-4), (b.name, g["lod"])
-        lod2 = o["geometry"][1]
-        kinds = [lod2["semantics"]["surfaces"][i]["type"] for i in lod2["semantics"]["values"][0]]
-        assert kinds.count("RoofSurface") == len(b.roof_faces()) and kinds.count("WallSurface") == len(b.wall_faces())
-        # The roof surfaces lie on the building's roof.
-        roof_v = np.unique([i for f, k in zip(lod2["boundaries"][0], kinds) if k == "RoofSurface" for r in f for i in r])
-        assert np.abs(enu[roof_v, 2] - b.roof_z(enu[roof_v, 0], enu[roof_v, 1])).max() < 2e-3
+        _check_solids(o, b, crs, enu)
+
+
+def _enu(cm) -> tuple[np.ndarray, np.ndarray]:
+    """A decompressed file's vertices in its CRS and in DEFAULT_ORIGIN's ENU."""
+    crs = np.array(cm.j["vertices"], float)
+    lon, lat = Transformer.from_crs(f"EPSG:{cm.get_epsg()}", "EPSG:4326", always_xy=True).transform(crs[:, 0], crs[:, 1])
+    return crs, DEFAULT_ORIGIN.to_enu(lat, lon, crs[:, 2])
+
+
+def _check_solids(o: dict, b: Building, crs: np.ndarray, enu: np.ndarray) -> None:
+    """The object's LOD "1" and "2" solids: one closed shell each, a semantic surface per face,
+    planar, holding `b`'s volume; the LOD2 one with `b`'s walls and roof faces, on its roof."""
+    assert [g["lod"] for g in o["geometry"]] == ["1", "2"]
+    truth = trimesh.Trimesh(b.mesh().vertices, b.mesh().triangles, process=False)
+    assert truth.is_watertight
+    for g in o["geometry"]:
+        assert g["type"] == "Solid" and len(g["boundaries"]) == 1
+        (shell,) = g["boundaries"]
+        kinds = [g["semantics"]["surfaces"][i]["type"] for i in g["semantics"]["values"][0]]
+        assert len(kinds) == len(shell) and set(kinds) == {"WallSurface", "RoofSurface", "GroundSurface"}
+        assert _shell_is_closed(shell), (b.name, g["lod"])
+        assert max(_off_plane(face, crs) for face in shell) < 0.01  # val3dity's planarity tolerance, in the file's CRS
+        # Both solids hold the building's volume (LOD1 by construction), read back in ENU.
+        assert _volume(shell, enu) == pytest.approx(truth.volume, rel=2e-4), (b.name, g["lod"])
+    lod2 = o["geometry"][1]
+    kinds = [lod2["semantics"]["surfaces"][i]["type"] for i in lod2["semantics"]["values"][0]]
+    assert kinds.count("RoofSurface") == len(b.roof_faces()) and kinds.count("WallSurface") == len(b.wall_faces())
+    # The roof surfaces lie on the building's roof.
+    roof_v = np.unique([i for f, k in zip(lod2["boundaries"][0], kinds) if k == "RoofSurface" for r in f for i in r])
+    assert np.abs(enu[roof_v, 2] - b.roof_z(enu[roof_v, 0], enu[roof_v, 1])).max() < 2e-3
+
+
+def test_a_building_of_parts_is_a_building_with_building_parts(tmp_path):
+    """The tower on its podium and a gabled part beside a tall one: a Building without geometry whose
+    children are BuildingParts (parents: it), each with its own closed semantic solids; cjio reads the
+    hierarchy (its info tree, a subset by the building's id taking its parts along)."""
+    beside = PartedBuilding("gable-beside-tall", (Building("low", rect(10, 10), 6.0, "gabled", 3.0, 0.0),
+                                                  Building("tall", rect(10, 10, 10, 0), 12.0))).moved(60.0, 0.0)
+    parted = (building_preset("tower-on-podium"), beside)
+    models = [m for b in (*parted, FLAT.moved(0.0, -60.0)) for m in lod2_models(b, {"source": "test"})]
+    cm = _read(write_cityjson(tmp_path / "buildings.city.json", models, DEFAULT_ORIGIN))
+    assert "|-- Building (3)" in cm.get_info() and "    |-- BuildingPart (4)" in cm.get_info()
+    objects = cm.j["CityObjects"]
+    assert objects["flat"]["type"] == "Building" and not {"children", "parents"} & set(objects["flat"])
+    for b in parted:
+        ids = [f"{b.name}/{p.name}" for p in b.parts]
+        assert set(cm.get_subset_ids([b.name]).j["CityObjects"]) == {b.name, *ids}
+    cm.decompress()
+    crs, enu = _enu(cm)
+    for b in parted:
+        o, ids = objects[b.name], [f"{b.name}/{p.name}" for p in b.parts]
+        assert o["type"] == "Building" and o["children"] == ids and not {"geometry", "parents"} & set(o)
+        a = o["attributes"]
+        assert a["measuredHeight"] == pytest.approx(b.top - b.base, abs=1e-3) and a["roofShape"] == b.roof_shape and a["source"] == "test"
+        assert a["footprintArea"] == pytest.approx(b.polygon.area, abs=0.01)
+        for p, i in zip(b.parts, ids):
+            c = objects[i]
+            assert c["type"] == "BuildingPart" and c["parents"] == [b.name] and "children" not in c
+            assert c["attributes"]["roofType"] == ROOF_TYPE[p.roof_shape] and c["attributes"]["measuredHeight"] == pytest.approx(p.top - p.base, abs=1e-3)
+            _check_solids(c, p, crs, enu)
 
 
 def test_bad_input_is_named():
     m = from_building(FLAT)
     with pytest.raises(InputError, match="models"):
         city_json([m, m], DEFAULT_ORIGIN)
+    with pytest.raises(InputError, match="models"):  # a building named as another's part
+        city_json([replace(m, parent="flat")], DEFAULT_ORIGIN)
+    with pytest.raises(InputError, match="lod2_models"):
+        from_building(building_preset("tower-on-podium"))
     with pytest.raises(InputError, match="epsg"):
         city_json([m], DEFAULT_ORIGIN, epsg=4326)  # geographic: not metres
     with pytest.raises(InputError, match="min_cover"):

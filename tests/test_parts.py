@@ -198,6 +198,8 @@ def test_recon_finds_a_tiered_roof_as_its_parts(tmp_path):
     grid, is found as two parts, the tower standing on the podium; a tall block beside a low gabled
     house as two parts side by side; each part's height within 0.2 m and outline within 0.3 m."""
     from aerotraj.eval.bench_recon import synthetic_cloud
+    from aerotraj.model.cityjson import write_cityjson
+    from aerotraj.model.lod2 import lod2_models
     from aerotraj.recon.metrics import boundary_scores
     from aerotraj.recon.pipeline import recon_cloud, write_geojson
 
@@ -214,6 +216,10 @@ def test_recon_finds_a_tiered_roof_as_its_parts(tmp_path):
     path = write_geojson(res, tmp_path / "buildings.geojson", DEFAULT_ORIGIN)
     (back,), _ = read_buildings(path, DEFAULT_ORIGIN)
     assert isinstance(back, PartedBuilding) and [p.top for p in back.parts] == pytest.approx([p.top for p in found.parts], abs=1e-6)
+    # As `aerotraj recon` writes it to CityJSON: a Building and its BuildingParts (tests/test_cityjson.py reads them with cjio).
+    city = json.loads(write_cityjson(tmp_path / "b.city.json", lod2_models(found), DEFAULT_ORIGIN).read_text())["CityObjects"]
+    assert city[found.name]["children"] == [f"{found.name}/{p.name}" for p in found.parts]
+    assert [city[i]["type"] for i in city[found.name]["children"]] == ["BuildingPart"] * 2
 
 
 @pytest.mark.slow

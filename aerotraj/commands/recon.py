@@ -31,7 +31,7 @@ def recon(
 
     from aerotraj.errors import require
     from aerotraj.model.cityjson import write_cityjson
-    from aerotraj.model.lod2 import from_building
+    from aerotraj.model.lod2 import lod2_models
     from aerotraj.recon.pipeline import ReconConfig, ReconPipeline, plot, subsample, write_geojson
     from aerotraj.sim.recording import read_frames, read_metadata
 
@@ -54,9 +54,9 @@ def recon(
     gt = _truth(truth, origin) if truth else None
     out.mkdir(parents=True, exist_ok=True)
     write_geojson(result, out / "buildings.geojson", origin)
-    # A tiered roof's building of parts: each part its own LOD2 solid.
-    write_cityjson(out / "buildings.city.json", [from_building(p, {"source": "recon", "reconRoofPlanes": len(e.planes)})
-                                                 for b, e in zip(result.buildings, result.roofs) for p in b.parts], origin)
+    # A tiered roof's building of parts: a Building whose BuildingParts each have their LOD2 solid.
+    write_cityjson(out / "buildings.city.json", [m for b, e in zip(result.buildings, result.roofs)
+                                                 for m in lod2_models(b, {"source": "recon", "reconRoofPlanes": len(e.planes)})], origin)
     pts = np.vstack(shown) if shown else None
     plot(result, out / "recon.png", pts, gt)
     odo = f", odometry {result.odometry_ms_per_frame:.1f} ms per frame" if position == "odometry" else ""

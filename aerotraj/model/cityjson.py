@@ -5,14 +5,18 @@ Each building is one `Building` CityObject with two Solid geometries, both with 
 (WallSurface, RoofSurface, GroundSurface): LOD "1", the footprint extruded to the height that
 holds the LOD2 solid's volume, and LOD "2", the `aerotraj.model.lod2.Lod2` solid (walls, one roof
 surface per roof face, the ground surface). Shared edges share vertices
-(`aerotraj.world.mesh.indexed_rings`), so each shell is closed.
+(`aerotraj.world.mesh.indexed_rings`), so each shell is closed. A building of several parts
+(`aerotraj.model.lod2.lod2_models`: models with a `parent`) is a `Building` without geometry whose
+`children` are its parts, each a `BuildingPart` (`parents`: the building) with those two solids.
 
 Coordinates are in the mission's projected CRS, by default the origin's UTM zone as the LAZ model
 is (`aerotraj.model.io.projected_crs`), heights WGS84 ellipsoidal, integer-encoded at 1 mm with
 `transform`; `metadata.referenceSystem` names the EPSG code as an OGC URL. Attributes:
 measuredHeight (ground to the highest roof point, m), roofType (the CityGML 2.0 code list's code),
 roofShape (OSM roof:shape), eaveHeight and roofHeight (m), footprintArea (m²), volume (m³), then
-the model's `figures` (how it was made).
+the model's `figures` (how it was made); a part's from its own base. The building of parts holds
+measuredHeight (its ground to its highest roof point), roofShape (its parts', "+"-joined),
+footprintArea (of their union) and the figures all its parts share.
 """
 
 from __future__ import annotations
@@ -50,6 +54,16 @@ def attributes(model: Lod2) -> dict:
             "footprintArea": round(float(model.polygon.area), 2), "volume": round(model.volume, 2), **model.figures}
 
 
+def building_attributes(parts: list[Lod2]) -> dict:
+    """The attributes of the building whose parts are `parts` (see the module docstring)."""
+    import shapely
+
+    figures = {k: v for k, v in parts[0].figures.items() if all(k in p.figures and p.figures[k] == v for p in parts)}
+    return {"measuredHeight": round(max(p.top for p in parts) - min(p.base for p in parts), 3),
+            "roofShape": "+".join(dict.fromkeys(p.roof_shape for p in parts)),
+            "footprintArea": round(float(shapely.union_all([p.polygon for p in parts]).area), 2), **figures}
+
+
 def _solid(model: Lod2, lod: str, frame: LocalFrame, epsg: int, offset: int) -> tuple[dict, np.ndarray]:
     """A Solid geometry of `model`'s faces with vertex indices from `offset`, and its vertices (CRS)."""
     faces = model.faces()
@@ -79,12 +93,15 @@ def _encode(geoms: list[dict], coords: np.ndarray) -> tuple[list, list]:
 
 
 def city_json(models: list[Lod2], frame: LocalFrame, epsg: int | None = None, title: str = "aerotraj buildings") -> dict:
-    """The CityJSON 2.0 object of `models` (ENU in `frame`)."""
-    names = [m.name for m in models]
-    require(len(set(names)) == len(names), "models", names, "building names must be unique (they are the CityObject ids)")
+    """The CityJSON 2.0 object of `models` (ENU in `frame`; those with a `parent` its BuildingParts)."""
+    names = [m.name for m in models] + list(dict.fromkeys(m.parent for m in models if m.parent is not None))
+    require(len(set(names)) == len(names), "models", names, "building and part names must be unique (they are the CityObject ids)")
     code = projected_crs(frame, epsg).to_epsg()
     objects, geoms, coords, n = {}, [], [], 0
     for m in models:
+        if m.parent is not None and m.parent not in objects:
+            parts = [p for p in models if p.parent == m.parent]
+            objects[m.parent] = {"type": "Building", "attributes": building_attributes(parts), "children": [p.name for p in parts]}
         geometry = []
         for lod, solid in (("1", lod1(m)), ("2", m)):
             g, v = _solid(solid, lod, frame, code, n)
@@ -93,6 +110,8 @@ def city_json(models: list[Lod2], frame: LocalFrame, epsg: int | None = None, ti
             n += len(v)
         geoms += geometry
         objects[m.name] = {"type": "Building", "attributes": attributes(m), "geometry": geometry}
+        if m.parent is not None:
+            objects[m.name] |= {"type": "BuildingPart", "parents": [m.parent]}
     allc = np.vstack(coords) if coords else np.zeros((0, 3))
     vertices, translate = _encode(geoms, allc)
     meta = {"referenceSystem": f"https://www.opengis.net/def/crs/EPSG/0/{code}", "title": title}

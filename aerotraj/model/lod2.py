@@ -3,7 +3,8 @@
 The solid is what `aerotraj.world.building` builds a `Building` from, with its roof planes free:
 walls standing on `base` along the footprint, the roof the lower envelope of planes
 z = a*x + b*y + c over the footprint (`solid_faces`), the ground surface closing it at `base`.
-A recon building gives the first one (`from_building`: its own roof shape's planes);
+A recon building gives the first one (`from_building`: its own roof shape's planes; a building of
+several parts one per part, `lod2_models`);
 `aerotraj.model.lod2_fit` moves its walls, roof planes and base onto a collected model. Any set of
 planes gives a closed solid, so a fit never opens it.
 
@@ -13,7 +14,7 @@ Distances to surfaces use Open3D's closest-point query on the faces' triangulati
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -36,6 +37,7 @@ class Lod2:
     planes: np.ndarray  # (P,3) roof planes; P > 1 needs a convex footprint without holes
     roof_shape: str  # the OSM roof:shape the planes stand for
     figures: dict = field(default_factory=dict)
+    parent: str | None = None  # a building part's: the name of the building it is part of; None: a building
 
     def __post_init__(self):
         object.__setattr__(self, "planes", np.asarray(self.planes, float).reshape(-1, 3))
@@ -95,8 +97,16 @@ class Lod2:
 
 def from_building(b: Building, figures: dict | None = None) -> Lod2:
     """The LOD2 solid of a `Building` (the same faces as `Building.faces()` and its bottom)."""
-    require(b.parts == (b,), "building", b.name, "a building of several parts has no one LOD2 solid: take each of its parts'")
+    require(b.parts == (b,), "building", b.name, "a building of several parts has no one LOD2 solid: one per part (lod2_models)")
     return Lod2(b.name, b.footprint, b.holes, b.base, b.planes, b.roof_shape, dict(figures or {}))
+
+
+def lod2_models(b, figures: dict | None = None) -> list[Lod2]:
+    """The LOD2 solids of a building: its own; of a building of several parts one per part, named
+    "<building>/<part>", with the building's name as `parent`."""
+    if b.parts == (b,):
+        return [from_building(b, figures)]
+    return [replace(from_building(p, figures), name=f"{b.name}/{p.name}", parent=b.name) for p in b.parts]
 
 
 def surface_distances(points: np.ndarray, faces: list[Face]) -> np.ndarray:
