@@ -96,6 +96,11 @@ def test_demo_without_config_runs_the_defaults(flown, tmp_path):
     r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--no-recon", "--density", "6"])
     assert r.exit_code == 0, r.output
     assert flown[-1][1] == MissionConfig(recon=False, density=6.0)
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--gnss", "rtk"])
+    assert r.exit_code == 0, r.output
+    assert flown[-1][1] == MissionConfig(gnss="rtk")
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--gnss", "dgps"])
+    assert r.exit_code != 0 and "gnss" in r.output and "rtk" in r.output
 
 
 @pytest.mark.parametrize("content, field", [

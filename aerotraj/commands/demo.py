@@ -16,7 +16,7 @@ from aerotraj.defaults import DEFAULT_DENSITY, DEFAULT_DISTANCE, DEFAULT_LIDAR, 
 # demo's option -> the MissionConfig field it sets
 CONFIG_OPTIONS = {"lidar": "lidar", "density": "density", "distance": "distance", "speed": "speed", "profile": "profile",
                   "stride": "frame_stride", "recon": "recon", "recalibrate": "recalibrate", "refine": "refine", "lte": "lte",
-                  "seed": "seed", "workers": "workers", "rerun": "rerun", "copc": "copc"}
+                  "seed": "seed", "workers": "workers", "rerun": "rerun", "copc": "copc", "gnss": "gnss"}
 
 
 @friendly_errors
@@ -40,6 +40,7 @@ def demo(
     rerun: Annotated[str | None, typer.Option("--rerun", help='live view of each building\'s session: "spawn", a viewer URL, '
                                                              'or FILE.rrd (one FILE.<session>.rrd per session)')] = None,
     copc: Annotated[bool, typer.Option("--copc", help="the merged model also as COPC (model.copc.laz) for QGIS, Potree and CesiumJS")] = False,
+    gnss: Annotated[str, typer.Option("--gnss", help="the drone's simulated GNSS receiver: code (single-frequency, metres) or rtk (centimetres, as survey drones carry)")] = "code",
     ctx: typer.Context = None,  # set by typer: which options the command line gave (None when called from Python)
 ):
     """Run a whole AeroTraj mission in simulation: recon, rooftops, plans, streamed collection with
@@ -51,7 +52,7 @@ def demo(
 
     options = dict(lidar=lidar, density=density, distance=distance, speed=speed, profile=profile, stride=stride, recon=recon,
                    recalibrate=recalibrate, refine=refine, lte=lte, seed=seed, workers=workers, rerun=rerun,
-                   copc=copc)
+                   copc=copc, gnss=gnss)
     cfg = demo_config(config, **given(ctx, demo, options))
     the_scene = _load_scene(scene, cfg.seed)
     _check_cloud(cfg, the_scene.frame)
