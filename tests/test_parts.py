@@ -222,11 +222,32 @@ def test_recon_finds_a_tiered_roof_as_its_parts(tmp_path):
     assert [city[i]["type"] for i in city[found.name]["children"]] == ["BuildingPart"] * 2
 
 
+def test_podium_roof_no_frame_saw_behind_the_tower_is_podium_and_seen_ground_a_notch():
+    """Recon (`recon.tiers`): the podium roof and the ground beyond it hidden behind the tower (no
+    point there) are taken in as podium, its outline the truth's within 0.3 m; the same podium with
+    a real notch there, its ground seen, keeps the notch."""
+    from aerotraj.eval.bench_recon import synthetic_cloud
+    from aerotraj.recon.metrics import boundary_scores
+    from aerotraj.recon.pipeline import recon_cloud
+
+    tower = Building("tower", rect(12, 10, 0, 1), 22.0, base=8.0)
+    whole = PartedBuilding("whole", (Building("podium", rect(40, 30), 8.0), tower))
+    notched = PartedBuilding("notched", (Building("podium", [[-20, -15], [20, -15], [20, 15], [5, 15], [5, 6], [-5, 6], [-5, 15], [-20, 15]], 8.0),
+                                         tower))
+    pts = synthetic_cloud([whole], seed=2)
+    behind = (np.abs(pts[:, 0]) < 5) & (pts[:, 1] > 6.3) & (pts[:, 1] < 18)
+    for truth, cloud in ((whole, pts[~behind]), (notched, synthetic_cloud([notched], seed=2))):
+        (found,) = recon_cloud(cloud).buildings
+        assert isinstance(found, PartedBuilding) and len(found.parts) == 2, truth.name
+        s = boundary_scores([found.parts[0].polygon], [truth.parts[0].polygon])
+        assert s["accuracy"] <= 0.3 and s["completeness"] <= 0.3, (truth.name, s)
+
+
 @pytest.mark.slow
 def test_recon_flight_over_the_tower_on_podium():
     """The paper's recon flight over the preset scene (every 10th frame, true poses): two parts, the
-    tower on the podium, heights within 0.2 m; the tower's outline within 0.3 m, the podium's within
-    0.5 m (the strip of podium roof behind the tower is not seen from the flight line)."""
+    tower on the podium, heights within 0.2 m, outlines within 0.3 m (the strip of podium roof that
+    the tower hides from the flight line taken in)."""
     from conftest import recon_flight
 
     from aerotraj.recon.metrics import boundary_scores
@@ -238,7 +259,7 @@ def test_recon_flight_over_the_tower_on_podium():
     res, _ = recon_flight(scene, every=10, config=ReconConfig(position="true"))
     (found,) = res.buildings
     assert isinstance(found, PartedBuilding) and len(found.parts) == 2
-    for p, t, limit in zip(found.parts, truth.parts, (0.5, 0.3)):
+    for p, t in zip(found.parts, truth.parts):
         s = boundary_scores([p.polygon], [t.polygon])
-        assert s["accuracy"] <= limit and s["completeness"] <= limit, (p.name, s)
+        assert s["accuracy"] <= 0.3 and s["completeness"] <= 0.3, (p.name, s)
         assert abs(p.base - t.base) <= 0.2 and abs(p.top - t.top) <= 0.2, p

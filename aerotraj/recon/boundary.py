@@ -87,6 +87,15 @@ class GridTally:
         self.values = np.zeros((len(self.keys), _NCOL))
         np.add.at(self.values, inv, vals)
 
+    def seen(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) how many frames saw the cell under each point (0: never seen)."""
+        self.compact()
+        keys = cell_keys(xy, self.cell)
+        if not len(self.keys):
+            return np.zeros(len(keys))
+        at = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        return np.where(self.keys[at] == keys, self.values[at, SEEN], 0.0)
+
     def add_frame(self, points: np.ndarray, roof: np.ndarray, height: np.ndarray, ground: np.ndarray, rim: np.ndarray | None = None) -> None:
         """One frame's vote: each cell it saw counts once as seen, once as roof if any roof (or rim)
         point; heights from roof points only. A frame without a ground plane (heights NaN) has no

@@ -291,7 +291,7 @@ class ReconPipeline:
             if est.eave < cfg.min_building_height or not stands or drop_around(self.tally, c.polygon, est.eave + offset) < cfg.min_drop_share:
                 continue
             name = f"recon-{len(buildings) + 1}"
-            b = parted_building(name, c, c.height - offset, base, self.tally.cell, cfg)
+            b = parted_building(name, c, c.height - offset, base, self.tally, cfg)
             b = b or building_of(name, c.polygon, est, base, self.tally.cell)
             if b is None:
                 continue

@@ -11,7 +11,12 @@ first, and what is left goes to a lower level.
 
 Parts: a level whose outline borders one lower, flat level along most of its length stands on it
 (a tower on its podium): the lower part's footprint takes it in, and the upper part starts at the
-lower one's roof. Other levels stand on the ground side by side (a tower flush with its podium's
+lower one's roof. Roof of the lower level hidden behind the upper one from every frame (a strip
+of podium roof beyond the tower, seen from a flight line on the other side) leaves a pocket in
+the lower level's outline: a pocket (its convex hull less the cluster) that borders a level
+standing on it, and whose cells most frames never saw (`TierConfig.hidden_share`), is taken in
+as the roof it most likely is, not as ground, which would have been seen. Other levels stand on
+the ground side by side (a tower flush with its podium's
 end on three sides reads as a tall block beside a low one: the same solid). Parts that no longer
 touch once their outlines are regularized make no building of parts (the cluster stays one).
 """
@@ -22,7 +27,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aerotraj.recon.boundary import RoofCluster, regularize
+from aerotraj.recon.boundary import GridTally, RoofCluster, regularize
 from aerotraj.recon.roof import RoofEstimate, estimate_roof
 
 
@@ -31,6 +36,7 @@ class TierConfig:
     step: float = 2.0  # m between neighbouring cells: a wall between two roof levels
     min_area: float = 20.0  # m²: a level smaller than this is not a part
     stand_share: float = 0.5  # of a level's outline on a lower flat level: it stands on it
+    hidden_share: float = 0.5  # of a pocket's cells that no frame saw: roof hidden behind the level standing there
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -122,14 +128,35 @@ def _stands_on(k: int, areas: list, ests: list[RoofEstimate], cell: float, cfg: 
     return j if j is not None and shares[j] >= cfg.stand_share else None
 
 
-def parted_building(name: str, c: RoofCluster, height: np.ndarray, base: float, cell: float, recon):
+def _hidden_pockets(fp, c: RoofCluster, upper: list, tally: GridTally, cfg: TierConfig):
+    """`fp` (a lower level's footprint) with its pockets hidden behind the `upper` levels standing on
+    it taken in (see the module docstring)."""
+    import shapely
+    from shapely.geometry.polygon import orient
+
+    cell = tally.cell
+    fill = []
+    for pocket in shapely.get_parts(fp.convex_hull.difference(c.polygon)):
+        if pocket.area < 4 * cell * cell or not any(pocket.distance(u) <= cell for u in upper):
+            continue
+        x0, y0, x1, y1 = pocket.bounds
+        gx, gy = np.meshgrid(np.arange(x0 + cell / 2, x1, cell), np.arange(y0 + cell / 2, y1, cell))
+        inside = shapely.contains_xy(pocket, gx.ravel(), gy.ravel())
+        centres = np.column_stack([gx.ravel()[inside], gy.ravel()[inside]])
+        if len(centres) and np.mean(tally.seen(centres) == 0) >= cfg.hidden_share:
+            fill.append(pocket)
+    return orient(_largest(shapely.union_all([fp, *fill])), 1.0) if fill else fp  # CCW, as regularize reads it
+
+
+def parted_building(name: str, c: RoofCluster, height: np.ndarray, base: float, tally: GridTally, recon):
     """A tiered cluster as a `PartedBuilding` of its levels (`height`: the cells' heights above the
-    ground at `base`; `recon`: the ReconConfig), or None when it is one level or a level makes no part."""
+    ground at `base`; `tally`: the frames' grid; `recon`: the ReconConfig), or None when it is one
+    level or a level makes no part."""
     import shapely
 
     from aerotraj.world.parts import PartedBuilding, connected_groups
 
-    cfg = recon.tiers
+    cfg, cell = recon.tiers, tally.cell
     own = levels(c, cell, cfg)
     if own is None:
         return None
@@ -152,6 +179,8 @@ def parted_building(name: str, c: RoofCluster, height: np.ndarray, base: float, 
     parts = []
     for k, (fp, est) in enumerate(zip(footprints, ests)):
         fp = _largest(fp)
+        if len(stack[k]) > 1:
+            fp = _hidden_pockets(fp, c, [areas[j] for j in stack[k] - {k}], tally, cfg)
         floor = ests[on[k]].eave if on[k] is not None else 0.0
         if est.eave - floor <= 0 or (part := building_of(f"{name} part {k + 1}", fp, est, base, cell, floor)) is None:
             return None
