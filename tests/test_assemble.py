@@ -68,24 +68,32 @@ def random_frame(rng, n):
     return pts[rng.permutation(n)]
 
 
-@pytest.mark.parametrize("density,voxel", [(7.5, 0.1), (400.0, 0.1), (50.0, 0.2)])
-def test_frames_sessions_and_drop_match_the_dict_reference(density, voxel):
+@pytest.mark.parametrize("density,voxel,spill", [(7.5, 0.1, False), (400.0, 0.1, False), (50.0, 0.2, False), (7.5, 0.1, True)])
+def test_frames_sessions_and_drop_match_the_dict_reference(density, voxel, spill, tmp_path):
+    """In memory and spilled (the points kept in the sensor frame as float32: placed again within
+    float32's rounding), the same points kept."""
     rng = np.random.default_rng(int(density))
-    asm, ref = ModelAssembler(target_density=density, voxel_size=voxel), Reference(density, voxel)
+    asm = ModelAssembler(target_density=density, voxel_size=voxel, spill=tmp_path / "frames.spill" if spill else None)
+    ref = Reference(density, voxel)
+    same = (lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5)) if spill else np.testing.assert_array_equal
     assert asm.cap == ref.cap
     for k in range(14):  # ~40,000 new voxels: the table grows past its first 2^16 slots
         pts, T, sid = random_frame(rng, 4000), random_pose(rng), k % 2
-        assert asm.add(pts, T, session=sid, t=float(k)) == ref.add(pts, T, sid, float(k))
+        assert asm.add(pts, T, session=sid, t=float(k), key=k) == ref.add(pts, T, sid, float(k))
     assert asm.drop_session_after(1, 6.0) > 0
     ref.drop_after(1, 6.0)
     for k in range(14, 18):  # the rebuilt counts of session 1 must cap new frames the same way
         pts, T = random_frame(rng, 4000), random_pose(rng)
-        assert asm.add(pts, T, session=1, t=float(k)) == ref.add(pts, T, 1, float(k))
+        assert asm.add(pts, T, session=1, t=float(k), key=k) == ref.add(pts, T, 1, float(k))
     for sid in (0, 1):
-        np.testing.assert_array_equal(asm.model(sessions=[sid]).xyz, np.array([p for _, p in ref.kept[sid]]))
-    np.testing.assert_array_equal(asm.model().xyz, ref.model())
+        same(asm.model(sessions=[sid]).xyz, np.array([p for _, p in ref.kept[sid]]))
+    same(asm.model().xyz, ref.model())
     assert asm.stats.points_kept == sum(len(v) for v in ref.kept.values())
     assert asm.stats.points_thinned > 0
+    if spill:
+        asm.settle()
+        assert not asm.spilled and not (tmp_path / "frames.spill").exists()
+        same(asm.model().xyz, ref.model())
 
 
 def test_voxel_counts_saturate_at_the_cap_across_calls():
@@ -124,29 +132,77 @@ def test_nonfinite_and_out_of_range_points_are_dropped_and_counted():
     assert far.add(np.array([[1e9, 0, 0], [1, 1, 1]]), np.eye(4)) == 1 and far.stats.points_nonfinite == 1
 
 
-def test_frame_store_round_trips_frames_through_its_spill_file(tmp_path):
-    from aerotraj.model.assemble import FrameStore
-
+def test_spilled_frames_move_to_their_new_poses(tmp_path):
+    """repose: each frame placed at the pose given for its key, as adding it there would place it;
+    a bad new pose leaves its frame out; settle keeps the placed model and removes the file."""
     rng = np.random.default_rng(9)
-    store = FrameStore(tmp_path / "frames.spill")
-    frames = [(k, k // 3, 0.1 * k, rng.uniform(-60, 60, (rng.integers(0, 500), 3)).astype(np.float32)) for k in range(8)]
+    asm = ModelAssembler(target_density=None, spill=tmp_path / "frames.spill")
+    frames = [(k, k // 3, 0.1 * k, rng.uniform(-60, 60, (rng.integers(1, 500), 3)).astype(np.float32)) for k in range(8)]
     for key, session, t, pts in frames:
-        store.add(key, pts, session, t, intensity=np.arange(len(pts), dtype=np.float32) if key % 2 else None)
-    back = list(store.frames())
-    assert len(store) == 8 and (tmp_path / "frames.spill").stat().st_size == 16 * sum(len(f[3]) for f in frames)
-    for (key, session, t, pts), (k2, s2, t2, p2, i2) in zip(frames, back):
-        assert (key, session, t) == (k2, s2, t2)
-        np.testing.assert_array_equal(p2, pts)
-        np.testing.assert_array_equal(i2, np.arange(len(pts)) if key % 2 else np.zeros(len(pts)))
-    # Re-posed at the end, a frame lands exactly where adding it under that pose at once puts it.
-    T = random_pose(rng)
-    direct, later = ModelAssembler(7.5, 0.1), ModelAssembler(7.5, 0.1)
+        asm.add(pts, random_pose(rng), session, t, intensity=np.arange(len(pts), dtype=np.float32) if key % 2 else None, key=key)
+    assert asm.spilled and len(asm.model()) == sum(len(f[3]) for f in frames)  # placed at the poses they came with
+    assert (tmp_path / "frames.spill").stat().st_size == 16 * sum(len(f[3]) for f in frames)
+    new = [random_pose(rng) for _ in frames]
+    new[5] = np.full((4, 4), np.nan)
+    asm.repose(new)
+    asm.settle()
+    assert not (tmp_path / "frames.spill").exists() and asm.stats.frames_bad_pose == 1
+    direct = ModelAssembler(target_density=None)
     for key, session, t, pts in frames:
-        direct.add(pts, T, session, t)
-    for key, session, t, pts, inten in store.frames():
-        later.add(pts, T, session, t, intensity=inten)
-    np.testing.assert_array_equal(direct.model().xyz, later.model().xyz)
+        direct.add(pts, new[key], session, t, intensity=np.arange(len(pts), dtype=np.float32) if key % 2 else None)
+    want, got = direct.model(), asm.model()
+    np.testing.assert_allclose(got.xyz, want.xyz, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(got.gps_time, want.gps_time)
+    np.testing.assert_array_equal(got.session, want.session)
+    np.testing.assert_array_equal(got.intensity, want.intensity)
     with pytest.raises(InputError):
-        store.add(9, np.zeros((2, 3)), intensity=np.zeros(3))
-    store.close()
-    assert not (tmp_path / "frames.spill").exists()
+        asm.add(np.zeros((2, 3)), np.eye(4), intensity=np.zeros(3))
+
+
+def test_thinning_under_the_arrival_poses_keeps_the_model_of_the_final_ones(tmp_path):
+    """The model thinned under the poses the frames came with (drifting by up to 0.3 m and 1.5
+    degrees), then placed at the final ones, against the model assembled from the final poses at
+    the end (the way before): accuracy and completeness against the surfaces within 1 mm."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(3)
+    # A 20 x 12 x 10 m box (four walls and a roof), scanned from a circle around it.
+    def surface(n):
+        u, v = rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+        side = rng.integers(0, 5, n)
+        x = np.where(side == 0, -10.0, np.where(side == 1, 10.0, -10 + 20 * u))
+        y = np.where(side == 2, -6.0, np.where(side == 3, 6.0, np.where(side < 2, -6 + 12 * u, -6 + 12 * v)))
+        z = np.where(side == 4, 10.0, 10 * v)
+        return np.column_stack([x, y, z])
+
+    truth = surface(200_000)
+    final, online = [], []
+    for k in range(30):
+        a = 2 * np.pi * k / 30
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", a + np.pi).as_matrix()
+        T[:3, 3] = [25 * np.cos(a), 25 * np.sin(a), 15.0]
+        final.append(T)
+        drift = np.eye(4)
+        drift[:3, :3] = Rotation.from_euler("z", np.radians(1.5) * k / 29).as_matrix()
+        drift[:3, 3] = [0.3 * k / 29, -0.2 * k / 29, 0.1 * k / 29]
+        online.append(drift @ T)
+    old = ModelAssembler(target_density=400.0, voxel_size=0.05)
+    new = ModelAssembler(target_density=400.0, voxel_size=0.05, spill=tmp_path / "frames.spill")
+    for k, T in enumerate(final):
+        world = surface(20_000) + rng.normal(0, 0.01, (20_000, 3))  # 1 cm range noise
+        pts = ((world - T[:3, 3]) @ T[:3, :3]).astype(np.float32)  # in the sensor frame, as the spill kept them before
+        new.add(pts, online[k], t=0.1 * k, key=k)
+        old.add(pts, T, t=0.1 * k)
+    new.repose(final)
+    new.settle()
+    a, b = old.model().xyz, new.model().xyz
+    assert new.stats.points_thinned > 0
+    def to_box(p):  # distance to the box's faces
+        q = np.abs(p - [0.0, 0.0, 5.0]) - [10.0, 6.0, 5.0]
+        return np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0))
+
+    accuracy = [to_box(m).mean() for m in (a, b)]
+    completeness = [cKDTree(m).query(truth)[0].mean() for m in (a, b)]
+    assert max(accuracy) < 0.01
+    assert abs(accuracy[1] - accuracy[0]) < 1e-3 and abs(completeness[1] - completeness[0]) < 1e-3, (accuracy, completeness)

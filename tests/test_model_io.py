@@ -122,6 +122,20 @@ def test_laz_round_trip_crs_and_millimetre_coordinates(tmp_path):
     assert np.abs(back.intensity - model.intensity).max() < 1e-4
 
 
+@pytest.mark.parametrize("span", [300.0, 5000.0, 600_000.0])
+def test_crs_coordinates_match_the_exact_transform(span):
+    """The fitted polynomial within FIT_TOLERANCE_M of pyproj point by point; a box too large for
+    it (600 km) gets the exact transform."""
+    from aerotraj.model.io import FIT_TOLERANCE_M, crs_coords
+
+    xyz = np.random.default_rng(2).uniform([-span / 2, -span / 2, -10], [span / 2, span / 2, 90], (20_000, 3))
+    exact = DEFAULT_ORIGIN.enu_to_crs(xyz, DEFAULT_ORIGIN.utm_epsg)
+    got = crs_coords(DEFAULT_ORIGIN, xyz, DEFAULT_ORIGIN.utm_epsg)
+    assert np.abs(got - exact).max() < FIT_TOLERANCE_M
+    if span > 100_000:
+        np.testing.assert_array_equal(got, exact)
+
+
 def test_products_get_the_mode_a_plain_open_gives_not_owner_only(tmp_path):
     import os
     import stat

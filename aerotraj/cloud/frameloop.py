@@ -8,12 +8,21 @@ Bad input (non-finite or backward times and seqs, NaN points, a bad mount, GPS o
 skipped and counted (`skipped`, events, log warnings); no NaN reaches the model. A drift check
 that finds an imperfect region drops the session's frames from its onset on and, when
 `recalibrate` is set, returns the return-to-origin command for the drone.
+
+The model is assembled as the frames arrive, on a thread of its own beside the frame path (the
+voxel thinning's kernel and NumPy's transforms release the GIL), each frame in arrival order, so
+the model is the same however fast the thread runs. A backend whose poses move at the end keeps
+each frame's thinned points in a spill file in the session folder; the end gives them their final
+poses (the GPS track's placement correction included) in one pass.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +39,8 @@ from aerotraj.slam.drift import DriftConfig
 from aerotraj.slam.revisit import RevisitConfig
 
 log = logging.getLogger(__name__)
+
+ASSEMBLY_QUEUE = 64  # frames waiting for the model's thread, at most: past that a frame waits (memory, not a result)
 
 
 class PipelineConfig(PositioningConfig):
@@ -70,7 +81,7 @@ class LoopResult:
 
 class FrameLoop:
     def __init__(self, config: PipelineConfig, spill_dir: Path | None = None):
-        from aerotraj.model.assemble import FrameStore, ModelAssembler
+        from aerotraj.model.assemble import ModelAssembler
         from aerotraj.slam.recalibration import OriginAnchor
 
         self.config = config
@@ -81,15 +92,17 @@ class FrameLoop:
         self.poses: list[tuple[float, int, np.ndarray]] = []
         self.anchor = OriginAnchor()
         self.positioning = make_positioning(config.positioning, config, Context(self.frame, self.anchor, self.events))
-        self.assembler = ModelAssembler(target_density=config.density, voxel_size=config.voxel_size)
         if self.positioning.deferred and spill_dir is None:
             raise InputError("spill_dir", None, f"positioning {config.positioning!r} keeps the frames until the end: give the loop a folder")
-        self.store = FrameStore(Path(spill_dir) / "frames.spill") if self.positioning.deferred else None
+        spill = Path(spill_dir) / "frames.spill" if self.positioning.deferred else None
+        self.assembler = ModelAssembler(target_density=config.density, voxel_size=config.voxel_size, spill=spill)
+        self._assembly = ThreadPoolExecutor(1, thread_name_prefix="aerotraj-model")  # one thread: the calls run in order
+        self._assembly_room = threading.Semaphore(ASSEMBLY_QUEUE)
+        self._assembly_error: BaseException | None = None
         self.slam_session = -1
         self.drifted_from: float | None = None  # the model drops this session's frames from here on
         self.detector = None
         self.revisit = None  # the SLAM-side trigger of this session
-        self._dropped_after: dict[int, float] = {}  # stored frames: session -> drift onset
         self._last_check = (None, 0.0)  # the detector's latest report (handled once) and its worst RMSE
         self._last_fix_t = -np.inf
         self._fixes: list[tuple[float, ...]] = []  # each valid GPS fix once: t, east, north, up, std_h, std_v
@@ -204,10 +217,17 @@ class FrameLoop:
     def _keep(self, frame: Frame, pose: np.ndarray, index: int, t: float) -> None:
         near = np.einsum("ij,ij->i", frame.points, frame.points) <= self.config.model_max_range**2
         intensity = None if frame.intensity is None else frame.intensity[near]
-        if self.store is not None:
-            self.store.add(len(self.poses) - 1, frame.points[near], index, t, intensity)
-        else:
-            self.assembler.add(frame.points[near], pose, session=index, t=t, intensity=intensity)
+        self._assemble(self.assembler.add, frame.points[near], pose.copy(), index, t, intensity, len(self.poses) - 1)
+
+    def _assemble(self, call, *args) -> None:
+        """`call(*args)` on the model's thread, after every call queued before it."""
+        self._assembly_room.acquire()
+        self._assembly.submit(call, *args).add_done_callback(self._assembled)
+
+    def _assembled(self, done: Future) -> None:
+        self._assembly_room.release()
+        if done.exception() is not None and self._assembly_error is None:
+            self._assembly_error = done.exception()
 
     def _check_drift(self, frame: Frame, pose: np.ndarray, fixes: list) -> dict:
         from aerotraj.slam.recalibration import drift_onset
@@ -241,10 +261,7 @@ class FrameLoop:
     def _excessive(self, frame: Frame, onset: float, result: dict, reason: str, **event) -> dict:
         """Either trigger: drop the session's frames from `onset` on and call the drone back."""
         self.drifted_from = onset
-        if self.store is not None:
-            self._dropped_after[self.slam_session] = onset
-        else:
-            self.assembler.drop_session_after(self.slam_session, onset)
+        self._assemble(self.assembler.drop_session_after, self.slam_session, onset)
         dropped = sum(1 for ft, s, _ in self.poses if s == self.slam_session and ft > onset)
         self.events.append({"t": frame.t, "event": "excessive_drift", "session": self.slam_session, "onset_t": onset, "rmse": self._last_check[1],
                             "frames_dropped": dropped, **event})
@@ -260,6 +277,11 @@ class FrameLoop:
 
         from aerotraj.model.interior import drop_interior
 
+        t0 = time.monotonic()
+        self._assembly.shutdown(wait=True)
+        if self._assembly_error is not None:
+            raise self._assembly_error
+        t1 = time.monotonic()
         extra, turn = {}, None
         if self.poses or self.positioning.deferred:
             t = np.array([p[0] for p in self.poses])
@@ -271,17 +293,18 @@ class FrameLoop:
                 final = turn.poses(final)
                 extra = {**extra, "placement": turn.to_dict()}
             self.poses = [(float(a), int(b), P) for a, b, P in zip(t, sessions, final)]
-        if self.store is not None:
-            for key, session, t, points, intensity in self.store.frames():
-                if t > self._dropped_after.get(session, np.inf):
-                    continue
-                self.assembler.add(points, self.poses[key][2], session=session, t=t, intensity=intensity)
-            self.store.close()
+        t2 = time.monotonic()
+        if self.assembler.spilled:
+            self.assembler.repose([p for _, _, p in self.poses])
+            self.assembler.settle()
             turn = None  # placed by the turned poses already
         model = self.assembler.model()
         if turn is not None and len(model):
             model = replace(model, xyz=turn.points(model.xyz))
         model, interior = drop_interior(model, self.config.interior)
+        # Wall clock, for the report (no decision reads it): the model's thread catching up, the
+        # final poses (refinement, placement), the model placed at them.
+        extra["loop_s"] = {"assembly_wait": round(t1 - t0, 2), "poses": round(t2 - t1, 2), "model": round(time.monotonic() - t2, 2)}
         return LoopResult(model, self.poses, {**self.positioning.summary(), **extra, "interior_points_dropped": interior})
 
     def _placement(self, t: np.ndarray, poses: np.ndarray):

@@ -4,7 +4,8 @@
 positioning backend, drift detection against GPS, recalibration command, model assembly); `finish`
 writes the model (LAZ with the mission's CRS, PLY), the SLAM trajectory and the drift history to
 the session folder, and says how long after the last frame the model was on disk (`model_ready_s`,
-and what took it: `finish_s`; wall clock, figures for the report that no decision reads).
+and what took it: `finish_s`, the frame loop's end and each file; wall clock, figures for the
+report that no decision reads).
 
 `ReconCloudPipeline` (reconnaissance): decode -> place by GPS position and AHRS attitude -> rooftop
 extraction -> buildings GeoJSON.
@@ -109,12 +110,17 @@ class ReconstructionPipeline:
             self.view.finish_pipeline(model)
         summary = {"points": len(model), "events": loop.events, "sessions": loop.slam_session + 1, "skipped": loop.skipped,
                    "odometry": {}, **result.extra}
+        times = {"frame_loop": t1 - t0, **summary.pop("loop_s", {})}  # the loop's: its model thread, the final poses, the model at them
         if self.config.write_model and len(model):
+            tf = time.monotonic()
             summary["model_laz"] = str(write_laz(self.dir / "model.laz", model, self.frame, epsg=self.config.epsg))
+            times["laz"] = time.monotonic() - tf
             summary["model_ply"] = str(write_ply(self.dir / "model.ply", model))
+            times["ply"] = time.monotonic() - tf - times["laz"]
         np.save(self.dir / "model_xyz.npy", model.xyz)
         t2 = time.monotonic()
-        summary["finish_s"] = {"frame_loop": round(t1 - t0, 2), "model_files": round(t2 - t1, 2)}  # the loop's: refinement, heading, assembly
+        times["model_files"] = t2 - t1
+        summary["finish_s"] = {k: round(v, 2) for k, v in times.items()}
         if self._last_frame_done is not None:
             summary["model_ready_s"] = round(t2 - self._last_frame_done, 2)
         traj = np.array([[t, s, *p[:3, :].ravel()] for t, s, p in result.poses]) if result.poses else np.zeros((0, 14))

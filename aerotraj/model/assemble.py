@@ -20,7 +20,9 @@ incremental).
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -170,10 +172,18 @@ def _transform(pts: np.ndarray, T: np.ndarray) -> np.ndarray:
 class ModelAssembler:
     """Add posed frames as they arrive; `model()` gives the merged, thinned model.
 
-    target_density None keeps every finite point (voxel_size is then unused).
+    target_density None keeps every finite point (voxel_size is then unused). With `spill` (a file
+    path) the poses may still move (a refinement, a smoothed pose graph): each frame's kept points
+    stay in that file in the sensor frame, `repose` gives the frames new poses and `settle` places
+    them once the poses are final. The thinning chose the points under the poses the frames came
+    with: the end moves each frame rigidly by centimetres to decimetres, so what a frame kept still
+    covers its surfaces at the target density, and which points are kept depends on the frames as
+    they arrived, never on when the end's poses came. Without a spill the kept points are held in
+    the world frame in memory. Calls may come from two threads (the frame loop assembles beside
+    its frame path): a lock serialises them.
     """
 
-    def __init__(self, target_density: float | None = None, voxel_size: float = 0.05):
+    def __init__(self, target_density: float | None = None, voxel_size: float = 0.05, spill=None):
         require(voxel_size > 0 and math.isfinite(voxel_size), "voxel_size", voxel_size, "must be a positive number of metres")
         require(target_density is None or (target_density > 0 and math.isfinite(target_density)), "target_density", target_density, "must be positive points/m² or None")
         self.voxel_size = float(voxel_size)
@@ -183,17 +193,29 @@ class ModelAssembler:
         self.stats = AssemblyStats()
         self._sessions: dict[int, _Session] = {}
         self._any_intensity = False
+        self._spill = None if spill is None else _Spill(spill)
+        self._lock = threading.Lock()
 
-    def add(self, points, pose, session: int = 0, t: float = 0.0, intensity=None) -> int:
-        """Add one frame: points (N, 3) in the sensor frame, pose 4x4 world <- sensor. Returns points kept."""
+    @property
+    def spilled(self) -> bool:
+        """Frames wait in the spill file for their final poses (`settle` not yet called)."""
+        return self._spill is not None
+
+    def add(self, points, pose, session: int = 0, t: float = 0.0, intensity=None, key: int = 0) -> int:
+        """Add one frame: points (N, 3) in the sensor frame, pose 4x4 world <- sensor; `key` names
+        it for `repose` (spill only). Returns points kept."""
         require(0 <= int(session) < 65536, "session", session, "must be in [0, 65535]")
+        with self._lock:
+            return self._add(points, pose, int(session), float(t), intensity, int(key))
+
+    def _add(self, points, pose, session: int, t: float, intensity, key: int) -> int:
         self.stats.frames += 1
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         T = np.asarray(pose, dtype=np.float64)
         if len(pts) == 0:
             self.stats.frames_empty += 1
             return 0
-        if T.shape != (4, 4) or not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+        if not _rigid(T):
             self.stats.frames_bad_pose += 1
             self.stats.points_in += len(pts)
             return 0
@@ -214,19 +236,26 @@ class ModelAssembler:
             if not np.isfinite(inten.sum()):
                 ok = np.isfinite(inten) if ok is None else ok & np.isfinite(inten)
             self._any_intensity = True
+        spill = self._spill is not None
         if ok is not None:  # np.compress: several times faster than a boolean index on (N, 3)
             world = np.compress(ok, world, axis=0)
             inten = None if inten is None else inten[ok]
-        s = self._sessions.setdefault(int(session), _Session())
+            pts = np.compress(ok, pts, axis=0) if spill else pts
+        s = self._sessions.setdefault(session, _Session())
         if self.cap is not None and len(world):
             keep = self._thin(world, s)
             self.stats.points_thinned += len(keep) - int(np.count_nonzero(keep))
             world = np.compress(keep, world, axis=0)
             inten = None if inten is None else inten[keep]
+            pts = np.compress(keep, pts, axis=0) if spill else pts
         if len(world):
-            s.xyz.append(world)
-            s.t.append(np.full(len(world), float(t)))
-            s.intensity.append(inten if inten is not None else np.zeros(len(world), np.float32))
+            inten = inten if inten is not None else np.zeros(len(world), np.float32)
+            if spill:
+                self._spill.add(key, session, t, T, pts, inten)
+            else:
+                s.xyz.append(world)
+                s.t.append(np.full(len(world), t))
+                s.intensity.append(inten)
         self.stats.points_kept += len(world)
         return len(world)
 
@@ -244,80 +273,164 @@ class ModelAssembler:
 
     def drop_session_after(self, session: int, t: float) -> int:
         """Remove a session's points from frames later than t (e.g. after its last good segment)."""
-        s = self._sessions.get(int(session))
-        if s is None or not s.xyz:
-            return 0
-        xyz, ts, it = np.concatenate(s.xyz), np.concatenate(s.t), np.concatenate(s.intensity)
-        keep = ts <= t
-        self._sessions[int(session)] = fresh = _Session([xyz[keep]], [ts[keep]], [it[keep]])
-        if self.cap is not None and keep.any():
-            self._thin(xyz[keep], fresh)  # rebuild the counts; all fit (they were kept before)
-        dropped = int((~keep).sum())
-        self.stats.points_kept -= dropped
-        return dropped
+        with self._lock:
+            s = self._sessions.get(int(session))
+            if s is None:
+                return 0
+            if self._spill is not None:
+                dropped = self._spill.drop_after(int(session), t)
+                xyz = self._spill.place(self._spill.of(int(session)))[0]
+            else:
+                if not s.xyz:
+                    return 0
+                xyz, ts, it = np.concatenate(s.xyz), np.concatenate(s.t), np.concatenate(s.intensity)
+                keep = ts <= t
+                xyz, s.xyz, s.t, s.intensity = xyz[keep], [xyz[keep]], [ts[keep]], [it[keep]]
+                dropped = int((~keep).sum())
+            s.voxels = None
+            if self.cap is not None and len(xyz):
+                self._thin(xyz, s)  # rebuild the counts; all fit (they were kept before)
+            self.stats.points_kept -= dropped
+            return dropped
+
+    def repose(self, poses) -> None:
+        """Spilled frames to new poses: `poses[key]` (4x4 world <- sensor) for the frame added with
+        `key`; a frame whose new pose is not rigid and finite is left out (`frames_bad_pose`)."""
+        require(self._spill is not None, "repose", "no spill", "only frames kept in a spill file can move")
+        with self._lock:
+            self.stats.frames_bad_pose += (bad := self._spill.repose(poses))[0]
+            self.stats.points_kept -= bad[1]
+
+    def settle(self) -> None:
+        """The poses are final: the spilled frames placed at them, held in memory from now on (as
+        without a spill), and the spill file removed."""
+        with self._lock:
+            if self._spill is None:
+                return
+            for sid, s in self._sessions.items():
+                xyz, t, inten, _ = self._spill.place(self._spill.of(sid))
+                s.xyz, s.t, s.intensity = ([xyz], [t], [inten]) if len(xyz) else ([], [], [])
+            self._spill.close()
+            self._spill = None
 
     @property
     def sessions(self) -> list[int]:
         return sorted(self._sessions)
 
     def model(self, sessions=None, thin_across_sessions: bool = True) -> PointModel:
-        """The merged model (earlier sessions first); the per-voxel cap is applied across sessions too."""
-        ids = [i for i in (self.sessions if sessions is None else sessions) if i in self._sessions and self._sessions[i].xyz]
-        if not ids:
-            return PointModel(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.uint16), np.zeros(0, np.float32) if self._any_intensity else None)
-        xyz = np.concatenate([a for i in ids for a in self._sessions[i].xyz])
-        t = np.concatenate([a for i in ids for a in self._sessions[i].t])
-        inten = np.concatenate([a for i in ids for a in self._sessions[i].intensity])
-        sid = np.concatenate([np.full(sum(len(a) for a in self._sessions[i].xyz), i, np.uint16) for i in ids])
+        """The merged model (earlier sessions first); the per-voxel cap is applied across sessions
+        too. Spilled frames are placed at their current poses."""
+        with self._lock:
+            ids = [i for i in (self.sessions if sessions is None else sessions) if i in self._sessions]
+            if self._spill is not None:
+                frames = self._spill.of(*ids)
+                ids = sorted({self._spill.session[f] for f in frames})
+                xyz, t, inten, sid = self._spill.place(frames)
+            else:
+                ids = [i for i in ids if self._sessions[i].xyz]
+                parts = [self._sessions[i] for i in ids]
+                xyz = _join([a for s in parts for a in s.xyz], (0, 3), np.float64)
+                t = _join([a for s in parts for a in s.t], (0,), np.float64)
+                inten = _join([a for s in parts for a in s.intensity], (0,), np.float32)
+                sid = _join([np.full(sum(len(a) for a in s.xyz), i, np.uint16) for i, s in zip(ids, parts)], (0,), np.uint16)
         if self.cap is not None and len(ids) > 1 and thin_across_sessions:
-            keep = self._thin(xyz, None)
-            xyz, t, inten, sid = xyz[keep], t[keep], inten[keep], sid[keep]
+            keep = first_come(xyz, self.voxel_size, self.cap)
+            xyz, t, inten, sid = np.compress(keep, xyz, axis=0), t[keep], inten[keep], sid[keep]
         return PointModel(xyz, t, sid, inten if self._any_intensity else None)
 
 
-class FrameStore:
-    """Frames kept in their sensor frame until their final poses are known.
+def _join(arrays: list, empty: tuple, dtype) -> np.ndarray:
+    """The arrays end to end: the one itself when there is one (no copy), an empty one for none."""
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays) if arrays else np.zeros(empty, dtype)
 
-    Fused positioning (aerotraj.slam.posegraph) smooths the whole trajectory: a loop closure at
-    the origin moves every pose of its session, so the model is assembled at the end from the
-    smoothed poses. Adding points under the pose at arrival and moving them later would need the
-    points per frame anyway (a voxel-thinned model has no per-frame structure left), so the frames
-    themselves are kept, in a spill file of float32 (16 bytes a point with intensity), not in
-    memory: a 20-minute flight at 10 Hz is gigabytes of points.
-    """
+
+def _rigid(T: np.ndarray) -> bool:
+    return T.shape == (4, 4) and bool(np.isfinite(T).all()) and np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+@numba.njit(cache=True, nogil=True)
+def _place(data, starts, counts, M, xyz, intensity):
+    """Spilled frames (from `starts[f]` in `data`: `counts[f]` float32 points, then as many
+    intensities) through their poses `M[f]` (3x4), one after the other into `xyz` and `intensity`."""
+    o = 0
+    for f in range(len(starts)):
+        a, n = starts[f], counts[f]
+        for i in range(n):
+            x, y, z = np.float64(data[a + 3 * i]), np.float64(data[a + 3 * i + 1]), np.float64(data[a + 3 * i + 2])
+            for r in range(3):
+                xyz[o + i, r] = M[f, r, 0] * x + M[f, r, 1] * y + M[f, r, 2] * z + M[f, r, 3]
+            intensity[o + i] = data[a + 3 * n + i]
+        o += n
+
+
+class _Spill:
+    """The kept points of each frame in the sensor frame, in a file of float32 (its points, then
+    their intensities: 16 bytes a point), with the frame's key, session, time and current pose: a
+    long flight's points wait on disk, not in memory."""
 
     def __init__(self, path):
-        from pathlib import Path
-
         self.path = Path(path)
         self._file = open(self.path, "wb")
-        self._index: list[tuple[int, int, float, int, int]] = []  # key, session, t, offset (bytes), points
-        self._offset = 0
+        self._end = 0  # float32 values written
+        self.key: list[int] = []
+        self.session: list[int] = []
+        self.t: list[float] = []
+        self.start: list[int] = []  # in float32 values
+        self.n: list[int] = []
+        self.poses: list[np.ndarray] = []
+        self.live: list[bool] = []  # False: dropped (drift) or its new pose was bad
 
-    def __len__(self) -> int:
-        return len(self._index)
+    def add(self, key: int, session: int, t: float, pose: np.ndarray, pts: np.ndarray, inten: np.ndarray) -> None:
+        self._file.write(np.ascontiguousarray(pts, np.float32).tobytes())
+        self._file.write(np.ascontiguousarray(inten, np.float32).tobytes())
+        self.key.append(key)
+        self.session.append(session)
+        self.t.append(t)
+        self.start.append(self._end)
+        self.n.append(len(pts))
+        self.poses.append(pose.copy())
+        self.live.append(True)
+        self._end += 4 * len(pts)
 
-    def add(self, key: int, points, session: int = 0, t: float = 0.0, intensity=None) -> None:
-        pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
-        inten = np.zeros(len(pts), np.float32) if intensity is None else np.ascontiguousarray(intensity, dtype=np.float32).reshape(-1)
-        require(len(inten) == len(pts), "intensity", inten.shape, f"need one value per point ({len(pts)})")
-        self._file.write(pts.tobytes())
-        self._file.write(inten.tobytes())
-        self._index.append((int(key), int(session), float(t), self._offset, len(pts)))
-        self._offset += 16 * len(pts)
+    def of(self, *sessions: int) -> np.ndarray:
+        """Indices of the live frames of `sessions`, sessions in order, each in arrival order."""
+        sid, live = np.array(self.session, int), np.array(self.live, bool)
+        picks = np.flatnonzero(live & np.isin(sid, sessions))
+        return picks[np.argsort(sid[picks], kind="stable")]
 
-    def frames(self):
-        """(key, session, t, points (n, 3) float32, intensity (n,) float32) in the order added."""
+    def drop_after(self, session: int, t: float) -> int:
+        """Frames of `session` later than t leave; their point count."""
+        gone = [f for f in self.of(session) if self.t[f] > t]
+        for f in gone:
+            self.live[f] = False
+        return sum(self.n[f] for f in gone)
+
+    def repose(self, poses) -> tuple[int, int]:
+        """Each live frame to `poses[key]`; (frames, points) left out for a bad pose."""
+        frames = points = 0
+        for f in np.flatnonzero(self.live):
+            T = np.asarray(poses[self.key[f]], dtype=np.float64)
+            if _rigid(T):
+                self.poses[f] = T.copy()
+            else:
+                self.live[f] = False
+                frames, points = frames + 1, points + self.n[f]
+        return frames, points
+
+    def place(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The frames' points at their current poses: xyz, time, intensity, session."""
         self._file.flush()
-        if not self._offset:
-            return
-        data = np.memmap(self.path, dtype=np.float32, mode="r", shape=(self._offset // 4,))
-        for key, session, t, offset, n in self._index:
-            a = offset // 4
-            yield key, session, t, np.array(data[a : a + 3 * n]).reshape(n, 3), np.array(data[a + 3 * n : a + 4 * n])
-        del data
+        counts = np.array(self.n, np.int64)[frames] if len(frames) else np.zeros(0, np.int64)
+        xyz, inten = np.empty((int(counts.sum()), 3)), np.empty(int(counts.sum()), np.float32)
+        if len(xyz):
+            data = np.memmap(self.path, dtype=np.float32, mode="r", shape=(self._end,))
+            M = np.ascontiguousarray(np.array(self.poses)[frames, :3, :])
+            _place(data, np.array(self.start, np.int64)[frames], counts, M, xyz, inten)
+            del data
+        t = np.repeat(np.array(self.t, np.float64)[frames], counts) if len(frames) else np.zeros(0)
+        sid = np.repeat(np.array(self.session, np.uint16)[frames], counts) if len(frames) else np.zeros(0, np.uint16)
+        return xyz, t, inten, sid
 
-    def close(self, remove: bool = True) -> None:
+    def close(self) -> None:
         self._file.close()
-        if remove:
-            self.path.unlink(missing_ok=True)
+        self.path.unlink(missing_ok=True)

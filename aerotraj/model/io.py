@@ -4,7 +4,9 @@ LAZ: LAS 1.4, point format 6 (7 with colour), 1 mm scales, coordinates in a proj
 mission's UTM zone from aerotraj.geo.LocalFrame, or a given EPSG) stored as a WKT VLR; heights are
 WGS84 ellipsoidal. Extra dimension `session_id` (uint16); gps_time holds mission seconds; intensity
 in [0, 1] maps to the full uint16 range. The mission's ENU origin goes into an "aerotraj" VLR so
-`read_laz` can return ENU again.
+`read_laz` can return ENU again. The chunks are compressed on every core (lazrs' parallel
+backend), and the CRS coordinates come from a quadratic polynomial fitted to the exact transform
+over the model's box (`crs_coords`): pyproj's call per point was most of a large model's writing.
 
 PLY: written by hand (a header plus one NumPy structured array, binary little endian) because
 Open3D's writer cannot carry gps_time / session attributes; Open3D reads the files (tested).
@@ -31,6 +33,8 @@ _UMASK = os.umask(0o022)  # read once, at import (setting it is process-wide: no
 os.umask(_UMASK)
 _PLY_TYPES = {"f8": "double", "f4": "float", "u2": "ushort", "u1": "uchar", "i4": "int"}
 _PLY_DTYPES = {v: k for k, v in _PLY_TYPES.items()} | {"float64": "f8", "float32": "f4", "uint16": "u2", "uint8": "u1", "int32": "i4"}
+FIT_TOLERANCE_M = 1e-4  # crs_coords' polynomial is used where it is this close to the exact transform (a tenth of the files' 1 mm)
+_FIT_CHUNK = 1 << 20  # points per polynomial evaluation (its terms are 10 columns of float64)
 
 
 def _atomic(path, write) -> Path:
@@ -78,6 +82,45 @@ def projected_crs(frame: LocalFrame, epsg: int | None = None):
     return crs
 
 
+def _column_bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each column's minimum and maximum of an (N, 3) array: a column at a time is several times
+    faster than NumPy's reduction over axis 0."""
+    cols = [a[:, i] for i in range(a.shape[1])]
+    return np.array([c.min() for c in cols]), np.array([c.max() for c in cols])
+
+
+def _terms(enu: np.ndarray, centre: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The quadratic's 10 terms, (10, N): a row per term (a product with few columns on the right
+    is BLAS's slow case)."""
+    x, y, z = ((enu - centre) / scale).T
+    return np.stack([np.ones(len(x)), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z])
+
+
+def crs_coords(frame: LocalFrame, enu: np.ndarray, epsg: int) -> np.ndarray:
+    """ENU (N, 3) -> EPSG `epsg` as `frame.enu_to_crs` gives it, through a quadratic polynomial
+    least-squares fitted to the exact transform at 5 x 5 x 5 nodes over the points' box. The map is
+    smooth at the scale of a site (third-order terms ~ d³/R²): the fit is checked at the nodes and
+    the centres of their cells, and a box where it is further than half FIT_TOLERANCE_M from the
+    exact transform there (one kilometres across) gets the exact transform point by point."""
+    enu = np.asarray(enu, np.float64).reshape(-1, 3)
+    lo, hi = _column_bounds(enu)
+    centre, scale = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1.0)
+    axes = [np.linspace(-1, 1, 5) * scale[i] + centre[i] for i in range(3)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    mids = np.stack(np.meshgrid(*[(a[1:] + a[:-1]) / 2 for a in axes], indexing="ij"), axis=-1).reshape(-1, 3)
+    exact = frame.enu_to_crs(nodes, epsg)
+    base = exact.mean(axis=0)
+    coef = np.linalg.lstsq(_terms(nodes, centre, scale).T, exact - base, rcond=None)[0].T  # (3, 10)
+    check = np.concatenate([nodes, mids])
+    if np.abs((coef @ _terms(check, centre, scale)).T + base - frame.enu_to_crs(check, epsg)).max() > FIT_TOLERANCE_M / 2:  # a margin: the worst point lies between them
+        return frame.enu_to_crs(enu, epsg)
+    out = np.empty_like(enu)
+    for a in range(0, len(enu), _FIT_CHUNK):
+        out[a : a + _FIT_CHUNK] = (coef @ _terms(enu[a : a + _FIT_CHUNK], centre, scale)).T
+    out += base
+    return out
+
+
 def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False):
     """The laspy.LasData of the model (ENU in `frame`) in EPSG `epsg` (default: the origin's UTM zone),
     as model.laz holds it (the COPC writer takes the same records)."""
@@ -85,15 +128,15 @@ def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, colo
 
     _check_model(model)
     crs = projected_crs(frame, epsg)
-    coords = frame.enu_to_crs(model.xyz, crs.to_epsg())
+    coords = crs_coords(frame, model.xyz, crs.to_epsg())
     header = laspy.LasHeader(point_format=7 if color_by_height else 6, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
-    header.offsets = np.floor(coords.min(axis=0))
+    header.offsets = np.floor(_column_bounds(coords)[0])
     header.add_extra_dim(laspy.ExtraBytesParams(name="session_id", type=np.uint16, description="SLAM session"))
     header.add_crs(crs)
     origin = json.dumps({"lat0": frame.lat0, "lon0": frame.lon0, "alt0": frame.alt0}).encode()
     header.vlrs.append(laspy.VLR(user_id=_ORIGIN_VLR[0], record_id=_ORIGIN_VLR[1], description="ENU origin", record_data=origin))
-    las = laspy.LasData(header)
+    las = laspy.LasData(header, points=laspy.ScaleAwarePointRecord.zeros(len(model), header=header))  # sized once, not grown per field
     las.x, las.y, las.z = coords[:, 0], coords[:, 1], coords[:, 2]
     las.gps_time = model.gps_time
     las.session_id = model.session.astype(np.uint16)
@@ -110,7 +153,7 @@ def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = Non
     import laspy
 
     las = las_data(model, frame, epsg, color_by_height)
-    return _atomic(path, lambda tmp: las.write(tmp, laz_backend=laspy.LazBackend.Lazrs))
+    return _atomic(path, lambda tmp: las.write(tmp, laz_backend=laspy.LazBackend.LazrsParallel))
 
 
 def read_laz(path, frame: LocalFrame | None = None) -> tuple[PointModel, LocalFrame, object]:
@@ -178,7 +221,7 @@ def write_ply(path, model: PointModel, color_by_height: bool = False) -> Path:
     def write(tmp):
         with open(tmp, "wb") as f:
             f.write(head.encode("ascii"))
-            f.write(data.tobytes())
+            data.tofile(f)
 
     return _atomic(path, write)
 

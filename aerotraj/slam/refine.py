@@ -1,7 +1,7 @@
 """Session refinement: a keyframe pose graph with scan-to-submap loop edges.
 
-`refine_keyframes` builds and solves it when the session ends (`online` off, the default); with
-`online` aerotraj.slam.refine_online builds the same graph from these pieces during the flight.
+With `online` (the default) aerotraj.slam.refine_online builds it from these pieces during the
+flight; without, `refine_keyframes` builds and solves it when the session ends.
 
 Why: the odometry (aerotraj.slam.odometry) is a filter. An error made at a corner, or over a flat
 roof where the scan does not fix the horizontal position, stays in the map and in every later
@@ -66,7 +66,7 @@ class RefineConfig(BaseModel):
     odometry_sigma_rotation: float = Field(0.002, gt=0, description="rad")
     cauchy_k: float = Field(1.0, gt=0, description="Cauchy kernel width on loop edges, in sigmas")
     iterations: int = Field(3, ge=1, description="loop registrations and optimisations, each from the poses the last one found (online: registrations per keyframe, at most)")
-    online: bool = Field(False, description="build the pose graph during the flight, a pass per keyframe in a worker process (aerotraj.slam.refine_online), so that the session's end only does what is left; off (the default until its memory per session and the full-size figures are measured): all of it at the end")
+    online: bool = Field(True, description="build the pose graph during the flight, a pass per keyframe in a worker process (aerotraj.slam.refine_online), so that the session's end only does what is left; off: all of it at the end")
     reregister_shift: float = Field(0.03, gt=0, description="online: a keyframe is registered again once it moved relative to a target by more than this (m, RMS over its points) since the pose that registration started from")
 
 

@@ -2,7 +2,7 @@
 
 The refinement (aerotraj.slam.refine) registers each keyframe against the submaps of earlier ones
 that saw the same walls and solves a keyframe pose graph; every frame then follows its keyframes'
-correction. With `refine.online` (off by default for now) the graph is built during the flight: each keyframe
+correction. With `refine.online` (the default) the graph is built during the flight: each keyframe
 is handed to a worker process as it enters the odometry's map (aerotraj.slam.refine_online), a
 session's end is queued when the next one starts, and `finish` waits for what is queued and does
 what is left; otherwise all of it runs in `finish`. Drift detection runs on the online poses, as
