@@ -234,8 +234,16 @@ def test_returns_behind_the_glass_leave_the_model_and_the_facade_stays(tower, tm
     drop = interior_mask(world, cfg)
     deep = (np.abs(world[:, :2]).max(axis=1) < 10.0 - 1.0) & (world[:, 2] < b.top - 1.0)  # over 1 m behind the facade
     assert deep.sum() > 100 and drop[deep].all()
-    assert not interior_mask(tower.truth_points(0.5), cfg).any()
+    truth = tower.truth_points(0.5)
+    assert not interior_mask(truth, cfg).any()
     assert not interior_mask(world, cfg.model_copy(update={"enabled": False})).any()
+    # A model turned about a pad 40 m off by 1.2 deg (a take-off heading error): the footprint is
+    # fitted to its walls first, so the far wall (0.9-1.2 m off) keeps its points.
+    c, s_ = math.cos(math.radians(1.2)), math.sin(math.radians(1.2))
+    turn = lambda p: np.column_stack([c * p[:, 0] - s_ * (p[:, 1] + 40), s_ * p[:, 0] + c * (p[:, 1] + 40) - 40, p[:, 2]])  # noqa: E731
+    assert not interior_mask(turn(truth), cfg).any() and interior_mask(turn(truth), cfg.model_copy(update={"fit": False})).any()
+    turned = interior_mask(turn(world), cfg)
+    assert turned[deep].mean() > 0.95 and np.mean(turned != drop) < 0.02  # one wall in view: along it the fit is free
     # The hook: the frame loop's model at the end, in the pipeline's config (on by default).
     loop = FrameLoop(PipelineConfig(positioning="gps", interior={"solids": solids_of(b)}), tmp_path)
     loop.assembler.add(world, np.eye(4))

@@ -6,7 +6,12 @@ hit). Both lie behind the facade as seen from the sensor, inside the building's 
 envelope the model is of has no surface. The cloud knows each building as planning did (footprint,
 base and eave height, from recon or as the user gave them; never the truth) and drops the model's
 points deeper inside that solid than `margin_m` plus the footprint's error: inside the footprint
-by that much and below the eaves by that much. The eave is the lowest point of every roof shape,
+by that much and below the eaves by that much. The model and the footprints need not sit in the
+same place: the take-off heading's error turns the whole model about the pad (decimetres at tens
+of metres), and a recon'd footprint carries the recon flight's. So the footprints are first fitted
+to the model's walls (2D ICP of the points in the walls' height band onto the footprint outlines:
+a rotation about the vertical and a shift, trimmed to the points nearest the outlines, so the
+interior's returns do not pull), and the model is cut in the fitted frame. The eave is the lowest point of every roof shape,
 so a pitched roof's surface is never cut. A part raised on another (a tower on a podium) bounds
 its solid below by its base too; a building's lowest parts do not (below the ground under an
 opaque building nothing is seen either, only ghosts).
@@ -51,7 +56,10 @@ class InteriorConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     enabled: bool = Field(True, description="drop model points deeper than the margin inside a known building's solid")
     margin_m: float = Field(0.5, ge=0, description="how much deeper than the footprint's error a point must lie to be dropped (m)")
-    footprint_error_m: float = Field(0.3, ge=0, description="how far the known footprint and eave may be off (m): recon's rooftop boundary budget")
+    footprint_error_m: float = Field(0.3, ge=0, description="how far the known footprint and eave may be off after the fit (m): recon's rooftop boundary budget")
+    fit: bool = Field(True, description="fit the footprints to the model's walls before cutting (the model's georeferencing error)")
+    fit_gate_m: float = Field(2.0, gt=0, description="wall points at most this far from an outline take part in the fit's first round (m)")
+    fit_points: int = Field(5000, ge=100, description="wall points the fit uses at most (every k-th)")
     solids: list[Solid] = Field(default_factory=list, description="the session's buildings (the mission sets these; none: nothing is dropped)")
 
 
@@ -68,26 +76,79 @@ def with_solids(settings: dict, building) -> dict:
     return {**settings, "interior": {**settings.get("interior", {}), "solids": solids_of(building)}}
 
 
+def fit_footprints(xyz: np.ndarray, config: InteriorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(R (2, 2), t (2,)) that take the model's horizontal coordinates onto the solids' outlines:
+    trimmed point-to-outline ICP of the wall band's points (above each base, below each eave by
+    half a metre: no ground, no roof), the gate halving each round down to `margin_m`. Identity
+    when there are too few wall points or they fix no rotation (a single straight wall)."""
+    import shapely
+    from shapely.geometry import Polygon
+
+    from aerotraj.slam.drift import umeyama_alignment
+
+    R, t = np.eye(2), np.zeros(2)
+    rings = [np.asarray(r, float) for s in config.solids for r in (s.footprint, *s.holes)]
+    a = np.concatenate(rings)
+    ab = np.concatenate([np.roll(r, -1, axis=0) for r in rings]) - a  # the outlines' edges: a -> a + ab
+    band = []
+    for s in config.solids:
+        idx = np.flatnonzero((xyz[:, 2] > s.base + 0.5) & (xyz[:, 2] < s.eave - 0.5))
+        idx = idx[:: max(1, len(idx) // (4 * config.fit_points))]  # evenly thinned before the polygon test
+        band.append(idx[shapely.contains_xy(Polygon(s.footprint, s.holes).buffer(config.fit_gate_m), xyz[idx, 0], xyz[idx, 1])])
+    band = np.unique(np.concatenate(band))
+    p = xyz[band[:: max(1, len(band) // config.fit_points)], :2]
+    gate = config.fit_gate_m
+    for _ in range(12):
+        q = p @ R.T + t
+        on = _nearest_on_edges(q, a, ab)
+        use = np.linalg.norm(q - on, axis=1) < gate
+        if use.sum() < 100:
+            break
+        try:
+            R_new, t_new, _ = umeyama_alignment(p[use].T, on[use].T)
+        except InputError:
+            break
+        done = np.abs(R_new - R).max() < 1e-5 and np.abs(t_new - t).max() < 1e-4
+        R, t, gate = R_new, t_new, max(config.margin_m, gate / 2)
+        if done:
+            break
+    return R, t
+
+
+def _nearest_on_edges(q: np.ndarray, a: np.ndarray, ab: np.ndarray) -> np.ndarray:
+    """The nearest point to each of q (n, 2) on the edges a -> a + ab (s, 2)."""
+    u = np.clip(((q[:, None, :] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    on = a + u[..., None] * ab  # (n, s, 2)
+    return on[np.arange(len(q)), ((on - q[:, None, :]) ** 2).sum(-1).argmin(axis=1)]
+
+
 def interior_mask(xyz: np.ndarray, config: InteriorConfig) -> np.ndarray:
-    """True for the points (N, 3) deeper than margin + error inside any of the config's solids."""
+    """True for the points (N, 3) deeper than margin + error inside any of the config's solids
+    (in the footprints' frame, after `fit_footprints` when `config.fit`)."""
     import shapely
     from shapely.geometry import Polygon
 
     xyz = np.asarray(xyz, float).reshape(-1, 3)
     inside = np.zeros(len(xyz), bool)
-    if not config.enabled or not len(xyz):
+    if not config.enabled or not len(xyz) or not config.solids:
         return inside
+    R, t = fit_footprints(xyz, config) if config.fit else (np.eye(2), np.zeros(2))
     depth = config.margin_m + config.footprint_error_m
     for k, s in enumerate(config.solids):
-        core = Polygon(s.footprint, s.holes).buffer(-depth)
-        if not core.is_valid:
+        solid = Polygon(s.footprint, s.holes)
+        if not solid.is_valid:
             raise InputError(f"interior.solids[{k}].footprint", s.footprint[:4], "must be a simple polygon")
+        core = solid.buffer(-depth)
         if core.is_empty:
             continue  # thinner than twice the depth: no point of it is surely inside
-        low = s.base + depth if s.raised else -np.inf
-        cand = ~inside & (xyz[:, 2] < s.eave - depth) & (xyz[:, 2] > low)
-        idx = np.flatnonzero(cand)
-        inside[idx[shapely.contains_xy(core, xyz[idx, 0], xyz[idx, 1])]] = True
+        z = xyz[:, 2]
+        idx = np.flatnonzero((z < s.eave - depth) & (z > (s.base + depth if s.raised else -np.inf)) & ~inside)
+        x, y = xyz[idx, 0], xyz[idx, 1]  # in the footprints' frame (element-wise: faster than a BLAS (n, 2) x (2, 2))
+        x, y = R[0, 0] * x + R[0, 1] * y + t[0], R[1, 0] * x + R[1, 1] * y + t[1]
+        x0, y0, x1, y1 = core.bounds
+        box = (x > x0) & (x < x1) & (y > y0) & (y < y1)
+        idx, x, y = idx[box], x[box], y[box]
+        inside[idx[shapely.contains_xy(core, x, y)]] = True
     return inside
 
 
