@@ -197,7 +197,7 @@ def test_recon_finds_a_tiered_roof_as_its_parts(tmp_path):
     """A stitched cloud seen from above (recon_cloud): the tower on its podium, turned off the recon
     grid, is found as two parts, the tower standing on the podium; a tall block beside a low gabled
     house as two parts side by side; each part's height within 0.2 m and outline within 0.3 m."""
-    from aerotraj.eval.bench_recon import synthetic_cloud
+    from aerotraj.eval.bench_recon import match, synthetic_cloud
     from aerotraj.model.cityjson import write_cityjson
     from aerotraj.model.lod2 import lod2_models
     from aerotraj.recon.metrics import boundary_scores
@@ -213,6 +213,7 @@ def test_recon_finds_a_tiered_roof_as_its_parts(tmp_path):
             s = boundary_scores([p.polygon], [t.polygon])
             assert s["accuracy"] <= 0.3 and s["completeness"] <= 0.3, (truth.name, p.name, s)
             assert abs(p.base - base) <= 0.2 and abs(p.top - t.top) <= 0.2 and p.roof_shape == t.roof_shape, (truth.name, p)
+        assert all(m["accuracy"] <= 0.3 for m in match([found], [truth])), truth.name  # the bench's matching: each part to its own
     path = write_geojson(res, tmp_path / "buildings.geojson", DEFAULT_ORIGIN)
     (back,), _ = read_buildings(path, DEFAULT_ORIGIN)
     assert isinstance(back, PartedBuilding) and [p.top for p in back.parts] == pytest.approx([p.top for p in found.parts], abs=1e-6)

@@ -65,14 +65,15 @@ def example_trees():
 
 
 def match(found, truth) -> list[dict]:
-    """Per true building: the found building overlapping it most, with boundary and eave scores;
-    buildings of parts (a tiered roof) are matched part by part."""
+    """Per true building: the found building overlapping it most (intersection over union: a
+    podium's footprint takes in the tower standing on it, which the tower's own matches better),
+    with boundary and eave scores; buildings of parts (a tiered roof) are matched part by part."""
     from aerotraj.recon.metrics import boundary_scores
 
     found, truth = ([p for b in bs for p in b.parts] for bs in (found, truth))
     out = []
     for t in truth:
-        best = max(found, key=lambda f: f.polygon.intersection(t.polygon).area, default=None)
+        best = max(found, key=lambda f: f.polygon.intersection(t.polygon).area / f.polygon.union(t.polygon).area, default=None)
         if best is None or best.polygon.intersection(t.polygon).area <= 0:
             out.append({"name": t.name, "found": False})
             continue
