@@ -65,7 +65,7 @@ class InteriorConfig(BaseModel):
 
 def solids_of(building) -> list[dict]:
     """The Solid fields of a planning building (aerotraj.world Building, or PartedBuilding: one per part)."""
-    parts = tuple(getattr(building, "parts", None) or (building,))
+    parts = building.parts
     ground = min(p.base for p in parts)
     return [{"footprint": np.asarray(p.footprint, float).tolist(), "holes": [np.asarray(h, float).tolist() for h in p.holes],
              "base": float(p.base), "eave": float(p.eave), "raised": bool(p.base > ground)} for p in parts]
