@@ -34,6 +34,17 @@ def test_thresholds_follow_the_gps_error_model():
         DriftConfig(false_alarm_rate=0.0)
 
 
+def test_a_receiver_better_than_the_odometry_stops_the_thresholds_at_its_floor():
+    rtk = GpsErrorModel(bias=0.01, noise=0.008, tau=60.0, bias_v=0.015, noise_v=0.012)
+    raw = DriftConfig(gps=rtk, odometry_rho_m=0.0, odometry_kappa_m=0.0, **SHORT)
+    assert raw.rho_m < 0.1 and raw.kappa_m < 0.1  # the GPS model alone: centimetres
+    floored = DriftConfig(gps=rtk, **SHORT)
+    assert (floored.rho_m, floored.kappa_m) == (floored.odometry_rho_m, floored.odometry_kappa_m)
+    assert DriftConfig(**SHORT).rho_m > DriftConfig().odometry_rho_m  # a code receiver's are its own
+    # Scaled to the std_h an RTK receiver reports, too.
+    assert DriftConfig(**SHORT).thresholds(0.0128) == (floored.odometry_rho_m, floored.odometry_kappa_m)
+
+
 def test_detector_scales_the_model_to_the_reported_std():
     config = DriftConfig(**SHORT)
     flight = synthetic_flight(0, gps_bias_m=(3.0, 6.0), gps_white_m=(0.6, 1.0))  # fixes report twice the model's std_h
