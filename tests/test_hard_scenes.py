@@ -14,7 +14,7 @@ from aerotraj.sim.glass import GlassConfig
 from aerotraj.sim.kinematics import GRAVITY, KinematicsConfig, simulate_motion
 from aerotraj.sim.multipath import MultipathConfig, sky_errors
 from aerotraj.sim.raycast import Raycaster
-from aerotraj.sim.wind import WindConfig, deviation, turbulence
+from aerotraj.sim.wind import WindConfig, deviation, height_profile, turbulence
 from aerotraj.world.building import Building
 from aerotraj.world.facades import MULLION_DEPTH, interior_mesh
 from aerotraj.world.mesh import FACADE_DETAIL, GLASS, INTERIOR, TERRAIN, WALL, SceneMesh
@@ -136,6 +136,12 @@ def test_wind_pushes_the_drone_off_its_track_and_the_controller_brings_it_back()
     lean = math.degrees(math.atan2(-np.mean(up[:, 0]), np.mean(up[:, 2])))
     assert abs(lean - math.degrees(math.atan(0.38 * 11.0 / GRAVITY))) < 3.0
     np.testing.assert_array_equal(calm.position, simulate_motion(_line_plan(), KinematicsConfig(), np.random.default_rng(1)).position)
+    # From the pad (the ground 0.5 m under the track's start): none on the pad, all of it at 20 m.
+    assert height_profile(WindConfig(), [0.0, 2.0, 20.0]).round(2).tolist() == [0.0, 0.62, 1.0]
+    up_plan = FlightPlan(waypoints=[[0, 0, 0.5], [0, 0, 20.5], [150, 0, 20.5]], speed=1.0)
+    calm, windy = (simulate_motion(up_plan, KinematicsConfig(wind=WindConfig(speed=s)), np.random.default_rng(1), rest_z=0.5) for s in (0.0, 11.0))
+    rest = calm.t < 0.5  # what the take-off AHRS averages (aerotraj.sim.sensors.simulate_take_off)
+    assert np.abs(windy.position[rest] - calm.position[rest]).max() < 1e-3 and np.allclose(windy.rotation[rest], calm.rotation[rest], atol=1e-3)
 
 
 def _wall(height: float) -> SceneMesh:

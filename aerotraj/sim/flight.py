@@ -192,10 +192,10 @@ def fly(scene, plan: FlightPlan, spec: LidarSpec, seed: int = 0, config: SimConf
     """Simulate `plan` through `scene` (a world Scene, or a bare SceneMesh around DEFAULT_ORIGIN)."""
     config = config or SimConfig()
     if isinstance(scene, SceneMesh):
-        mesh, frame = scene, DEFAULT_ORIGIN
+        mesh, frame, rest_z = scene, DEFAULT_ORIGIN, None
     else:
-        mesh, frame = scene.mesh(), scene.frame
-    motion = simulate_motion(plan, config.kinematics, _rng(seed, _MOTION), config.imu.rate_hz, config.duration)
+        mesh, frame, rest_z = scene.mesh(), scene.frame, pad_height(scene, *plan.waypoints[0, :2])
+    motion = simulate_motion(plan, config.kinematics, _rng(seed, _MOTION), config.imu.rate_hz, config.duration, rest_z)
     sky = None
     if config.gps.multipath.enabled:  # the walls' effect on the fixes, from the scene's geometry
         from aerotraj.sim.multipath import sky_errors

@@ -36,7 +36,7 @@ from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from aerotraj.plan.flightplan import FlightPlan
-from aerotraj.sim.wind import WindConfig, deviation, wind_velocity
+from aerotraj.sim.wind import WindConfig, deviation, height_profile, wind_velocity
 
 GRAVITY = 9.80665
 
@@ -174,7 +174,11 @@ def _arc_length_profile(plan: FlightPlan, cfg: KinematicsConfig, rate: float):
     return t, s, cum, leg, stops
 
 
-def simulate_motion(plan: FlightPlan, cfg: KinematicsConfig, rng: np.random.Generator, rate: float = 200.0, duration: float | None = None) -> Motion:
+def simulate_motion(plan: FlightPlan, cfg: KinematicsConfig, rng: np.random.Generator, rate: float = 200.0, duration: float | None = None,
+                    rest_z: float | None = None) -> Motion:
+    """The flown motion of `plan`. `rest_z`: the track's height where the drone would stand on the
+    ground under its start (the wind's height profile starts there; None: the wind at full
+    strength everywhere)."""
     t, s, cum, leg, stops = _arc_length_profile(plan, cfg, rate)
     dt = 1.0 / rate
     raw = np.stack([np.interp(s, cum, plan.waypoints[:, c]) for c in range(3)], axis=1)
@@ -193,6 +197,8 @@ def simulate_motion(plan: FlightPlan, cfg: KinematicsConfig, rng: np.random.Gene
     drag = np.zeros(3)
     if cfg.wind.active:  # drawn after the gusts, so a flight without wind is as it was
         wind = wind_velocity(cfg.wind, len(t), dt, rng)
+        if rest_z is not None:  # by height above the ground: none on the pad
+            wind *= height_profile(cfg.wind, pos[:, 2] - rest_z)[:, None]
         off = deviation(cfg.wind, wind, dt)
         pos = pos + off
         drag = cfg.wind.drag * (wind - np.gradient(off, dt, axis=0))  # the wind's drag on the drone

@@ -9,6 +9,11 @@ position controller that pulls it back with a lag (off by default: `speed` 0).
   logarithmic profile, z0 = 0.15 ft), correlation time L / speed (frozen turbulence carried past a
   drone that holds its position by the mean wind). `gust_sigma` / `gust_length` override the
   horizontal scales.
+* Height: the wind (mean and gusts) at the drone's height above the ground (where it stands on
+  its landing gear, when the simulation knows the ground) follows the standard's logarithmic
+  profile (z0 = 0.15 ft), `speed` at `height`, so none acts on the pad:
+  resting on its landing gear the drone is not pushed, and its AHRS takes roll and pitch from an
+  accelerometer at rest (aerotraj.sim.sensors.simulate_take_off), not from one shaken by gusts.
 * The drone: linear rotor drag, the wind's acceleration drag * (wind - deviation velocity), with
   `drag` (1/s) such that a survey drone of the DJI Matrice 300 class holds its rated 15 m/s wind at
   a 30 deg tilt (g tan 30 / 15); rotor drag is linear in airspeed (Faessler, Franchi and
@@ -69,6 +74,14 @@ def wind_velocity(cfg: WindConfig, n: int, dt: float, rng: np.random.Generator) 
     airspeed = max(cfg.speed, 1.0)
     gusts = np.column_stack([ar1(rng, n, dt, 1.0, length[i] / airspeed) * sigma[i] for i in range(3)])
     return mean + gusts
+
+
+def height_profile(cfg: WindConfig, above_ground: np.ndarray) -> np.ndarray:
+    """The wind's share of `speed` at each height (m) above where the drone stands on the ground:
+    the logarithmic profile, 1 at `height`, 0 within the roughness length."""
+    z0 = 0.15 * FT
+    h = np.maximum(np.asarray(above_ground, float), z0)
+    return np.log(h / z0) / math.log(max(cfg.height, 2 * z0) / z0)
 
 
 def deviation(cfg: WindConfig, wind: np.ndarray, dt: float) -> np.ndarray:
