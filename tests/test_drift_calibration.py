@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from aerotraj.errors import InputError
-from aerotraj.eval.bench_drift import Fault, OnlineRun, alarms, statistics, synthetic_flight
+from aerotraj.eval.bench_drift import Fault, OdometryError, OnlineRun, alarms, odometry_drift_pct, receiver_gps, statistics, synthetic_flight
+from aerotraj.sim.sensors import GpsConfig
 from aerotraj.slam.drift import DriftConfig, DriftDetector
 from aerotraj.slam.drift_threshold import GpsErrorModel, Schedule, calibrated_thresholds
 
@@ -47,7 +48,7 @@ def test_a_receiver_better_than_the_odometry_stops_the_thresholds_at_its_floor()
 
 def test_detector_scales_the_model_to_the_reported_std():
     config = DriftConfig(**SHORT)
-    flight = synthetic_flight(0, gps_bias_m=(3.0, 6.0), gps_white_m=(0.6, 1.0))  # fixes report twice the model's std_h
+    flight = synthetic_flight(0, gps=GpsConfig(bias_h=3.0, bias_v=6.0, noise_h=0.6, noise_v=1.0))  # fixes report twice the model's std_h
     run = OnlineRun(flight, config)
     run.until(60.0)
     assert run.detector.rho_m == pytest.approx(2 * config.rho_m, rel=1e-6)
@@ -79,3 +80,21 @@ def test_a_03_m_s_fault_is_detected_within_30_s():
         checks = OnlineRun(synthetic_flight(seed, fault), config).until(start + 30.0)
         fired = [c.t for c in checks if c.excessive]
         assert fired and start <= fired[0] <= start + 30.0, f"seed {seed}: first alarm {fired[:1]}, fault from {start}"
+
+
+def test_the_odometry_error_model_drifts_as_the_odometry_bench_measures():
+    assert 0.045 <= odometry_drift_pct(seeds=100) <= 0.065  # aerotraj bench slam: 0.054 % of the distance flown
+    assert odometry_drift_pct(OdometryError(walk_m=0.0, yaw_walk_rad=0.0, corner_step_m=0.0)) == 0.0
+
+
+def test_an_rtk_flight_with_the_odometry_error_alarms_under_the_gps_model_alone_not_under_the_floors():
+    """The odometry's own drift passes the centimetre thresholds an RTK receiver's model gives."""
+    one_lap = dict(heights=(10.0,), gps=receiver_gps("rtk"))
+    config = DriftConfig(flight_duration_s=float(synthetic_flight(0, **one_lap).slam_t[-1]))
+    raw = config.model_copy(update=dict(odometry_rho_m=0.0, odometry_kappa_m=0.0))
+    true_shape = [statistics(OnlineRun(synthetic_flight(seed, odometry=None, **one_lap), config).until(np.inf)) for seed in range(2)]
+    own_error = [statistics(OnlineRun(synthetic_flight(seed, **one_lap), config).until(np.inf)) for seed in range(2)]
+    std_h = synthetic_flight(0, **one_lap).fixes[0].std_h
+    assert not any(alarms(s, *raw.thresholds(std_h)).any() for s in true_shape)
+    assert all(alarms(s, *raw.thresholds(std_h)).any() for s in own_error)
+    assert not any(alarms(s, *config.thresholds(std_h)).any() for s in own_error)
