@@ -136,7 +136,7 @@ def test_quick_tables_say_what_they_leave_out():
     assert "Note: --quick does not run this table" in density and "**Verdict:** not run in this mode (see the note)" in density
     assert "| 1 points/m² | — (0.180) | — (0.240) | — (31 % of 7.5's) | — (—) | not run in --quick |" in density
     assert md.count(f"first {HEAD_S:g} s of the flight only") == 3 and "10 m pass along the wall" in md  # the baselines and ours on their piece
-    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True, True, False, True]
+    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True, True, False, True, True]
 
 
 def test_a_run_without_recalibration_is_the_recalibrating_run_only_when_nothing_drifted():

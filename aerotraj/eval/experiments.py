@@ -45,7 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from aerotraj.defaults import DEFAULT_STRIDE
 from aerotraj.eval.verdicts import (CEILING, DESKEWED, FAST, HEAD_ROW, HEAD_S, INSTANT, NO_DESKEW, NO_RECAL_ROW, RAW, UNREFINED_ROW, fmt,
                                     verdict_baselines, verdict_buildings, verdict_compression, verdict_density, verdict_distance,
-                                    verdict_hard, verdict_orientation, verdict_planner, verdict_recalibration, verdict_shapes, verdict_speed,
+                                    verdict_hard, verdict_orientation, verdict_planner, verdict_recalibration, verdict_receivers, verdict_shapes, verdict_speed,
                                     verdict_sweeps)
 from aerotraj.errors import InputError
 from aerotraj.eval.runs import SEEN_RADIUS, run_replay, run_mission, run_sweep
@@ -55,7 +55,7 @@ OSM_SHAPES = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped", "tower-on-
 # Where SLAM struggles (issue 19): (row name, building preset, flight conditions of aerotraj.sim.conditions)
 HARD = (("glass-tower", "glass-tower", ()), ("warehouse", "warehouse", ()), ("small-rect, windy", "small-rect", ("windy",)),
         ("tall-rect, gps-multipath", "tall-rect", ("gps-multipath",)))
-OPT_IN = ("shapes", "hard")  # tables a run has only when --only names them
+OPT_IN = ("shapes", "hard", "receivers")  # tables a run has only when --only names them
 FULL_STRIDE = DEFAULT_STRIDE  # stream every 4th frame (10 Hz -> 2.5 Hz), as the demo does
 QUICK_STRIDE = 10  # 1 m between streamed frames at 1 m/s (2 m at 2 m/s): still registers; every 12th does not
 NOT_DESKEWED = {"odometry": {"deskew": False}}  # the cloud setting of the rows without deskewing
@@ -124,7 +124,7 @@ def _paper_buildings() -> dict[str, dict]:
 
 
 TABLE_NAMES = ("buildings", "recalibration", "baselines", "planner", "compression", "speed", "sweeps", "density", "distance", "orientation", "shapes",
-               "hard")
+               "hard", "receivers")
 
 
 # long: one block per table of the paper, in its order, so each reads beside the paper's
@@ -215,6 +215,11 @@ def plan_tables(quick: bool) -> list[Table]:
     tables.append(Table("shapes", "Pitched roofs on L, T, U and courtyard footprints, and a tower on a podium", "issue 23 (no paper table; opt-in: --only shapes)",
                         (FLIGHT, ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL), [Row(b, mission(b)) for b in OSM_SHAPES], verdict_shapes))
     tables.append(_hard_table(mission, paper["small-rect"]))
+    tables.append(Table("receivers", "Georeferencing with each GNSS receiver: code (metres) and RTK (centimetres)",
+                        "issue 19 (no paper table; opt-in: --only receivers)", (ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL),
+                        [Row(f"{b} {g}", mission(b, **({"gnss": g} if g != "code" else {}))) for b in buildings for g in ("code", "rtk")],
+                        verdict_receivers, "the take-off state from the drone's own sensors; at the end the cloud refines the "
+                                           "session's placement from the GPS track (aerotraj.slam.placement)"))
     return tables
 
 

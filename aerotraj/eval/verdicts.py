@@ -50,6 +50,16 @@ def verdict_shapes(res: dict[str, dict]) -> str:
             + (f"; short of it: {misses}" if misses else ""))
 
 
+def verdict_receivers(res: dict[str, dict]) -> str:
+    rtk = {k.rsplit(" ", 1)[0]: v for k, v in res.items() if k.endswith(" rtk") and v.get("accuracy_m") is not None}
+    if not rtk:
+        return "not run yet"
+    goal = [k for k, v in rtk.items() if v["accuracy_m"] <= 0.06 and (v.get("shape_accuracy_m") or 1.0) <= 0.04]
+    misses = ", ".join(f"{k} {qa(v)}" for k, v in rtk.items() if k not in goal)
+    return (f"with RTK {len(goal)} of {len(rtk)} buildings meet issue 19's goal (georeferenced accuracy ≤ 0.06 m, shape ≤ 0.04 m)"
+            + (f"; short of it: {misses}" if misses else ""))
+
+
 QA = ("accuracy_m", "completeness_m")
 SHAPE = ("shape_accuracy_m", "shape_completeness_m")
 
