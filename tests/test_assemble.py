@@ -78,10 +78,12 @@ def test_frames_sessions_and_drop_match_the_dict_reference(density, voxel, spill
     same = (lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5)) if spill else np.testing.assert_array_equal
     assert asm.cap == ref.cap
     for k in range(14):  # ~40,000 new voxels: the table grows past its first 2^16 slots
-        pts, T, sid = random_frame(rng, 4000), random_pose(rng), k % 2
+        pts, T, sid = random_frame(rng, 4000), random_pose(rng), k // 7
         assert asm.add(pts, T, session=sid, t=float(k), key=k) == ref.add(pts, T, sid, float(k))
-    assert asm.drop_session_after(1, 6.0) > 0
-    ref.drop_after(1, 6.0)
+    with pytest.raises(InputError, match="in order"):
+        asm.add(pts, T, session=0, t=20.0)
+    assert asm.drop_session_after(1, 10.0) > 0
+    ref.drop_after(1, 10.0)
     for k in range(14, 18):  # the rebuilt counts of session 1 must cap new frames the same way
         pts, T = random_frame(rng, 4000), random_pose(rng)
         assert asm.add(pts, T, session=1, t=float(k), key=k) == ref.add(pts, T, 1, float(k))

@@ -19,6 +19,7 @@ incremental).
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 from dataclasses import dataclass, field
@@ -65,6 +66,7 @@ class _Session:
     xyz: list = field(default_factory=list)
     t: list = field(default_factory=list)
     intensity: list = field(default_factory=list)
+    across: list = field(default_factory=list)  # per chunk: its points that fit under the cap across sessions too
     voxels: _VoxelCounts | None = None
 
 
@@ -194,6 +196,7 @@ class ModelAssembler:
         self._sessions: dict[int, _Session] = {}
         self._any_intensity = False
         self._spill = None if spill is None else _Spill(spill)
+        self._across: _VoxelCounts | None = None  # every session's kept points, sessions in order: the cap across sessions
         self._lock = threading.Lock()
 
     @property
@@ -203,8 +206,12 @@ class ModelAssembler:
 
     def add(self, points, pose, session: int = 0, t: float = 0.0, intensity=None, key: int = 0) -> int:
         """Add one frame: points (N, 3) in the sensor frame, pose 4x4 world <- sensor; `key` names
-        it for `repose` (spill only). Returns points kept."""
+        it for `repose` (spill only). Returns points kept. Sessions come in order (a frame of an
+        earlier session than one already added is refused): the cap across sessions is counted as
+        the frames come, earlier sessions first."""
         require(0 <= int(session) < 65536, "session", session, "must be in [0, 65535]")
+        last = max(self._sessions, default=0)
+        require(int(session) >= last, "session", session, f"sessions come in order: session {last} has frames already")
         with self._lock:
             return self._add(points, pose, int(session), float(t), intensity, int(key))
 
@@ -250,12 +257,14 @@ class ModelAssembler:
             pts = np.compress(keep, pts, axis=0) if spill else pts
         if len(world):
             inten = inten if inten is not None else np.zeros(len(world), np.float32)
+            across = self._thin_across(world, session)
             if spill:
-                self._spill.add(key, session, t, T, pts, inten)
+                self._spill.add(key, session, t, T, pts, inten, across)
             else:
                 s.xyz.append(world)
                 s.t.append(np.full(len(world), t))
                 s.intensity.append(inten)
+                s.across.append(across)
         self.stats.points_kept += len(world)
         return len(world)
 
@@ -263,13 +272,21 @@ class ModelAssembler:
         """Add an aerotraj Frame under `pose` (world <- sensor)."""
         return self.add(frame.points, pose, session, frame.t, frame.intensity)
 
-    def _thin(self, world: np.ndarray, s: _Session | None) -> np.ndarray:
-        """Keep-mask of `world` under the cap, counted into session `s` (None: fresh counts)."""
-        if s is None:
-            return first_come(world, self.voxel_size, self.cap)
+    def _thin(self, world: np.ndarray, s: _Session) -> np.ndarray:
+        """Keep-mask of `world` under the cap, counted into session `s`."""
         if s.voxels is None:
             s.voxels = _VoxelCounts(self.cap)
         return s.voxels.admit(world, self.voxel_size)
+
+    def _thin_across(self, world: np.ndarray, session: int) -> np.ndarray:
+        """Keep-mask of session `session`'s kept points `world` under the cap across sessions. The
+        first session's own counts are those until a later session comes: then they are copied."""
+        first = min(self._sessions)
+        if self.cap is None or session == first:
+            return np.ones(len(world), bool)
+        if self._across is None:
+            self._across = copy.deepcopy(self._sessions[first].voxels) or _VoxelCounts(self.cap)
+        return self._across.admit(world, self.voxel_size)
 
     def drop_session_after(self, session: int, t: float) -> int:
         """Remove a session's points from frames later than t (e.g. after its last good segment)."""
@@ -290,8 +307,22 @@ class ModelAssembler:
             s.voxels = None
             if self.cap is not None and len(xyz):
                 self._thin(xyz, s)  # rebuild the counts; all fit (they were kept before)
+            self._recount_across()
             self.stats.points_kept -= dropped
             return dropped
+
+    def _recount_across(self) -> None:
+        """The cap across sessions counted again over what is left, sessions in order."""
+        self._across = None
+        for sid in self.sessions:
+            s = self._sessions[sid]
+            if self._spill is not None:
+                frames = self._spill.of(sid)
+                if len(frames):
+                    self._spill.set_across(frames, self._thin_across(self._spill.place(frames)[0], sid))
+            elif s.xyz:
+                s.xyz, s.t, s.intensity = [np.concatenate(s.xyz)], [np.concatenate(s.t)], [np.concatenate(s.intensity)]
+                s.across = [self._thin_across(s.xyz[0], sid)]
 
     def repose(self, poses) -> None:
         """Spilled frames to new poses: `poses[key]` (4x4 world <- sensor) for the frame added with
@@ -308,8 +339,10 @@ class ModelAssembler:
             if self._spill is None:
                 return
             for sid, s in self._sessions.items():
-                xyz, t, inten, _ = self._spill.place(self._spill.of(sid))
+                frames = self._spill.of(sid)
+                xyz, t, inten, _ = self._spill.place(frames)
                 s.xyz, s.t, s.intensity = ([xyz], [t], [inten]) if len(xyz) else ([], [], [])
+                s.across = [self._spill.across_of(frames)] if len(xyz) else []
             self._spill.close()
             self._spill = None
 
@@ -319,13 +352,15 @@ class ModelAssembler:
 
     def model(self, sessions=None, thin_across_sessions: bool = True) -> PointModel:
         """The merged model (earlier sessions first); the per-voxel cap is applied across sessions
-        too. Spilled frames are placed at their current poses."""
+        too, as it was counted when the frames came (every session, in order). Spilled frames are
+        placed at their current poses."""
         with self._lock:
             ids = [i for i in (self.sessions if sessions is None else sessions) if i in self._sessions]
             if self._spill is not None:
                 frames = self._spill.of(*ids)
                 ids = sorted({self._spill.session[f] for f in frames})
                 xyz, t, inten, sid = self._spill.place(frames)
+                across = self._spill.across_of(frames)
             else:
                 ids = [i for i in ids if self._sessions[i].xyz]
                 parts = [self._sessions[i] for i in ids]
@@ -333,9 +368,9 @@ class ModelAssembler:
                 t = _join([a for s in parts for a in s.t], (0,), np.float64)
                 inten = _join([a for s in parts for a in s.intensity], (0,), np.float32)
                 sid = _join([np.full(sum(len(a) for a in s.xyz), i, np.uint16) for i, s in zip(ids, parts)], (0,), np.uint16)
+                across = _join([a for s in parts for a in s.across], (0,), bool)
         if self.cap is not None and len(ids) > 1 and thin_across_sessions:
-            keep = first_come(xyz, self.voxel_size, self.cap)
-            xyz, t, inten, sid = np.compress(keep, xyz, axis=0), t[keep], inten[keep], sid[keep]
+            xyz, t, inten, sid = np.compress(across, xyz, axis=0), t[across], inten[across], sid[across]
         return PointModel(xyz, t, sid, inten if self._any_intensity else None)
 
 
@@ -379,8 +414,9 @@ class _Spill:
         self.n: list[int] = []
         self.poses: list[np.ndarray] = []
         self.live: list[bool] = []  # False: dropped (drift) or its new pose was bad
+        self.across: list[np.ndarray] = []  # per frame: its points under the cap across sessions
 
-    def add(self, key: int, session: int, t: float, pose: np.ndarray, pts: np.ndarray, inten: np.ndarray) -> None:
+    def add(self, key: int, session: int, t: float, pose: np.ndarray, pts: np.ndarray, inten: np.ndarray, across: np.ndarray) -> None:
         self._file.write(np.ascontiguousarray(pts, np.float32).tobytes())
         self._file.write(np.ascontiguousarray(inten, np.float32).tobytes())
         self.key.append(key)
@@ -390,7 +426,15 @@ class _Spill:
         self.n.append(len(pts))
         self.poses.append(pose.copy())
         self.live.append(True)
+        self.across.append(across)
         self._end += 4 * len(pts)
+
+    def across_of(self, frames: np.ndarray) -> np.ndarray:
+        return np.concatenate([self.across[f] for f in frames]) if len(frames) else np.zeros(0, bool)
+
+    def set_across(self, frames: np.ndarray, across: np.ndarray) -> None:
+        for f, a in zip(frames, np.split(across, np.cumsum([self.n[f] for f in frames])[:-1])):
+            self.across[f] = a
 
     def of(self, *sessions: int) -> np.ndarray:
         """Indices of the live frames of `sessions`, sessions in order, each in arrival order."""
