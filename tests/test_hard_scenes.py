@@ -248,6 +248,9 @@ def test_returns_behind_the_glass_leave_the_model_and_the_facade_stays(tower, tm
     c, s_ = math.cos(math.radians(1.2)), math.sin(math.radians(1.2))
     turn = lambda p: np.column_stack([c * p[:, 0] - s_ * (p[:, 1] + 40), s_ * p[:, 0] + c * (p[:, 1] + 40) - 40, p[:, 2]])  # noqa: E731
     assert not interior_mask(turn(truth), cfg).any() and interior_mask(turn(truth), cfg.model_copy(update={"fit": False})).any()
+    # Tipped 1 deg about the pad's east axis (a take-off tilt): the roof's far edge lies 0.87 m low.
+    tip = lambda p: p - np.outer(p[:, 1] + 40, [0, 0, math.tan(math.radians(1.0))])  # noqa: E731
+    assert not interior_mask(tip(truth), cfg).any() and interior_mask(tip(truth), cfg.model_copy(update={"fit": False})).any()
     turned = interior_mask(turn(world), cfg)
     assert turned[deep].mean() > 0.95 and np.mean(turned != drop) < 0.02  # one wall in view: along it the fit is free
     # The hook: the frame loop's model at the end, in the pipeline's config (on by default).

@@ -11,7 +11,9 @@ same place: the take-off heading's error turns the whole model about the pad (de
 of metres), and a recon'd footprint carries the recon flight's. So the footprints are first fitted
 to the model's walls (2D ICP of the points in the walls' height band onto the footprint outlines:
 a rotation about the vertical and a shift, trimmed to the points nearest the outlines, so the
-interior's returns do not pull), and the model is cut in the fitted frame. The eave is the lowest point of every roof shape,
+interior's returns do not pull), and the model is cut in the fitted frame. A take-off tilt of a
+few tenths of a degree puts a long building's roof decimetres below its eave at the far end, so
+the vertical cut follows a plane fitted to the model's own roof where that lies below the eave. The eave is the lowest point of every roof shape,
 so a pitched roof's surface is never cut. A part raised on another (a tower on a podium) bounds
 its solid below by its base too; a building's lowest parts do not (below the ground under an
 opaque building nothing is seen either, only ghosts).
@@ -142,14 +144,47 @@ def interior_mask(xyz: np.ndarray, config: InteriorConfig) -> np.ndarray:
         if core.is_empty:
             continue  # thinner than twice the depth: no point of it is surely inside
         z = xyz[:, 2]
-        idx = np.flatnonzero((z < s.eave - depth) & (z > (s.base + depth if s.raised else -np.inf)) & ~inside)
+        reach = _MAX_ROOF_DROP_M if config.fit else 0.0  # how far below the eave a tilted model's roof may lie
+        idx = np.flatnonzero((z < s.eave - depth + reach) & (z > (s.base + depth if s.raised else -np.inf)) & ~inside)
         x, y = xyz[idx, 0], xyz[idx, 1]  # in the footprints' frame (element-wise: faster than a BLAS (n, 2) x (2, 2))
         x, y = R[0, 0] * x + R[0, 1] * y + t[0], R[1, 0] * x + R[1, 1] * y + t[1]
         x0, y0, x1, y1 = core.bounds
         box = (x > x0) & (x < x1) & (y > y0) & (y < y1)
         idx, x, y = idx[box], x[box], y[box]
-        inside[idx[shapely.contains_xy(core, x, y)]] = True
+        within = shapely.contains_xy(core, x, y)
+        idx, x, y = idx[within], x[within], y[within]
+        eave = s.eave + (_roof_tilt(x, y, z[idx], s.eave) if config.fit else 0.0)
+        inside[idx[z[idx] < eave - depth]] = True
     return inside
+
+
+_MAX_ROOF_DROP_M = 2.0  # a model's roof below its eave by more than this is not taken for the roof
+_MAX_TILT = np.radians(2.0)
+
+
+def _roof_tilt(x: np.ndarray, y: np.ndarray, z: np.ndarray, eave: float) -> np.ndarray | float:
+    """Where the model's roof lies against the eave above each deep-inside point (x, y): a plane
+    fitted to the points within `_MAX_ROOF_DROP_M` below the eave and a metre above it (a flat
+    roof, or none: the eave is the lowest point of every roof), trimmed twice, its tilt at most 2
+    deg. A take-off tilt of a few tenths of a degree puts a 100 m roof's far end decimetres low,
+    below the cut. Never raised above the eave (a pitched roof is above it anyway); 0 when there
+    is no such layer."""
+    near = (z > eave - _MAX_ROOF_DROP_M) & (z < eave + 1.0)
+    if near.sum() < 200:
+        return 0.0
+    A = np.column_stack([x[near], y[near], np.ones(near.sum())])
+    dz = z[near] - eave
+    use = np.ones(len(dz), bool)
+    for gate in (1.0, 0.3):
+        coef = np.linalg.lstsq(A[use], dz[use], rcond=None)[0]
+        use = np.abs(A @ coef - dz) < gate
+        if use.sum() < 100:
+            return 0.0
+    coef = np.linalg.lstsq(A[use], dz[use], rcond=None)[0]
+    tilt = np.hypot(coef[0], coef[1])
+    if tilt > np.tan(_MAX_TILT):
+        return 0.0
+    return np.minimum(coef[0] * x + coef[1] * y + coef[2], 0.0)
 
 
 def drop_interior(model, config: InteriorConfig):
