@@ -35,8 +35,9 @@ def test_code_gnss_refines_the_heading_and_leaves_tilt_and_position_to_their_pri
     slam = _placed_wrong(truth, 2.0, (0.2, -0.1), [0.02, -0.01, 0.0])
     fixes = _fixes(t, truth, np.array([1.2, -0.8, 2.5]), 0.3, 0.5, rng)
     p = refine_placement(t, slam, fixes, PAD, Priors(math.radians(1.5), math.radians(0.5), 0.03))
-    assert abs(math.degrees(p.yaw) + 2.0) < 0.2  # GPS sees the turn, whatever its bias
-    assert abs(math.degrees(p.gps_heading) + 2.0) < 0.2
+    assert abs(math.degrees(p.gps_heading) + 2.0) < 0.2  # GPS sees the turn, whatever its bias
+    w = math.radians(1.5) ** 2 / (math.radians(1.5) ** 2 + p.gps_heading_sigma**2)  # fused with the compass
+    assert abs(math.degrees(p.yaw - w * p.gps_heading)) < 0.05 and p.rotation_sigma[2] < p.gps_heading_sigma
     tilt = Rotation.from_matrix(p.rotation).as_rotvec()[:2]
     assert np.abs(np.degrees(tilt)).max() < 0.1  # a 3 m vertical bias says nothing of a 0.2 degree tilt
     assert np.abs(p.translation).max() < 0.03  # nor a metre-biased fix of the surveyed pad

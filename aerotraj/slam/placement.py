@@ -12,7 +12,9 @@ The estimate is the maximum a posteriori (R, t) under Gaussian priors from the t
 sigmas (compass heading, tilt at rest, the pad's survey): Gauss-Newton from the GPS-only heading
 (a 2D Procrustes fit, exact at any angle), rotations as left perturbations. The fixes' shape about
 their mean (the centred residuals) sees the rotation, counted as independent only once per tau;
-their mean sees t + b, with the bias's whole sigma. So a code receiver (1.5 m bias, 3 m vertical)
+their mean sees t + b, with the bias's whole sigma (and not the rotation: the bias's mean is the
+least trustworthy part of the fixes, and through the track's lever about the pad a metre of it
+would turn the session by a degree). So a code receiver (1.5 m bias, 3 m vertical)
 refines the heading to a fraction of a degree and leaves tilt and position to their priors, while
 RTK (centimetres, aerotraj.sim.sensors) pins all six. Written here: a closed-form linear least
 squares of a few lines with this error model, which no library offers.
@@ -126,9 +128,10 @@ def refine_placement(slam_t, slam_xyz, fixes, pivot, priors: Priors, tau: float 
         b = np.zeros(6)
         A[:3, :3] = np.einsum("nki,nk,nkj->ij", J, w_shape, J)
         b[:3] = np.einsum("nki,nk,nk->i", J, w_shape, rc)
-        Jm = np.hstack([-_skew(Rq.mean(axis=0)[None])[0], np.eye(3)])  # (3, 6): the mean's
-        A += Jm.T @ (w_mean[:, None] * Jm)
-        b += Jm.T @ (w_mean * r.mean(axis=0))
+        # The mean sees t + bias; it is not taken to see the rotation (through the track's lever
+        # about the pad): a code receiver's metre of bias there would turn the session by a degree.
+        A[3:, 3:] += np.diag(w_mean)
+        b[3:] += w_mean * r.mean(axis=0)
         x = np.concatenate([Rotation.from_matrix(R).as_rotvec(), tr])
         A += np.diag(prior)
         b -= prior * x
