@@ -41,6 +41,8 @@ def test_a_receiver_better_than_the_odometry_stops_the_thresholds_at_its_floor()
     assert raw.rho_m < 0.1 and raw.kappa_m < 0.1  # the GPS model alone: centimetres
     floored = DriftConfig(gps=rtk, **SHORT)
     assert (floored.rho_m, floored.kappa_m) == (floored.odometry_rho_m, floored.odometry_kappa_m)
+    # Above the largest the odometry's own error gave over 80 default-length RTK sessions (0.53 / 0.24 m, docs/measurements.md).
+    assert (floored.odometry_rho_m, floored.odometry_kappa_m) == (0.55, 0.25)
     assert DriftConfig(**SHORT).rho_m > DriftConfig().odometry_rho_m  # a code receiver's are its own
     # Scaled to the std_h an RTK receiver reports, too.
     assert DriftConfig(**SHORT).thresholds(0.0128) == (floored.odometry_rho_m, floored.odometry_kappa_m)

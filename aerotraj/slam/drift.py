@@ -114,10 +114,11 @@ class DriftConfig(BaseModel):
     flight_duration_s: float = Field(1500.0, gt=0, description="the longest session the rate must hold over (the mission's battery)")
     nominal_speed_m_s: float = Field(DEFAULT_SPEED, gt=0, description="the fastest collection speed: segments are shortest in time then (the conservative case)")
     gps: GpsErrorModel = Field(default_factory=GpsErrorModel, description="the receiver's error model the thresholds are derived from")
-    odometry_rho_m: float = Field(0.5, ge=0, description="a derived rho never goes below this: the odometry's own shape error on a clean flight "
+    odometry_rho_m: float = Field(0.55, ge=0, description="a derived rho never goes below this: the odometry's own shape error on a clean flight "
                                   "(its drift, ~0.05 % of the path, before refinement), which the GPS model leaves out; it binds only for a receiver "
-                                  "better than the odometry (RTK, whose model alone gives rho of 5 cm)")
-    odometry_kappa_m: float = Field(0.2, ge=0, description="a derived kappa never goes below this: the odometry's own residual change over `rate_lag_s` "
+                                  "better than the odometry (RTK, whose model alone gives rho of 5 cm); above the largest segment RMSE that "
+                                  "`aerotraj bench drift`'s default-length RTK sessions with the odometry's error show")
+    odometry_kappa_m: float = Field(0.25, ge=0, description="a derived kappa never goes below this: the odometry's own residual change over `rate_lag_s` "
                                     "(corner steps of centimetres), likewise")
     thresholds_from_reported_std: bool = Field(True, description="scale `gps` to the std_h the fixes report (median of the first `min_align_points`)")
     check_period_s: float = Field(1.0, ge=0, description="run a check at most this often (SLAM time)")

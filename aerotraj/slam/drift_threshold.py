@@ -1,7 +1,10 @@
 """Algorithm 1's thresholds from the GPS error model, at the false-alarm rate asked for.
 
-On a clean flight the SLAM trajectory has the true shape (its own error is centimetres), so after
-the alignment onto GPS what is left is the GPS error, less what the alignment absorbed. The GPS
+On a clean flight the SLAM trajectory's own shape error (decimetres over a session) is far below a
+code receiver's metres, so after the alignment onto GPS what is left is the GPS error, less what
+the alignment absorbed. For a receiver better than the odometry (RTK) it is not: the detector
+stops these thresholds at floors for the odometry's own error (DriftConfig.odometry_rho_m,
+odometry_kappa_m; measured by `aerotraj bench drift`, whose flights carry that error). The GPS
 error model (as aerotraj.sim.sensors simulates and a receiver of that class shows): per axis a
 first-order Gauss-Markov bias b (1-sigma `bias`, correlation time `tau`) plus white noise w
 (1-sigma `noise`), at `rate_hz` fixes per second.
