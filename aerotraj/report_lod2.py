@@ -1,10 +1,12 @@
 """The mission's building models (`buildings.city.json`) and the report's `cityjson` row.
 
-Each building the mission flew (as recon found it, or as given) starts as its LOD2 solid
-(`aerotraj.model.lod2.from_building`) and is fitted to the model its collection flights made
-(`aerotraj.model.lod2_fit.refine`); nothing of the truth goes into the file. The row holds, per
-building, the model's RMS distance to the LOD2 surfaces (its points within 0.5 m of the footprint,
-from 0.5 m above the base: roof clutter and facade details, which LOD2 leaves out, count), and, as
+Each building the mission flew (as recon found it, or as given) starts as its LOD2 solids, one per
+part (`aerotraj.model.lod2.lod2_models`), each fitted to the model its collection flights made in
+that part's region (`aerotraj.model.lod2_fit.refine_parts`); nothing of the truth goes into the
+file. The row holds, per building and per part, the model's RMS distance to the LOD2 surfaces the
+parts leave exposed (its points within 0.5 m of a part's footprint, from 0.5 m above its base, each
+counted for the part whose surface is nearest: roof clutter and facade details, which LOD2 leaves
+out, count), and, as
 the evaluator, the RMS distance of the LOD2 roofs (0.25 m samples) to the true roof surfaces, as
 placed (georeferenced) and after the rigid fit that lays the model onto the truth (the shape:
 report.shape_quality's alignment), beside the same for the recon's roofs before the fit.
@@ -26,58 +28,92 @@ def lod2_row(result, scene, rows: list[dict], out: Path, points_of) -> dict:
     (their truth and alignment); `points_of(summary)`: a session's model points (N,3) or None."""
     from aerotraj.errors import InputError
     from aerotraj.model.cityjson import write_cityjson
-    from aerotraj.model.lod2 import from_building
-    from aerotraj.model.lod2_fit import refine
+    from aerotraj.model.lod2 import lod2_models
+    from aerotraj.model.lod2_fit import refine_parts
 
     models, out_rows = [], []
     for r, found, row in zip(result.results, result.buildings, rows):
         pts = points_of(r.summary)
         try:
-            first = from_building(found, {"source": "recon" if result.config.recon else "given"})
+            first = lod2_models(found, {"source": "recon" if result.config.recon else "given"})
         except InputError as exc:  # a roof the LOD2 solid cannot hold yet (a pitched roof around a courtyard)
             out_rows.append({"name": found.name, "truth": row.get("truth"), "skipped": str(exc)})
             continue
-        m = refine(first, pts)
-        models.append(m)
-        out_rows.append({"name": m.name, "truth": row.get("truth"), **lod2_distances(m, first, pts, scene, row),
-                         **{k: m.figures[k] for k in ("lod2FittedWalls", "lod2FittedRoofFaces")}})
+        fitted = refine_parts(first, pts)
+        models += fitted
+        out_rows.append({"name": found.name, "truth": row.get("truth"), **parts_distances(fitted, first, pts, scene, row)})
     path = write_cityjson(Path(out) / "buildings.city.json", models, result.frame)
     return {"file": path.name, "goal_roof_rms_m": GOAL_ROOF_RMS_M, "buildings": out_rows}
 
 
 def lod2_distances(m, first, pts, scene, row: dict) -> dict:
-    """The row's figures for the fitted LOD2 `m` (started from `first`) against the model points and, when `row`
-    names its true building (and the shape alignment), the true roofs."""
-    from aerotraj.model.lod2 import moved_faces, rms, sample_faces, surface_distances
+    """`parts_distances` of a building of one part: the fitted LOD2 `m`, started from `first`."""
+    return parts_distances([m], [first], pts, scene, row)
+
+
+def parts_distances(models: list, firsts: list, pts, scene, row: dict) -> dict:
+    """The row's figures for a building's fitted LOD2 parts `models` (started from `firsts`)
+    against the model points, per part and in all, and, when `row` names its true building (and
+    the shape alignment), the true roofs."""
+    from aerotraj.model.lod2 import exposed_faces, moved_faces, rms, sample_faces, surface_distances
     from aerotraj.model.metrics import building_region
 
-    near = pts[building_region(pts, [m], margin=0.5)] if pts is not None and len(pts) else np.zeros((0, 3))
-    out = {"model_to_lod2_rms_m": rms(surface_distances(near, m.faces())), "model_points": int(len(near))}
+    near = pts[building_region(pts, models, margin=0.5)] if pts is not None and len(pts) else np.zeros((0, 3))
+    (owner, dist), (owner0, dist0) = (_nearest_part(x, near) for x in (models, firsts))
+    figures = ("lod2FittedWalls", "lod2FittedRoofFaces")
+    parts = [{"name": m.name, "model_to_lod2_rms_m": rms(dist[owner == k]), "model_points": int((owner == k).sum()),
+              "recon_model_to_lod2_rms_m": rms(dist0[owner0 == k]), **{f: m.figures.get(f) for f in figures}}
+             for k, m in enumerate(models)]
+    out = {"model_to_lod2_rms_m": rms(dist), "model_points": int(len(near)),
+           **{f: _sum_counts(p[f] for p in parts) for f in figures}, "parts": parts}
     truth = next((b for b in scene.buildings if b.name == row.get("truth")), None)
     if truth is None:
         return out
     roofs = truth.roof_faces()
     # The rigid fit lays the model onto the truth; the truth moved back is the same distance.
     shape = moved_faces(roofs, np.linalg.inv(row["alignment"]["matrix"])) if row.get("alignment") else None
-    for key, x in (("roof", m), ("recon_roof", first)):
-        s = sample_faces(x.roof_faces(), ROOF_SPACING)
+    for key, x in (("roof", models), ("recon_roof", firsts)):
+        s = sample_faces([f for faces in exposed_faces(x) for f in faces if f.kind == "roof"], ROOF_SPACING)
         out[f"{key}_rms_m"] = rms(surface_distances(s, roofs))
         out[f"{key}_shape_rms_m"] = rms(surface_distances(s, shape)) if shape else None
     return out
 
 
+def _nearest_part(models: list, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's part (the one whose exposed surface is nearest) and its distance (m) to it."""
+    from aerotraj.model.lod2 import exposed_faces, surface_distances
+
+    d = np.array([surface_distances(points, faces) for faces in exposed_faces(models)]).reshape(len(models), len(points))
+    return d.argmin(axis=0), d.min(axis=0)
+
+
+def _sum_counts(counts) -> str:
+    """"a/b" counts summed: "3/4" and "4/4" make "7/8"; None when any is None (not fitted)."""
+    counts = list(counts)
+    if None in counts:
+        return None
+    done, of = np.sum([[int(x) for x in c.split("/")] for c in counts], axis=0)
+    return f"{done}/{of}"
+
+
 def lod2_table(row: dict) -> str:
     """The report.html section of the `cityjson` row."""
     cells = "".join(
-        f"<tr><td>{html.escape(b['name'])}</td><td>{html.escape(str(b['truth']))}</td><td colspan=4>not modelled: {html.escape(b['skipped'])}</td></tr>"
+        f"<tr><td>{html.escape(b['name'])}</td><td>{html.escape(str(b['truth']))}</td><td colspan=5>not modelled: {html.escape(b['skipped'])}</td></tr>"
         if "skipped" in b else
         f"<tr><td>{html.escape(b['name'])}</td><td>{html.escape(str(b['truth']))}</td><td>{b['model_to_lod2_rms_m']}</td>"
         f"<td>{b.get('roof_rms_m')} / {b.get('roof_shape_rms_m')}</td><td>{b.get('recon_roof_rms_m')} / {b.get('recon_roof_shape_rms_m')}</td>"
-        f"<td>{b['lod2FittedWalls']}, {b['lod2FittedRoofFaces']}</td></tr>" for b in row["buildings"])
+        f"<td>{b['lod2FittedWalls']}, {b['lod2FittedRoofFaces']}</td><td>{_parts_cell(b['parts'])}</td></tr>" for b in row["buildings"])
     return f"""<h2>Building models (CityJSON 2.0, LOD1 and LOD2: {html.escape(row['file'])})</h2>
 <table><tr><th>building</th><th>truth</th><th>model to LOD2, RMS (m)</th><th>LOD2 roof to true roof, RMS placed / shape (m)</th>
-<th>recon's roof before the fit, placed / shape (m)</th><th>fitted walls, roof faces</th></tr>
+<th>recon's roof before the fit, placed / shape (m)</th><th>fitted walls, roof faces</th>
+<th>per part: model to LOD2 before -> after the fit, RMS (m) (fitted walls, roof faces)</th></tr>
 {cells}</table>
-<p>Each building's walls, roof faces and ground fitted to its collected model (robust plane fits); the
+<p>Each building part's walls, roof faces and ground fitted to its collected model (robust plane fits; the
+faces parts share are not fitted); the
 roofs' distance to the true roof surfaces as placed and after the rigid fit of the model onto the truth
 (goal: {row['goal_roof_rms_m']} m RMS). The model's distance counts roof clutter and facade details, which LOD2 leaves out.</p>"""
+
+
+def _parts_cell(parts: list[dict]) -> str:
+    return "<br>".join(f"{html.escape(p['name'])}: {p['recon_model_to_lod2_rms_m']} -> {p['model_to_lod2_rms_m']} ({p['lod2FittedWalls']}, {p['lod2FittedRoofFaces']})" for p in parts)

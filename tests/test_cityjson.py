@@ -266,3 +266,40 @@ def test_a_roof_the_lod2_solid_cannot_hold_is_reported_not_fatal(tmp_path):
     from aerotraj.report_lod2 import lod2_table
 
     assert "not modelled" in lod2_table(row)
+
+
+def test_a_building_of_parts_is_fitted_part_by_part(tmp_path):
+    """A tower on a podium whose recon'd tower is 0.5 m too tall on a podium 0.3 m too low: each
+    part fitted to the points of its region (the podium's roof under the tower and the tower's
+    bottom, faces the parts share, take none), the tower's base found on the podium's roof; the
+    cityjson row's distance per part drops, and the file holds the building with its fitted parts."""
+    from types import SimpleNamespace
+
+    from aerotraj.report import model_points
+    from aerotraj.report_lod2 import lod2_row, lod2_table
+
+    truth = PartedBuilding("stack", (Building("podium", rect(20, 14), 6.0), Building("tower", rect(8, 8, 4, 1), 10.0, base=6.0)))
+    pts = _scan(truth, np.random.default_rng(7), clutter=False)
+    np.save(tmp_path / "model.npy", pts)
+    found = PartedBuilding("recon-1", (Building("podium", rect(20, 14), 5.7), Building("tower", rect(8, 8, 4, 1), 10.8, base=5.7)))
+    mission = SimpleNamespace(results=[SimpleNamespace(summary={"points": len(pts), "model_xyz": str(tmp_path / "model.npy")})],
+                              buildings=[found], frame=DEFAULT_ORIGIN, config=SimpleNamespace(recon=True))
+    row = lod2_row(mission, SimpleNamespace(buildings=[truth]), [{"truth": "stack"}], tmp_path, model_points)
+    (b,) = row["buildings"]
+    podium, tower = b["parts"]
+    assert [podium["name"], tower["name"]] == ["recon-1/podium", "recon-1/tower"]
+    assert tower["recon_model_to_lod2_rms_m"] > 0.15 and tower["model_to_lod2_rms_m"] < 0.05
+    assert podium["recon_model_to_lod2_rms_m"] > 0.1 and podium["model_to_lod2_rms_m"] < 0.05
+    assert podium["lod2FittedRoofFaces"] == tower["lod2FittedRoofFaces"] == "1/1" and b["lod2FittedWalls"] == "8/8"
+    assert b["recon_roof_rms_m"] > 0.3 and b["roof_rms_m"] < 0.03 and b["model_to_lod2_rms_m"] < 0.05
+    assert "recon-1/tower" in lod2_table(row)
+    cm = _read(tmp_path / row["file"])
+    objects = cm.j["CityObjects"]
+    assert objects["recon-1"]["children"] == ["recon-1/podium", "recon-1/tower"] and objects["recon-1"]["attributes"]["measuredHeight"] == pytest.approx(16.0, abs=0.05)
+    for name, eave in (("recon-1/podium", 6.0), ("recon-1/tower", 10.0)):
+        a = objects[name]["attributes"]
+        assert objects[name]["type"] == "BuildingPart" and a["eaveHeight"] == pytest.approx(eave, abs=0.05) and a["lod2BaseFitted"]
+    cm.decompress()
+    _, enu = _enu(cm)
+    (shell,) = objects["recon-1/tower"]["geometry"][1]["boundaries"]
+    assert _shell_is_closed(shell) and enu[np.concatenate([r for f in shell for r in f]), 2].min() == pytest.approx(6.0, abs=0.05)

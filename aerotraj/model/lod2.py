@@ -4,7 +4,7 @@ The solid is what `aerotraj.world.building` builds a `Building` from, with its r
 walls standing on `base` along the footprint, the roof the lower envelope of planes
 z = a*x + b*y + c over the footprint (`solid_faces`), the ground surface closing it at `base`.
 A recon building gives the first one (`from_building`: its own roof shape's planes; a building of
-several parts one per part, `lod2_models`);
+several parts one per part, `lod2_models`, of which `exposed_faces` are the building's surface);
 `aerotraj.model.lod2_fit` moves its walls, roof planes and base onto a collected model. Any set of
 planes gives a closed solid, so a fit never opens it.
 
@@ -107,6 +107,15 @@ def lod2_models(b, figures: dict | None = None) -> list[Lod2]:
     if b.parts == (b,):
         return [from_building(b, figures)]
     return [replace(from_building(p, figures), name=f"{b.name}/{p.name}", parent=b.name) for p in b.parts]
+
+
+def exposed_faces(models: list[Lod2]) -> list[list[Face]]:
+    """Each part's faces (walls, roof faces, ground) less what the other parts cover
+    (`aerotraj.world.parts.exposed`): a building of one part's are all its faces."""
+    from aerotraj.world.parts import exposed
+
+    parts = tuple(models)
+    return [[g for f in m.faces() for g in exposed(f, i, parts)] for i, m in enumerate(parts)]
 
 
 def surface_distances(points: np.ndarray, faces: list[Face]) -> np.ndarray:

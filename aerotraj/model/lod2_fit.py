@@ -15,6 +15,12 @@ refitted to the points within shrinking thresholds, the last one a multiple of t
 robust spread, so roof clutter, facade details, trees and the neighbours' returns drop out. A fit
 is kept only with enough points over enough of the face and a turn of at most `max_tilt`; a
 horizontal plane stays horizontal. Two passes: the second, within 0.5 m, on the solid the first made.
+
+A building of several parts (`refine_parts`) fits each part so, to the points of its region (its
+footprint with the ground around it, its height range): only the pieces of its faces that the other
+parts leave exposed (`aerotraj.world.parts.exposed`) take points, so a face the parts share (the
+podium's roof under the tower, the walls two blocks have in common) is not fitted, and a part
+standing on another finds its base on the roof around it.
 """
 
 from __future__ import annotations
@@ -93,13 +99,15 @@ def _cover(uv: np.ndarray, area: float) -> float:
     return min(1.0, len(cells) * _CELL**2 / area)
 
 
-def _fit_roof(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig) -> tuple[np.ndarray, list[float]]:
-    """The roof planes refitted face by face; the inliers' residuals' RMS per face fitted."""
+def _fit_roof(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig, shown) -> tuple[np.ndarray, list[float]]:
+    """The roof planes refitted face by face (on the face's exposed pieces, `shown(face)`); the
+    inliers' residuals' RMS per face fitted."""
     import shapely
     from shapely.geometry import Polygon
 
     planes, fits = m.planes.copy(), []
-    regions = [(f, Polygon(f.polygon[:, :2], [h[:, :2] for h in f.holes]).buffer(-cfg.edge_margin)) for f in m.roof_faces()]
+    plan = lambda f: Polygon(f.polygon[:, :2], [h[:, :2] for h in f.holes])  # noqa: E731
+    regions = [(f, shapely.union_all([plan(g) for g in shown(f)]).buffer(-cfg.edge_margin)) for f in m.roof_faces()]
     for face, region in regions:
         if region.is_empty:
             continue
@@ -134,21 +142,29 @@ def _ransac_start(pts: np.ndarray, plane: np.ndarray, search: float) -> np.ndarr
     return np.array([-a / c, -b / c, -d / c]) if abs(c) > 0.3 else plane
 
 
-def _wall_line(p, q, pts: np.ndarray, z_lo: float, z_hi: float, search: float, cfg: FitConfig):
-    """The fitted (offset at p, slope along p->q) of side p->q's wall outwards, or None."""
+def _wall_line(p, q, pts: np.ndarray, z_lo: float, z_hi: float, pieces: list, search: float, cfg: FitConfig):
+    """The fitted (offset at p, slope along p->q) of side p->q's wall outwards, or None; `pieces`:
+    the wall's exposed faces, whose points (between z_lo and z_hi, away from the corners) it fits."""
+    import shapely
+
     d = q - p
     L = float(np.linalg.norm(d))
     t, n = d / L, np.array([d[1], -d[0]]) / L
+    if z_hi - z_lo <= 0 or L <= 2 * cfg.edge_margin:
+        return None
+    uz = lambda r: np.column_stack([(r[:, :2] - p) @ t, r[:, 2]])  # noqa: E731
+    shown = shapely.union_all([shapely.Polygon(uz(f.polygon), [uz(h) for h in f.holes]) for f in pieces])
+    band = shown.intersection(shapely.box(cfg.edge_margin, z_lo, L - cfg.edge_margin, z_hi))
     rel = pts[:, :2] - p
     u, s = rel @ t, rel @ n
-    sel = (u > cfg.edge_margin) & (u < L - cfg.edge_margin) & (pts[:, 2] > z_lo) & (pts[:, 2] < z_hi)
-    if z_hi - z_lo <= 0 or sel.sum() < cfg.min_points:
+    sel = shapely.contains_xy(band, u, pts[:, 2])
+    if sel.sum() < cfg.min_points:
         return None
     X = np.column_stack([u[sel], np.ones(int(sel.sum()))])
     got = trimmed_fit(X, s[sel], np.zeros(2), search)
     if got is None or got[1].sum() < cfg.min_points:
         return None
-    area = (L - 2 * cfg.edge_margin) * (z_hi - z_lo)
+    area = band.area
     if _cover(np.column_stack([u[sel][got[1]], pts[sel, 2][got[1]]]), area) < cfg.min_cover or abs(got[0][0]) > math.tan(cfg.max_tilt):
         return None
     return float(got[0][1]), float(got[0][0])
@@ -209,7 +225,7 @@ def _moved_rigidly(m: Lod2, w: float, t: np.ndarray, centre: np.ndarray) -> Lod2
     return replace(m, footprint=move(m.footprint), holes=tuple(move(h) for h in m.holes), planes=np.column_stack([g, c]))
 
 
-def _fit_walls(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig) -> tuple[Lod2, int]:
+def _fit_walls(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig, shown) -> tuple[Lod2, int]:
     """`m` with its walls on their fitted lines, and how many were fitted: first the turn and
     shift that the fitted walls share (the whole solid moves: a model placed differently from the
     recon flight), then each fitted side onto its own line where that leaves a valid footprint
@@ -217,13 +233,14 @@ def _fit_walls(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig) -> tuple
     from shapely.geometry import Polygon
 
     rings = (m.footprint, *m.holes)
+    walls = iter(m.wall_faces())  # one per side, the rings' sides in order
     lines = []
     for ring in rings:
         ring_lines = []
         for k in range(len(ring)):
             p, q = ring[k], ring[(k + 1) % len(ring)]
             z_hi = float((m.planes[:, :2] @ np.stack([p, q]).T + m.planes[:, 2:]).min()) - cfg.wall_gap
-            ring_lines.append(_wall_line(p, q, pts, m.base + cfg.wall_foot, z_hi, search, cfg))
+            ring_lines.append(_wall_line(p, q, pts, m.base + cfg.wall_foot, z_hi, shown(next(walls)), search, cfg))
         lines.append(ring_lines)
     fitted = sum(x is not None for r in lines for x in r)
     centre = np.asarray(m.polygon.centroid.coords[0])
@@ -262,14 +279,29 @@ def _fit_base(m: Lod2, pts: np.ndarray, search: float, cfg: FitConfig) -> float 
 
 
 def refine(model: Lod2, points: np.ndarray | None, config: FitConfig | None = None) -> Lod2:
-    """`model` with its walls, roof planes and base fitted to `points` (N,3, ENU; the collected
-    model around the building); `figures` gains how many of each were fitted and the roof fits'
-    residual RMS."""
+    """`model` (a building of one part) fitted to `points`: `refine_parts` of it alone."""
+    return refine_parts([model], points, config)[0]
+
+
+def refine_parts(models: list[Lod2], points: np.ndarray | None, config: FitConfig | None = None) -> list[Lod2]:
+    """The parts of one building (`aerotraj.model.lod2.lod2_models`), each with its walls, roof
+    planes and base fitted to `points` (N,3, ENU; the collected model around the building) where
+    the other parts (as given) leave its faces exposed; each one's `figures` gains how many of its
+    exposed walls and roof faces were fitted and the roof fits' residual RMS."""
+    cfg = config or FitConfig()
+    pts = np.zeros((0, 3)) if points is None else np.asarray(points, float).reshape(-1, 3)
+    return [_refine(i, tuple(models), pts, cfg) for i in range(len(models))]
+
+
+def _refine(i: int, parts: tuple[Lod2, ...], pts: np.ndarray, cfg: FitConfig) -> Lod2:
+    """Part `i` of `parts` fitted to the points of its region (see `refine_parts`)."""
     import shapely
 
-    cfg = config or FitConfig()
-    walls0, roofs0 = len(model.wall_faces()), len(model.roof_faces())
-    pts = np.zeros((0, 3)) if points is None else np.asarray(points, float).reshape(-1, 3)
+    from aerotraj.world.parts import exposed
+
+    model = parts[i]
+    shown = lambda f: exposed(f, i, parts[:i] + (model,) + parts[i + 1:])  # noqa: E731
+    walls0, roofs0 = (sum(bool(shown(f)) for f in faces) for faces in (model.wall_faces(), model.roof_faces()))
     zone = model.polygon.buffer(cfg.ground_ring[1] + cfg.search, join_style="mitre")
     lo, hi = np.reshape(zone.bounds, (2, 2))
     box = np.all((pts[:, :2] > lo) & (pts[:, :2] < hi), axis=1) & (pts[:, 2] > model.base - cfg.search) & (pts[:, 2] < model.top + cfg.search)
@@ -284,8 +316,8 @@ def refine(model: Lod2, points: np.ndarray | None, config: FitConfig | None = No
         base = _fit_base(model, pts, search, cfg)
         if base is not None:
             model, base_fitted = replace(model, base=base), True
-        model, walls = _fit_walls(model, pts, search, cfg)
-        planes, fits = _fit_roof(model, pts, search, cfg)
+        model, walls = _fit_walls(model, pts, search, cfg, shown)
+        planes, fits = _fit_roof(model, pts, search, cfg, shown)
         model = replace(model, planes=planes)
         roofs = len(fits)
     figures = {**model.figures, "lod2Points": int(len(pts)), "lod2FittedWalls": f"{walls}/{walls0}",
