@@ -46,11 +46,6 @@ def lod2_row(result, scene, rows: list[dict], out: Path, points_of) -> dict:
     return {"file": path.name, "goal_roof_rms_m": GOAL_ROOF_RMS_M, "buildings": out_rows}
 
 
-def lod2_distances(m, first, pts, scene, row: dict) -> dict:
-    """`parts_distances` of a building of one part: the fitted LOD2 `m`, started from `first`."""
-    return parts_distances([m], [first], pts, scene, row)
-
-
 def parts_distances(models: list, firsts: list, pts, scene, row: dict) -> dict:
     """The row's figures for a building's fitted LOD2 parts `models` (started from `firsts`)
     against the model points, per part and in all, and, when `row` names its true building (and

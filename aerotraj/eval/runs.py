@@ -124,17 +124,17 @@ def _lod2_roof(scene, building, truth_name: str | None, model, alignment: dict |
     """The building's LOD2 solid fitted to the model (aerotraj.report_lod2, as the demo writes it):
     its roofs' RMS distance to the true roofs, placed and after the model's rigid fit onto the truth."""
     from aerotraj.errors import InputError
-    from aerotraj.model.lod2 import from_building
-    from aerotraj.model.lod2_fit import refine
-    from aerotraj.report_lod2 import lod2_distances
+    from aerotraj.model.lod2 import lod2_models
+    from aerotraj.model.lod2_fit import refine_parts
+    from aerotraj.report_lod2 import parts_distances
 
     if model is None or not len(model):
         return {}
     try:
-        first = from_building(building, {"source": "given"})
+        first = lod2_models(building, {"source": "given"})
     except InputError as exc:
         return {"lod2": f"not modelled: {exc}"}
-    d = lod2_distances(refine(first, model), first, model, scene, {"truth": truth_name, "alignment": alignment})
+    d = parts_distances(refine_parts(first, model), first, model, scene, {"truth": truth_name, "alignment": alignment})
     return {"lod2_roof_rms_m": d.get("roof_rms_m"), "lod2_roof_shape_rms_m": d.get("roof_shape_rms_m")}
 
 
