@@ -29,10 +29,10 @@ Choices (the paper does not state them):
 - Thresholds: not tuned on flights. rho is the quantile of the largest segment RMSE that any check
   of a clean flight of `flight_duration_s` shows under the GPS error model `gps`, at which at most
   `false_alarm_rate` of clean flights ever alarm (derived in aerotraj.slam.drift_threshold); the
-  model is scaled to the std_h the fixes report. `rho_m` overrides it. The model assumes the
-  odometry's own error is far below the GPS's; for a receiver better than the odometry (RTK: a
-  derived rho of 5 cm, which the odometry's drift passes on every clean flight) the derived
-  thresholds stop at `odometry_rho_m` / `odometry_kappa_m`.
+  model is scaled to the std_h the fixes report. `rho_m` overrides it. The model leaves out the
+  odometry's own error (its drift, ~0.05 % of the path before refinement): for a receiver better
+  than the odometry (RTK: a derived rho of 5 cm, which that drift passes on every clean flight)
+  the derived thresholds stop at `odometry_rho_m` / `odometry_kappa_m`.
 - Rate test (beyond Algorithm 1): the mean residual over the last `rate_window_s` against the same
   `rate_lag_s` earlier, against kappa (derived alike; the two tests share the false-alarm rate).
   The bias wanders over minutes, so its change over half a minute is a fraction of its excursion
@@ -114,12 +114,8 @@ class DriftConfig(BaseModel):
     flight_duration_s: float = Field(1500.0, gt=0, description="the longest session the rate must hold over (the mission's battery)")
     nominal_speed_m_s: float = Field(DEFAULT_SPEED, gt=0, description="the fastest collection speed: segments are shortest in time then (the conservative case)")
     gps: GpsErrorModel = Field(default_factory=GpsErrorModel, description="the receiver's error model the thresholds are derived from")
-    odometry_rho_m: float = Field(0.55, ge=0, description="a derived rho never goes below this: the odometry's own shape error on a clean flight "
-                                  "(its drift, ~0.05 % of the path, before refinement), which the GPS model leaves out; it binds only for a receiver "
-                                  "better than the odometry (RTK, whose model alone gives rho of 5 cm); above the largest segment RMSE that "
-                                  "`aerotraj bench drift`'s default-length RTK sessions with the odometry's error show")
-    odometry_kappa_m: float = Field(0.25, ge=0, description="a derived kappa never goes below this: the odometry's own residual change over `rate_lag_s` "
-                                    "(corner steps of centimetres), likewise")
+    odometry_rho_m: float = Field(0.55, ge=0, description="floor of a derived rho: the odometry's own shape error on a clean flight (`bench drift`, RTK)")
+    odometry_kappa_m: float = Field(0.25, ge=0, description="floor of a derived kappa: the odometry's own residual change over `rate_lag_s`, likewise")
     thresholds_from_reported_std: bool = Field(True, description="scale `gps` to the std_h the fixes report (median of the first `min_align_points`)")
     check_period_s: float = Field(1.0, ge=0, description="run a check at most this often (SLAM time)")
     min_segment_points: int = Field(10, ge=3)
