@@ -248,24 +248,21 @@ def test_the_report_row_fits_the_collected_model_and_scores_it_against_the_truth
     assert b["lod2FittedRoofFaces"] == "2/2" and "recon-1" in lod2_table(row)
 
 
-def test_a_roof_the_lod2_solid_cannot_hold_is_reported_not_fatal(tmp_path):
-    """A pitched roof around a courtyard (issue 23's presets) has no LOD2 solid yet: the demo's
-    cityjson row says why for that building instead of failing the whole report."""
-    from types import SimpleNamespace
-
-    from aerotraj.geo import DEFAULT_ORIGIN
-    from aerotraj.report_lod2 import lod2_row
-    from aerotraj.world.presets import building_preset
-
-    b = building_preset("courtyard-hipped")
-    result = SimpleNamespace(results=[SimpleNamespace(summary={})], buildings=[b], config=SimpleNamespace(recon=False),
-                             frame=DEFAULT_ORIGIN)
-    row = lod2_row(result, SimpleNamespace(buildings=[]), [{}], tmp_path, lambda summary: None)
-    assert row["buildings"][0]["name"] == b.name and "courtyard" in row["buildings"][0]["skipped"]
-    assert (tmp_path / "buildings.city.json").exists()
-    from aerotraj.report_lod2 import lod2_table
-
-    assert "not modelled" in lod2_table(row)
+@pytest.mark.parametrize("name", ["l-hipped", "t-gabled", "u-hipped", "courtyard-hipped"])
+def test_a_skeleton_roof_is_written_as_its_own_faces_and_left_by_the_fit(tmp_path, name):
+    """Pitched roofs on L, T, U footprints and around a courtyard (issue 23) are their straight
+    skeleton's faces, not a lower envelope of planes (which put these walls' tops below the
+    ground): the LOD2 solid takes the building's own faces, closed and holding its volume, and
+    the fit, which moves planes and walls, leaves them and fits only the base."""
+    b = building_preset(name)
+    m = from_building(b, {"source": "test"})
+    cm = _read(write_cityjson(tmp_path / "b.city.json", [m], DEFAULT_ORIGIN))
+    cm.decompress()
+    crs, enu = _enu(cm)
+    _check_solids(cm.j["CityObjects"][m.name], b, crs, enu)
+    fitted = refine(m, sample_faces(b.faces(), 0.5) + [0.0, 0.0, 0.2])
+    assert fitted.free is m.free and fitted.figures["lod2FittedWalls"].startswith("0/")
+    assert min(w.polygon[:, 2].min() for w in fitted.wall_faces()) >= fitted.base - 1e-9
 
 
 def test_a_building_of_parts_is_fitted_part_by_part(tmp_path):

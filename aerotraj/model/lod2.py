@@ -2,7 +2,9 @@
 
 The solid is what `aerotraj.world.building` builds a `Building` from, with its roof planes free:
 walls standing on `base` along the footprint, the roof the lower envelope of planes
-z = a*x + b*y + c over the footprint (`solid_faces`), the ground surface closing it at `base`.
+z = a*x + b*y + c over the footprint (`solid_faces`), the ground surface closing it at `base`;
+a pitched roof on a non-convex footprint or with courtyards is its straight-skeleton faces
+instead (`free`, as the building's), which the fit leaves as they are.
 A recon building gives the first one (`from_building`: its own roof shape's planes; a building of
 several parts one per part, `lod2_models`, of which `exposed_faces` are the building's surface);
 `aerotraj.model.lod2_fit` moves its walls, roof planes and base onto a collected model. Any set of
@@ -38,15 +40,17 @@ class Lod2:
     roof_shape: str  # the OSM roof:shape the planes stand for
     figures: dict = field(default_factory=dict)
     parent: str | None = None  # a building part's: the name of the building it is part of; None: a building
+    free: tuple | None = None  # the roof's faces (world.skeleton.RoofFace) where they are not the planes' lower envelope (a pitched roof on an L, T, U footprint or a courtyard)
 
     def __post_init__(self):
         object.__setattr__(self, "planes", np.asarray(self.planes, float).reshape(-1, 3))
         require(len(self.planes) >= 1, "planes", self.planes.tolist(), "needs at least one roof plane")
-        require(len(self.planes) == 1 or not self.holes, "holes", len(self.holes), "only a one-plane roof may have courtyards")
+        require(len(self.planes) == 1 or not self.holes or self.free is not None, "holes", len(self.holes),
+                "only a one-plane roof or a skeleton roof (free) may have courtyards")
 
     @cached_property
     def _faces(self) -> tuple[list[Face], list[Face]]:
-        return solid_faces(self.footprint, self.holes, self.base, self.planes)
+        return solid_faces(self.footprint, self.holes, self.base, self.planes, None if self.free is None else list(self.free))
 
     def wall_faces(self) -> list[Face]:
         return list(self._faces[0])
@@ -98,7 +102,8 @@ class Lod2:
 def from_building(b: Building, figures: dict | None = None) -> Lod2:
     """The LOD2 solid of a `Building` (the same faces as `Building.faces()` and its bottom)."""
     require(b.parts == (b,), "building", b.name, "a building of several parts has no one LOD2 solid: one per part (lod2_models)")
-    return Lod2(b.name, b.footprint, b.holes, b.base, b.planes, b.roof_shape, dict(figures or {}))
+    free = None if b.free_faces is None else tuple(b.free_faces)
+    return Lod2(b.name, b.footprint, b.holes, b.base, b.planes, b.roof_shape, dict(figures or {}), free=free)
 
 
 def lod2_models(b, figures: dict | None = None) -> list[Lod2]:

@@ -316,6 +316,8 @@ def _refine(i: int, parts: tuple[Lod2, ...], pts: np.ndarray, cfg: FitConfig) ->
         base = _fit_base(model, pts, search, cfg)
         if base is not None:
             model, base_fitted = replace(model, base=base), True
+        if model.free is not None:  # skeleton faces: their planes and the walls under them move together, not fitted here
+            continue
         model, walls = _fit_walls(model, pts, search, cfg, shown)
         planes, fits = _fit_roof(model, pts, search, cfg, shown)
         model = replace(model, planes=planes)
