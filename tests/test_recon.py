@@ -178,7 +178,8 @@ def test_simulated_campus_at_1hz_through_high_compression():
 @pytest.mark.slow
 def test_simulated_gps_posed_gabled_at_1hz_pad_anchor_removes_part_of_the_bias():
     """GPS positions (1.5 m Gauss-Markov bias): the boundary moves with the bias, shape and heights
-    do not; the bias seen on the take-off pad, decayed, takes out part of it (seed 0: 1.3 -> 0.6 m)."""
+    do not; the bias seen on the take-off pad, decayed, takes out part of it (seed 0: 1.00 -> 0.67 m, the
+    attitude from the compass and gravity)."""
     from aerotraj.world.presets import scene_preset
 
     sc = scene_preset("gabled")

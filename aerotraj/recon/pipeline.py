@@ -16,8 +16,9 @@ Where each frame is placed (`ReconConfig.position`):
   `result()` reports the mean GPS-minus-odometry offset as a check (a failed odometry shows as an
   offset far beyond the GPS error). How the three modes compare: `aerotraj bench recon`
   (docs/measurements.md, "Recon").
-* "gps" (simulation only: attitude from the true pose, as a perfect AHRS): the GPS fix, less the GPS bias seen on the take-off pad decayed with the bias's
-  correlation time. The GPS error (aerotraj/sim/sensors.py) is a Gauss-Markov bias of metres with a
+* "gps": the GPS fix, less the GPS bias seen on the take-off pad decayed with the bias's
+  correlation time; the attitude from the take-off compass and gravity in each frame's
+  accelerometer, as the GPS-only baseline's (`sensor_pose`). The GPS error (aerotraj/sim/sensors.py) is a Gauss-Markov bias of metres with a
   120 s correlation time plus white noise; the bias moves every rooftop point of a pass together,
   and a preset's recon flight (one line, ~100 s in all) is shorter than that correlation time, so
   neither the vote nor averaging over passes removes it. The pad's position is known (a surveyed
@@ -104,18 +105,21 @@ class ReconResult:
         return not self.buildings
 
 
-def sensor_pose(frame: Frame, origin: LocalFrame, position: str = "gps") -> np.ndarray | None:
-    """World ENU <- sensor pose: attitude from pose_true, position from the GPS fix (antenna =
-    body origin; the mount's lever arm is applied). None when the frame cannot be placed."""
-    if frame.pose_true is None:
-        return None
+def sensor_pose(frame: Frame, origin: LocalFrame, position: str = "gps", yaw: float = 0.0) -> np.ndarray | None:
+    """World ENU <- sensor pose. "true": the simulation's truth (a comparison for the benches;
+    None outside a simulation). "gps": what the drone measures, as the GPS-only baseline places a
+    frame (aerotraj.slam.baselines.body_rotation): the fix for the position (antenna = body
+    origin; the mount's lever arm applied), the take-off compass heading `yaw` with roll and pitch
+    from gravity in the frame's accelerometer for the attitude. None when the frame cannot be placed."""
+    from aerotraj.slam.baselines import body_rotation
+
     if position == "true":
         return frame.pose_true
     if frame.gps is None or not frame.gps.valid:
         return None
-    body_R = frame.pose_true[:3, :3] @ frame.mount[:3, :3].T
+    body_R = body_rotation(frame.imu, yaw)
     T = np.eye(4)
-    T[:3, :3] = frame.pose_true[:3, :3]
+    T[:3, :3] = body_R @ frame.mount[:3, :3]
     T[:3, 3] = origin.to_enu(frame.gps.lat, frame.gps.lon, frame.gps.alt)[0] + body_R @ frame.mount[:3, 3]
     return T
 
@@ -196,6 +200,7 @@ class ReconPipeline:
         self.gyro = PadGyroBias() if self.config.pad_gyro_calibration else None
         self._fed = False
         self._last_position: tuple[float, np.ndarray] | None = None  # "true"/"gps": the last frame's (t, position)
+        self._gps_yaw = 0.0  # "gps": the body's heading, from the take-off compass
 
     def pose(self, frame: Frame) -> np.ndarray | None:
         """World ENU <- sensor pose of a frame as `config.position` says; odometry sees every frame
@@ -204,7 +209,9 @@ class ReconPipeline:
         if self.config.position == "true":
             return sensor_pose(frame, self.origin, "true")
         if self.config.position == "gps":
-            T = sensor_pose(frame, self.origin, "gps")
+            if first and frame.take_off is not None:
+                self._gps_yaw = frame.take_off.yaw  # the compass on the pad; the drone holds its heading
+            T = sensor_pose(frame, self.origin, "gps", self._gps_yaw)
             if T is None or not self.config.pad_anchor:
                 return T
             if first and frame.take_off is not None:

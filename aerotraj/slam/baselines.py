@@ -118,6 +118,21 @@ class KissIcpOdometry(_FrameStepper):
         return self._record(float(frame.t), pose)
 
 
+def body_rotation(imu: np.ndarray, yaw: float) -> np.ndarray:
+    """World <- body attitude from what the drone measures: the heading `yaw` (the drone never yaws
+    within a tour) with roll and pitch from the gravity direction in the accelerometer samples
+    `imu` (IMU_COLUMNS; the specific force points up in the body frame when not accelerating)."""
+    imu = np.asarray(imu, float).reshape(-1, 7)
+    imu = imu[np.isfinite(imu).all(axis=1)]
+    R_yaw = Rotation.from_euler("z", yaw).as_matrix()
+    if len(imu) == 0:
+        return R_yaw
+    f = imu[:, 1:4].mean(axis=0)
+    roll = np.arctan2(f[1], f[2])
+    pitch = np.arctan2(-f[0], np.hypot(f[1], f[2]))
+    return R_yaw @ Rotation.from_euler("xyz", [roll, pitch, 0.0]).as_matrix()
+
+
 class GpsOdometry(_FrameStepper):
     """GPS-only positioning behind `register_frame(frame) -> world <- sensor`."""
 
@@ -129,17 +144,6 @@ class GpsOdometry(_FrameStepper):
     def start_session(self, pose: np.ndarray) -> None:
         """GPS has no session state; kept so all estimators share one interface."""
 
-    def _body_rotation(self, frame: Frame) -> np.ndarray:
-        imu = np.asarray(frame.imu, float).reshape(-1, 7)
-        imu = imu[np.isfinite(imu).all(axis=1)]
-        R_yaw = Rotation.from_euler("z", self.yaw).as_matrix()
-        if len(imu) == 0:
-            return R_yaw
-        f = imu[:, 1:4].mean(axis=0)  # specific force ~ up in the body frame when not accelerating
-        roll = np.arctan2(f[1], f[2])
-        pitch = np.arctan2(-f[0], np.hypot(f[1], f[2]))
-        return R_yaw @ Rotation.from_euler("xyz", [roll, pitch, 0.0]).as_matrix()
-
     def register_frame(self, frame: Frame) -> np.ndarray:
         if not self._accept_time(frame):
             return self._poses[-1].copy() if self._poses else np.eye(4)
@@ -148,7 +152,7 @@ class GpsOdometry(_FrameStepper):
             self.stats["held"] += 1
             return self._record(float(frame.t), self._poses[-1] if self._poses else np.eye(4))
         body = np.eye(4)
-        body[:3, :3] = self._body_rotation(frame)
+        body[:3, :3] = body_rotation(frame.imu, self.yaw)
         body[:3, 3] = self.origin.to_enu(fix.lat, fix.lon, fix.alt)[0]
         mount = np.asarray(frame.mount, float)
         pose = body @ mount if np.isfinite(mount).all() else body
