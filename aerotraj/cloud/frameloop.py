@@ -36,6 +36,7 @@ from aerotraj.geo import DEFAULT_ORIGIN, LocalFrame
 from aerotraj.model.interior import InteriorConfig
 from aerotraj.slam.backends import Context, PositioningConfig, make_positioning, positioning_names
 from aerotraj.slam.drift import DriftConfig
+from aerotraj.slam.placement import TILT_SIGMA_DEG
 from aerotraj.slam.revisit import RevisitConfig
 
 log = logging.getLogger(__name__)
@@ -52,7 +53,7 @@ class PipelineConfig(PositioningConfig):
     positioning: str = Field("slam", description=f"a positioning backend: {', '.join(positioning_names())}")
     detect_drift: bool = Field(True, description="run Algorithm 1 against GPS; off for runs that judge the odometry alone")
     gps_heading: bool = Field(True, description="refine the take-off placement from the GPS track at the end (aerotraj.slam.placement): the heading, and the tilt and position where the receiver is good enough (RTK)")
-    take_off_tilt_sigma_deg: float = Field(0.5, gt=0, description="1-sigma of the take-off roll and pitch from gravity at rest (an accelerometer bias of 0.05 m/s² tilts it 0.3 deg)")
+    take_off_tilt_sigma_deg: float = Field(TILT_SIGMA_DEG, gt=0, description="1-sigma of the take-off roll and pitch from gravity at rest (aerotraj.slam.placement)")
     gps_bias_tau_s: float = Field(120.0, gt=0, description="correlation time of the receiver's bias: fixes count as independent once per this")
     recalibrate: bool = True
     drift: DriftConfig = Field(default_factory=DriftConfig)
@@ -282,25 +283,25 @@ class FrameLoop:
         if self._assembly_error is not None:
             raise self._assembly_error
         t1 = time.monotonic()
-        extra, turn = {}, None
+        extra, placement = {}, None
         if self.poses or self.positioning.deferred:
             t = np.array([p[0] for p in self.poses])
             sessions = np.array([p[1] for p in self.poses], dtype=int)
             online = np.array([p[2] for p in self.poses]).reshape(-1, 4, 4)
             final, extra = self.positioning.finish(t, sessions, online)
-            turn = self._placement(t, final)
-            if turn is not None:
-                final = turn.poses(final)
-                extra = {**extra, "placement": turn.to_dict()}
+            placement = self._placement(t, final)
+            if placement is not None:
+                final = placement.poses(final)
+                extra = {**extra, "placement": placement.to_dict()}
             self.poses = [(float(a), int(b), P) for a, b, P in zip(t, sessions, final)]
         t2 = time.monotonic()
         if self.assembler.spilled:
             self.assembler.repose([p for _, _, p in self.poses])
             self.assembler.settle()
-            turn = None  # placed by the turned poses already
+            placement = None  # placed at the corrected poses already
         model = self.assembler.model()
-        if turn is not None and len(model):
-            model = replace(model, xyz=turn.points(model.xyz))
+        if placement is not None and len(model):
+            model = replace(model, xyz=placement.points(model.xyz))
         model, interior = drop_interior(model, self.config.interior)
         # Wall clock, for the report (no decision reads it): the model's thread catching up, the
         # final poses (refinement, placement), the model placed at them.

@@ -16,8 +16,8 @@ their mean sees t + b, with the bias's whole sigma (and not the rotation: the bi
 least trustworthy part of the fixes, and through the track's lever about the pad a metre of it
 would turn the session by a degree). So a code receiver (1.5 m bias, 3 m vertical)
 refines the heading to a fraction of a degree and leaves tilt and position to their priors, while
-RTK (centimetres, aerotraj.sim.sensors) pins all six. Written here: a closed-form linear least
-squares of a few lines with this error model, which no library offers.
+RTK (centimetres, aerotraj.sim.sensors) pins all six. Written here: a Gauss-Newton on a 6x6 linear least
+squares with this error model, which no library offers.
 """
 
 from __future__ import annotations
@@ -69,12 +69,15 @@ class Placement:
                 "fixes": self.fixes}
 
 
+TILT_SIGMA_DEG = 0.5  # the take-off roll and pitch from gravity at rest, 1-sigma (an accelerometer bias of 0.05 m/s² tilts it 0.3 deg)
+
+
 @dataclass(frozen=True)
 class Priors:
     """The take-off state's 1-sigmas: the compass heading and the tilt at rest (rad), the pad (m)."""
 
     heading: float
-    tilt: float = math.radians(0.5)
+    tilt: float = math.radians(TILT_SIGMA_DEG)
     position: float = 0.03
 
 
