@@ -92,12 +92,28 @@ def match(found, truth) -> list[dict]:
     return out
 
 
-def run() -> dict:
+# The flights' scenes (`run`'s default table): the paper's kinds of building, one per roof shape,
+# issue 23's pitched roofs on L, T, U and courtyard footprints, a building of parts, and scenes of several.
+FLIGHT_PRESETS = ("small-rect", "gabled", "l-shape", "courtyard", "hipped", "pyramidal", "skillion", "gambrel", "mansard",
+                  "l-hipped", "t-gabled", "u-hipped", "courtyard-hipped", "tower-on-podium", "neighbourhood", "campus")
+
+
+def run(presets: str = "", every: int = 2) -> dict:
+    """The whole table, or (`presets`: scene names, comma-separated) those presets' flights alone,
+    every `every`-th frame streamed (the campus's 1 Hz rows aside)."""
     import time
 
+    from aerotraj.errors import require
     from aerotraj.recon.metrics import boundary_scores
     from aerotraj.recon.pipeline import recon_cloud
+    from aerotraj.world.presets import SCENE_PRESETS
 
+    names = [n.strip() for n in presets.split(",") if n.strip()]
+    for n in names:
+        require(n in SCENE_PRESETS, "presets", n, f"not a scene preset; known: {', '.join(SCENE_PRESETS)}")
+    require(every >= 1, "every", every, "must be >= 1")
+    if names:
+        return {"goal": GOAL, **_flights(names, every)}
     truth = example_buildings()
     cloud = synthetic_cloud(truth, example_trees())
     t0 = time.process_time()
@@ -118,7 +134,7 @@ def run() -> dict:
             "cpu_s": round(cpu, 2),
         },
     }
-    out.update(_flights())
+    out.update(_flights(FLIGHT_PRESETS, every))
     return out
 
 
@@ -167,12 +183,24 @@ def score(result, truth) -> dict:
         "odometry_ms_per_frame": round(result.odometry_ms_per_frame, 1),
         "gps_minus_odometry_m": result.gps_minus_odometry_m,
         "frames": result.frames,
+        "buildings": [_named(t, result.buildings) for t in truth],
         "per_building": per,
     }
 
 
-def _flights() -> dict:
-    """Simulated recon flights over the presets and the campus (trees beside the buildings), each
+def _named(t, found) -> dict:
+    """A true building beside the found one overlapping it most (intersection over union): their
+    parts and the parts' roof shapes, lowest part first."""
+    best = max(found, key=lambda f: f.polygon.intersection(t.polygon).area / f.polygon.union(t.polygon).area, default=None)
+    if best is None or best.polygon.intersection(t.polygon).area <= 0:
+        return {"name": t.name, "found": False, "parts_true": len(t.parts)}
+    shapes = lambda b: [p.roof_shape for p in sorted(b.parts, key=lambda p: p.base)]  # noqa: E731
+    return {"name": t.name, "found": True, "parts": f"{len(best.parts)}/{len(t.parts)}", "roof_shapes": shapes(best),
+            "true_shapes": shapes(t), "named_right": shapes(best) == shapes(t)}
+
+
+def _flights(names, every: int) -> dict:
+    """Simulated recon flights over the preset scenes `names` (trees beside the buildings), each
     streamed once to three pipelines: frames placed by odometry from the take-off pad (default),
     by GPS, and by the true pose (the share of the error that positioning causes); the campus also
     at 1 Hz and at 1 Hz through the `high` compression profile."""
@@ -181,14 +209,15 @@ def _flights() -> dict:
 
     configs = {p: ReconConfig(position=p) for p in POSITIONS}
     out = {}
-    # Presets at 5 Hz (every other frame) to keep the benchmark to minutes.
-    for name in ("small-rect", "gabled", "l-shape", "courtyard", "hipped", "pyramidal", "skillion", "gambrel", "mansard"):
+    # At 5 Hz by default (every other frame) to keep the benchmark to minutes.
+    for name in names:
         sc = scene_preset(name)
-        out[name] = {k: score(r, sc.buildings) for k, r in recon_flights(sc, configs, every=2)[0].items()}
-    sc = scene_preset("campus")
-    for label, every, profile in (("5hz", 2, None), ("1hz", 10, None), ("1hz_high", 10, "high")):
-        for k, r in recon_flights(sc, configs, every=every, profile=profile)[0].items():
-            out.setdefault("campus", {})[f"{k}_{label}"] = score(r, sc.buildings)
+        if name != "campus":
+            out[name] = {k: score(r, sc.buildings) for k, r in recon_flights(sc, configs, every=every)[0].items()}
+            continue
+        for label, stride, profile in ((f"{10 / every:g}hz", every, None), ("1hz", 10, None), ("1hz_high", 10, "high")):
+            for k, r in recon_flights(sc, configs, every=stride, profile=profile)[0].items():
+                out.setdefault("campus", {})[f"{k}_{label}"] = score(r, sc.buildings)
     ms = [v["ms_per_frame"] for runs in out.values() for v in runs.values()]
     odo = [v["odometry_ms_per_frame"] for runs in out.values() for k, v in runs.items() if k.startswith("odometry")]
     summary = {p: {m: float(np.median([v[m] for runs in out.values() for k, v in runs.items() if k.split("_")[0] == p]))
