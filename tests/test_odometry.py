@@ -51,6 +51,14 @@ def test_tracks_a_simulated_flight(flight, ours):
     assert odo.stats["registered"] == len(flight.frames) - 1  # every frame but the first (it seeds the map)
 
 
+def test_reports_cpu_time_per_stage(ours):
+    odo, _ = ours
+    stages = odo.summary()["cpu_ms_per_frame_by_stage"]
+    assert set(stages) == {"deskew", "preprocess", "register", "map"}
+    assert all(ms > 0 for ms in stages.values()), stages  # every stage ran and was clocked
+    assert odo.summary()["deskew_ms_per_frame"] >= stages["deskew"]  # per deskewed frame; the first frame is not deskewed
+
+
 def test_gps_only_is_metres_off(flight):
     gps = GpsOdometry(flight.origin, yaw=flight.plan.yaw)
     _run(gps, flight.frames)

@@ -5,8 +5,9 @@ from its walls (`aerotraj.sim.flight.standin_plan`: take-off, the loop, 1 m/s) w
 spin axis is vertical (the sides tour's mount), 200 Hz IMU and GPS with its bias. Three estimators
 fly it frame by frame: `aerotraj.slam.odometry.Odometry` (ours), unmodified KISS-ICP and GPS-only
 (`aerotraj.slam.baselines`), and ours without deskewing the rolling sweeps; ours also flies the
-first stretch on instantaneous sweeps (the per-frame time before sweeps were rolling). Figures: ms/frame on one core (goal <= 33 ms, the paper's per-frame
-reconstruction time) and drift in % of distance flown (goal <= 1 %). `aerotraj_lio_refined` is
+first stretch on instantaneous sweeps (the per-frame time before sweeps were rolling). Figures: ms/frame on one core, the thread's CPU time, with a per-stage
+breakdown (goal <= 25 ms, issue 21; the paper's per-frame reconstruction time is 33 ms) and drift in % of
+distance flown (goal <= 0.05 %). `aerotraj_lio_refined` is
 ours after the session's keyframe pose graph built during the flight (aerotraj.slam.refine_online,
 its passes run here one keyframe after the other), as the cloud assembles the model: its figures,
 and the refinement's keyframes, loop edges, seconds in all and seconds left for the session's end;
@@ -59,26 +60,31 @@ def drift_figures(estimate: Trajectory, truth: Trajectory) -> dict:
     }
 
 
-def _score(estimator, seconds: list[float], truth: Trajectory) -> dict:
-    ms = 1000 * np.asarray(seconds)
-    out = {"frames": len(ms), "ms_per_frame_mean": round(float(ms.mean()), 2), "ms_per_frame_p95": round(float(np.percentile(ms, 95)), 2)}
+def _score(estimator, cpu: list[float], wall: list[float], truth: Trajectory) -> dict:
+    ms, wall_ms = 1000 * np.asarray(cpu), 1000 * np.asarray(wall)
+    out = {"frames": len(ms), "ms_per_frame_mean": round(float(ms.mean()), 2), "ms_per_frame_p95": round(float(np.percentile(ms, 95)), 2),
+           "wall_ms_per_frame_mean": round(float(wall_ms.mean()), 2), "wall_ms_per_frame_p95": round(float(np.percentile(wall_ms, 95)), 2)}
     out.update(drift_figures(estimator.trajectory, truth))
     return out
 
 
 def run_estimators(estimators: dict, frames, truth: Trajectory, until: dict | None = None) -> dict:
     """Feed each frame to every estimator (those in `until` only up to that time), timing each
-    register_frame on this process's CPU clock; frames are consumed as they come (a 5-minute flight
-    does not fit in memory twice)."""
+    register_frame by the calling thread's CPU clock and by wall clock; frames are consumed as they
+    come (a 5-minute flight does not fit in memory twice). Not the process's CPU clock: it also
+    counts other threads' work during the call (KISS-ICP's thread pool spinning after its own frame
+    made ours read 112.7 ms a frame against 33.8 ms)."""
     until = until or {}
-    seconds = {name: [] for name in estimators}
+    cpu = {name: [] for name in estimators}
+    wall = {name: [] for name in estimators}
     for f in frames:
         for name, est in estimators.items():
             if f.t <= until.get(name, np.inf):
-                c0 = time.process_time()
+                c0, w0 = time.thread_time(), time.perf_counter()
                 est.register_frame(f)
-                seconds[name].append(time.process_time() - c0)
-    return {name: _score(est, seconds[name], truth) for name, est in estimators.items()}
+                cpu[name].append(time.thread_time() - c0)
+                wall[name].append(time.perf_counter() - w0)
+    return {name: _score(est, cpu[name], wall[name], truth) for name, est in estimators.items()}
 
 
 def _on_instantaneous_sweeps(world, plan, start, duration: float) -> dict:
@@ -143,7 +149,9 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
     odometry = estimators["aerotraj_lio"]
     results.update(_refined(odometry, truth))
     ours = results["aerotraj_lio"]
-    ours["deskew_ms_per_frame"] = odometry.summary()["deskew_ms_per_frame"]
+    summary = odometry.summary()
+    ours["deskew_ms_per_frame"] = summary["deskew_ms_per_frame"]
+    ours["cpu_ms_per_frame_by_stage"] = summary["cpu_ms_per_frame_by_stage"]
     results["aerotraj_lio_instantaneous_sweeps"] = _on_instantaneous_sweeps(world, plan, start, min(duration, kiss_duration))
     return {
         "flight": {
@@ -155,12 +163,12 @@ def run(duration: float = 300.0, kiss_duration: float = 30.0) -> dict:
             "lidar": "ouster-os1-64 1024x10, spin axis vertical",
             "simulate_and_estimate_s": round(time.perf_counter() - c0, 1),
         },
-        "goals": {"ms_per_frame": 33.0, "drift_pct": 1.0, "deskew_ms_per_frame": 3.0},
-        "meets_goals": {"ms_per_frame": ours["ms_per_frame_mean"] <= 33.0, "drift_pct": ours["drift_pct"] <= 1.0,
+        "goals": {"ms_per_frame": 25.0, "drift_pct": 0.05, "deskew_ms_per_frame": 3.0},
+        "meets_goals": {"ms_per_frame": ours["ms_per_frame_mean"] <= 25.0, "drift_pct": ours["drift_pct"] <= 0.05,
                         "deskew_ms_per_frame": (ours["deskew_ms_per_frame"] or 0.0) <= 3.0},
         "results": results,
         "odometry_stats": estimators["aerotraj_lio"].stats,
-        "clock": "time.process_time per register_frame call, one thread; the machine's load inflates it",
+        "clock": "ms_per_frame: the calling thread's CPU time per register_frame (time.thread_time); wall_ms_per_frame: wall clock, which the machine's load inflates",
         "load_average_1min": round(os.getloadavg()[0], 2),
         "cpu_count": os.cpu_count(),
     }

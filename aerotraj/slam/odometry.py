@@ -40,6 +40,8 @@ from __future__ import annotations
 
 import json
 import logging
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +108,9 @@ class OdometryConfig(BaseModel):
             raise InputError("odometry config", str(path), f"not a valid config: {exc}") from None
 
 
+STAGES = ("deskew", "preprocess", "register", "map")  # `Odometry.timing`'s stages: the sweep moved to its stamp; cleaned, downsampled, covariances; registration and fusion; keyframe into the map
+
+
 def _compose(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """T exp(delta) with delta = [rotation vector, translation] in T's own frame (first order in SE(3))."""
     out = T.copy()
@@ -143,7 +148,8 @@ class Odometry:
         self._imu_after = np.zeros((0, 7))  # the last frame's IMU samples after its stamp (the rest of its sweep)
         self._rate = np.zeros(3)  # sensor-frame angular rate of the last frame step, for sweeps without IMU
         self.last_points = np.zeros((0, 3), np.float32)  # the last frame's points at its stamp (deskewed)
-        self.timing = {"deskew_s": 0.0, "deskewed_frames": 0}
+        self.timing = dict.fromkeys(STAGES, 0.0)  # CPU seconds of this thread per stage, for the benches
+        self.deskewed_frames = 0
         self.on_keyframe = None  # called with each keyframe as it enters the map (aerotraj.slam.refine_online)
         self._accel_bias = np.zeros(3)  # body frame, m/s²
         self.start_session(np.eye(4) if start_pose is None else start_pose)
@@ -257,29 +263,27 @@ class Odometry:
         """The frame's points at its stamp (aerotraj.slam.deskew), from the predicted state."""
         if frame.point_time is None or not self.config.deskew or len(frame.point_time) != len(frame.points):
             return frame.points
-        import time
-
         from aerotraj.slam.deskew import SweepState, deskew
 
-        started = time.perf_counter()
-        R = pose[:3, :3]
-        state = SweepState(R.T @ velocity, R.T @ GRAVITY, self._gyro_bias, self._accel_bias, self._rate)
-        out = deskew(frame.points, frame.point_time, imu, float(frame.t), mount_R, state)
-        self.timing["deskew_s"] += time.perf_counter() - started
-        self.timing["deskewed_frames"] += 1
+        with self._clocked("deskew"):
+            R = pose[:3, :3]
+            state = SweepState(R.T @ velocity, R.T @ GRAVITY, self._gyro_bias, self._accel_bias, self._rate)
+            out = deskew(frame.points, frame.point_time, imu, float(frame.t), mount_R, state)
+        self.deskewed_frames += 1
         return out
 
     def _clean_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The usable returns, split at `far_range` into (near, far)."""
         c = self.config
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        r2 = np.einsum("ij,ij->i", pts, pts)  # NaN or inf in any coordinate makes it non-finite
-        finite = np.isfinite(r2)
-        if not finite.all():
-            self.stats["nan_points_dropped"] += int((~finite).sum())
-        near = (r2 >= c.min_range**2) & (r2 <= c.far_range**2)
-        far = (r2 > c.far_range**2) & (r2 <= c.max_range**2)
-        return pts[near], pts[far]
+        with self._clocked("preprocess"):
+            pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+            r2 = np.einsum("ij,ij->i", pts, pts)  # NaN or inf in any coordinate makes it non-finite
+            finite = np.isfinite(r2)
+            if not finite.all():
+                self.stats["nan_points_dropped"] += int((~finite).sum())
+            near = (r2 >= c.min_range**2) & (r2 <= c.far_range**2)
+            far = (r2 > c.far_range**2) & (r2 <= c.max_range**2)
+            return pts[near], pts[far]
 
     def _predict(self, frame: Frame, imu: np.ndarray, dt: float, mount_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pose and velocity at the frame's time from the IMU samples since the last frame's stamp
@@ -353,6 +357,12 @@ class Odometry:
         source = self._source_cloud(near, far)
         if source.size() < c.min_points:
             return None
+        with self._clocked("register"):
+            return self._registered(source, predicted, dt)
+
+    def _registered(self, source, predicted: np.ndarray, dt: float) -> np.ndarray | None:
+        """small_gicp's registration of `source` from the prediction, fused with the prior."""
+        c = self.config
         result = self._sg.align(
             self._target,
             source,
@@ -389,13 +399,14 @@ class Odometry:
         small_gicp's preprocess_points with two voxel sizes: near and far returns are downsampled
         apart, then the covariances come from the merged cloud's neighbours."""
         if self._source is None:
-            c = self.config
-            sg = self._sg
-            near_ds = sg.voxelgrid_sampling(near, c.downsampling_resolution, num_threads=1).points()
-            far_ds = sg.voxelgrid_sampling(far, c.far_downsampling_resolution, num_threads=1).points()
-            cloud = sg.PointCloud(np.vstack([near_ds, far_ds]))
-            sg.estimate_covariances(cloud, sg.KdTree(cloud, num_threads=1), num_neighbors=c.num_neighbors, num_threads=1)
-            self._source = cloud
+            with self._clocked("preprocess"):
+                c = self.config
+                sg = self._sg
+                near_ds = sg.voxelgrid_sampling(near, c.downsampling_resolution, num_threads=1).points()
+                far_ds = sg.voxelgrid_sampling(far, c.far_downsampling_resolution, num_threads=1).points()
+                cloud = sg.PointCloud(np.vstack([near_ds, far_ds]))
+                sg.estimate_covariances(cloud, sg.KdTree(cloud, num_threads=1), num_neighbors=c.num_neighbors, num_threads=1)
+                self._source = cloud
         return self._source
 
     def _add_keyframe(self, near: np.ndarray, far: np.ndarray, pose: np.ndarray, t: float) -> None:
@@ -403,14 +414,26 @@ class Odometry:
             self._target = self._sg.GaussianVoxelMap(self.config.map_voxel_resolution)
             self._target.set_lru(horizon=self.config.map_horizon, clear_cycle=10)
         cloud = self._source_cloud(near, far)
-        self._target.insert(cloud, pose)
+        with self._clocked("map"):
+            self._target.insert(cloud, pose)
         self._last_keyframe_pose = pose.copy()
         self._keyframes.append(Keyframe(t, pose.copy(), np.asarray(cloud.points())[:, :3].astype(np.float32)))
         if self.on_keyframe is not None:
             self.on_keyframe(self._keyframes[-1])
 
     def summary(self) -> dict:
-        n = self.timing["deskewed_frames"]
-        deskew_ms = round(1e3 * self.timing["deskew_s"] / n, 3) if n else None
+        n = self.deskewed_frames
+        deskew_ms = round(1e3 * self.timing["deskew"] / n, 3) if n else None
+        frames = max(self.stats["frames"], 1)
         return {"config": json.loads(self.config.model_dump_json()), "sessions": self._session + 1, **self.stats,
-                "deskewed_frames": n, "deskew_ms_per_frame": deskew_ms}
+                "deskewed_frames": n, "deskew_ms_per_frame": deskew_ms,
+                "cpu_ms_per_frame_by_stage": {k: round(1e3 * v / frames, 3) for k, v in self.timing.items()}}
+
+    @contextmanager
+    def _clocked(self, stage: str):
+        """Adds this thread's CPU time inside the block to `timing[stage]` (a measurement only)."""
+        started = time.thread_time()
+        try:
+            yield
+        finally:
+            self.timing[stage] += time.thread_time() - started
