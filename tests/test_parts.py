@@ -176,11 +176,11 @@ def test_geojson_round_trip_and_parts_that_do_not_touch(tmp_path):
     assert isinstance(c, PartedBuilding) and c.name == b.name and [p.name for p in c.parts] == ["podium", "tower"]
     for p, q in zip(b.parts, c.parts):
         assert np.allclose(p.footprint, q.footprint, atol=1e-6) and (q.base, q.top) == pytest.approx((p.base, p.top), abs=1e-6)
-    # An outline whose parts fall apart: a building per group, and a warning.
+    # An outline whose parts fall apart (a drawing gap narrower than osmrest.MIN_WIDTH between them): a building per group, and a warning.
     apart = {"type": "FeatureCollection", "features": [
         Building("outline", rect(40, 10), 5.0).to_geojson_feature(DEFAULT_ORIGIN),
-        Building("west", rect(10, 10, -15, 0), 5.0, part_of="").to_geojson_feature(DEFAULT_ORIGIN),
-        Building("east", rect(10, 10, 15, 0), 7.0, part_of="").to_geojson_feature(DEFAULT_ORIGIN)]}
+        Building("west", rect(19.8, 10, -10.1, 0), 5.0, part_of="").to_geojson_feature(DEFAULT_ORIGIN),
+        Building("east", rect(19.8, 10, 10.1, 0), 7.0, part_of="").to_geojson_feature(DEFAULT_ORIGIN)]}
     got = read_buildings(apart, DEFAULT_ORIGIN)
     assert [x.name for x in got.buildings] == ["outline #1", "outline #2"]
     assert any("its parts' footprints make 2 separate groups" in w for w in got.warnings)

@@ -364,8 +364,10 @@ def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None, e
     .osm XML file, in `frame`, or when None in the file's own frame at its centroid. `select`: ids
     or names (`aerotraj.world.osm.select`); only those are read, so another building's bad tag does
     not stop them. Outlines holding building:part ways are read as their parts, together one
-    `aerotraj.world.parts.PartedBuilding` named after the outline (`each_part`: each its own building)."""
+    `aerotraj.world.parts.PartedBuilding` named after the outline (`each_part`: each its own building);
+    the outline's rest outside its parts is one more part (`aerotraj.world.osmrest`)."""
     from aerotraj.world import osm, parts
+    from aerotraj.world.osmrest import outline_rests
 
     src = osm.read_source(path_or_dict)
     if frame is None:  # at the buildings' centroid (a street or a shop in the same file does not move it)
@@ -373,6 +375,7 @@ def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None, e
     warnings = list(src.warnings)
     if any(osm.is_part(f.tags) for f in src.features):
         warnings += osm.link_parts(src.features, _outer_rings(src.features, frame))
+        warnings += outline_rests(src.features, frame)
     chosen = osm.select(src.features, select)
     buildings = [b for f in chosen for b in buildings_from_feature(f.feature, frame, f.index, f.prefix, warnings, f.part_of)]
     return GeoBuildings(buildings if each_part else parts.join_parts(buildings, src.features, chosen, warnings), frame, warnings)
