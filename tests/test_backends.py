@@ -6,6 +6,7 @@ import pytest
 from aerotraj.cloud.frameloop import FrameLoop, PipelineConfig
 from aerotraj.cloud.pipeline import ReconstructionPipeline
 from aerotraj.errors import InputError
+from aerotraj.model.io import read_laz, read_ply
 from aerotraj.sim.drone import flight_messages
 from aerotraj.lidar import preset
 from aerotraj.sim.flight import SimConfig, fly, standin_plan
@@ -52,7 +53,10 @@ def test_a_new_backend_is_one_class_and_one_registry_line_and_flies_through_the_
     first = take_off_pose(fl.simulate(0)[0])  # what the drone knew on the pad, not its true pose
     assert len(pipe.poses) == len(messages) and all(np.array_equal(p, first) for _, _, p in pipe.poses)
     assert not np.array_equal(first, fl.sensor_pose(0)) and np.linalg.norm(first[:3, 3] - fl.sensor_pose(0)[:3, 3]) < 0.2
-    assert summary["points"] > 1000 and (tmp_path / "model.laz").exists()
+    assert summary["points"] > 1000 and {"laz", "ply", "points", "model_files"} <= set(summary["finish_s"])
+    # the three files, written side by side, hold the same model
+    laz, ply, xyz = read_laz(tmp_path / "model.laz")[0], read_ply(tmp_path / "model.ply")[0], np.load(tmp_path / "model_xyz.npy")
+    assert len(xyz) == summary["points"] and np.array_equal(ply.xyz, xyz) and np.abs(laz.xyz - xyz).max() < 1e-3
 
 
 @pytest.mark.parametrize("name", ["slam", "kiss-icp", "gps"])

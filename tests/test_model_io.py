@@ -122,6 +122,30 @@ def test_laz_round_trip_crs_and_millimetre_coordinates(tmp_path):
     assert np.abs(back.intensity - model.intensity).max() < 1e-4
 
 
+def test_laz_records_are_those_laspy_s_own_setters_make():
+    """las_data fills the records' fields straight: the same integers and attributes as laspy's
+    scale-aware setters give, so the file is the one laspy would write."""
+    from aerotraj.model.io import crs_coords, las_data
+
+    model = model_near_origin(20_000)
+    las = las_data(model, DEFAULT_ORIGIN)
+    ref = laspy.LasData(las.header.copy(), points=laspy.ScaleAwarePointRecord.zeros(len(model), header=las.header))
+    coords = crs_coords(DEFAULT_ORIGIN, model.xyz, DEFAULT_ORIGIN.utm_epsg)
+    ref.x, ref.y, ref.z = coords.T
+    ref.gps_time, ref.session_id = model.gps_time, model.session
+    ref.intensity = np.clip(np.round(model.intensity * 65535), 0, 65535).astype(np.uint16)
+    assert las.points.array.tobytes() == ref.points.array.tobytes()
+
+
+def test_laz_refuses_a_model_wider_than_its_integers():
+    from aerotraj.errors import InputError
+    from aerotraj.model.io import las_data
+
+    far = PointModel(np.array([[0.0, 0, 0], [3.0e6, 0, 0]]), np.zeros(2), np.zeros(2, np.uint16))
+    with pytest.raises(InputError, match="2147 km"):
+        las_data(far, DEFAULT_ORIGIN)
+
+
 @pytest.mark.parametrize("span", [300.0, 5000.0, 600_000.0])
 def test_crs_coordinates_match_the_exact_transform(span):
     """The fitted polynomial within FIT_TOLERANCE_M of pyproj point by point; a box too large for

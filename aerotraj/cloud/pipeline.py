@@ -4,8 +4,9 @@
 positioning backend, drift detection against GPS, recalibration command, model assembly); `finish`
 writes the model (LAZ with the mission's CRS, PLY), the SLAM trajectory and the drift history to
 the session folder, and says how long after the last frame the model was on disk (`model_ready_s`,
-and what took it: `finish_s`, the frame loop's end and each file; wall clock, figures for the
-report that no decision reads).
+and what took it: `finish_s`, the frame loop's end and each file, the PLY and points written beside
+the LAZ, so `model_files` is less than their sum; wall clock, figures for the report that no
+decision reads).
 
 `ReconCloudPipeline` (reconnaissance): decode -> place by GPS position and AHRS attitude -> rooftop
 extraction -> buildings GeoJSON.
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +53,12 @@ def frame_from_message(msg: dict, decoded) -> Frame:
         leg=int(msg.get("leg", -1)),
         take_off=None if take_off is None else TakeOff.from_list(take_off),
     )
+
+
+def _timed(call, *args, **kwargs) -> tuple[object, float]:
+    """call's result and its wall seconds."""
+    t = time.monotonic()
+    return call(*args, **kwargs), time.monotonic() - t
 
 
 class ReconstructionPipeline:
@@ -111,13 +119,17 @@ class ReconstructionPipeline:
         summary = {"points": len(model), "events": loop.events, "sessions": loop.slam_session + 1, "skipped": loop.skipped,
                    "odometry": {}, **result.extra}
         times = {"frame_loop": t1 - t0, **summary.pop("loop_s", {})}  # the loop's: its model thread, the final poses, the model at them
-        if self.config.write_model and len(model):
-            tf = time.monotonic()
-            summary["model_laz"] = str(write_laz(self.dir / "model.laz", model, self.frame, epsg=self.config.epsg))
-            times["laz"] = time.monotonic() - tf
-            summary["model_ply"] = str(write_ply(self.dir / "model.ply", model))
-            times["ply"] = time.monotonic() - tf - times["laz"]
-        np.save(self.dir / "model_xyz.npy", model.xyz)
+        # The PLY and the points go to disk on a thread beside the LAZ: their writes release the
+        # GIL (lazrs' compression holds it), so the disk's time hides under the compression's.
+        write = self.config.write_model and len(model) > 0
+        with ThreadPoolExecutor(1, thread_name_prefix="aerotraj-files") as files:
+            ply = files.submit(_timed, write_ply, self.dir / "model.ply", model) if write else None
+            points = files.submit(_timed, np.save, self.dir / "model_xyz.npy", model.xyz)
+            if write:
+                laz, times["laz"] = _timed(write_laz, self.dir / "model.laz", model, self.frame, epsg=self.config.epsg)
+                path, times["ply"] = ply.result()
+                summary["model_laz"], summary["model_ply"] = str(laz), str(path)
+            times["points"] = points.result()[1]
         t2 = time.monotonic()
         times["model_files"] = t2 - t1
         summary["finish_s"] = {k: round(v, 2) for k, v in times.items()}

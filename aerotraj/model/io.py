@@ -7,6 +7,8 @@ in [0, 1] maps to the full uint16 range. The mission's ENU origin goes into an "
 `read_laz` can return ENU again. The chunks are compressed on every core (lazrs' parallel
 backend), and the CRS coordinates come from a quadratic polynomial fitted to the exact transform
 over the model's box (`crs_coords`): pyproj's call per point was most of a large model's writing.
+The polynomial and the records' integers are compiled loops filling laspy's record array straight
+(its scale-aware setters copy and check field by field); the file is the one laspy's setters make.
 
 PLY: written by hand (a header plus one NumPy structured array, binary little endian) because
 Open3D's writer cannot carry gps_time / session attributes; Open3D reads the files (tested).
@@ -22,6 +24,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from aerotraj.errors import InputError, require
@@ -34,7 +37,6 @@ os.umask(_UMASK)
 _PLY_TYPES = {"f8": "double", "f4": "float", "u2": "ushort", "u1": "uchar", "i4": "int"}
 _PLY_DTYPES = {v: k for k, v in _PLY_TYPES.items()} | {"float64": "f8", "float32": "f4", "uint16": "u2", "uint8": "u1", "int32": "i4"}
 FIT_TOLERANCE_M = 1e-4  # crs_coords' polynomial is used where it is this close to the exact transform (a tenth of the files' 1 mm)
-_FIT_CHUNK = 1 << 20  # points per polynomial evaluation (its terms are 10 columns of float64)
 
 
 def _atomic(path, write) -> Path:
@@ -90,10 +92,30 @@ def _column_bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _terms(enu: np.ndarray, centre: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """The quadratic's 10 terms, (10, N): a row per term (a product with few columns on the right
-    is BLAS's slow case)."""
+    """The quadratic's 10 terms, (N, 10), for the fit's few nodes (`_quadratic` evaluates the same
+    terms point by point)."""
     x, y, z = ((enu - centre) / scale).T
-    return np.stack([np.ones(len(x)), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z])
+    return np.stack([np.ones(len(x)), x, y, z, x * x, y * y, z * z, x * y, x * z, y * z], axis=1)
+
+
+@numba.njit(cache=True, nogil=True)
+def _quadratic(enu, centre, scale, coef, base, out):
+    """out[i] = base + coef @ terms(enu[i]), one pass over the points (NumPy's 10 x N terms and
+    their product were most of a large model's CRS conversion)."""
+    for i in range(len(enu)):
+        x, y, z = (enu[i, 0] - centre[0]) / scale[0], (enu[i, 1] - centre[1]) / scale[1], (enu[i, 2] - centre[2]) / scale[2]
+        for r in range(3):
+            c = coef[r]
+            out[i, r] = base[r] + (c[0] + c[1] * x + c[2] * y + c[3] * z + c[4] * x * x + c[5] * y * y + c[6] * z * z + c[7] * x * y + c[8] * x * z + c[9] * y * z)
+
+
+@numba.njit(cache=True, nogil=True)
+def _scaled(coords, offsets, scales, X, Y, Z):
+    """The LAS integers of CRS coordinates: round((c - offset) / scale), as laspy's setter rounds."""
+    for i in range(len(coords)):
+        X[i] = np.int32(np.round((coords[i, 0] - offsets[0]) / scales[0]))
+        Y[i] = np.int32(np.round((coords[i, 1] - offsets[1]) / scales[1]))
+        Z[i] = np.int32(np.round((coords[i, 2] - offsets[2]) / scales[2]))
 
 
 def crs_coords(frame: LocalFrame, enu: np.ndarray, epsg: int) -> np.ndarray:
@@ -110,14 +132,12 @@ def crs_coords(frame: LocalFrame, enu: np.ndarray, epsg: int) -> np.ndarray:
     mids = np.stack(np.meshgrid(*[(a[1:] + a[:-1]) / 2 for a in axes], indexing="ij"), axis=-1).reshape(-1, 3)
     exact = frame.enu_to_crs(nodes, epsg)
     base = exact.mean(axis=0)
-    coef = np.linalg.lstsq(_terms(nodes, centre, scale).T, exact - base, rcond=None)[0].T  # (3, 10)
+    coef = np.linalg.lstsq(_terms(nodes, centre, scale), exact - base, rcond=None)[0].T  # (3, 10)
     check = np.concatenate([nodes, mids])
-    if np.abs((coef @ _terms(check, centre, scale)).T + base - frame.enu_to_crs(check, epsg)).max() > FIT_TOLERANCE_M / 2:  # a margin: the worst point lies between them
+    if np.abs(_terms(check, centre, scale) @ coef.T + base - frame.enu_to_crs(check, epsg)).max() > FIT_TOLERANCE_M / 2:  # a margin: the worst point lies between them
         return frame.enu_to_crs(enu, epsg)
     out = np.empty_like(enu)
-    for a in range(0, len(enu), _FIT_CHUNK):
-        out[a : a + _FIT_CHUNK] = (coef @ _terms(enu[a : a + _FIT_CHUNK], centre, scale)).T
-    out += base
+    _quadratic(enu, centre, scale, np.ascontiguousarray(coef), base, out)
     return out
 
 
@@ -131,17 +151,21 @@ def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, colo
     coords = crs_coords(frame, model.xyz, crs.to_epsg())
     header = laspy.LasHeader(point_format=7 if color_by_height else 6, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
-    header.offsets = np.floor(_column_bounds(coords)[0])
+    lo, hi = _column_bounds(coords)
+    require(float((hi - lo).max()) < 2**31 * 0.001, "model.xyz", f"{(hi - lo).max():.0f} m across", "must fit LAS's 32-bit integers at 1 mm (2147 km)")
+    header.offsets = np.floor(lo)
     header.add_extra_dim(laspy.ExtraBytesParams(name="session_id", type=np.uint16, description="SLAM session"))
     header.add_crs(crs)
     origin = json.dumps({"lat0": frame.lat0, "lon0": frame.lon0, "alt0": frame.alt0}).encode()
     header.vlrs.append(laspy.VLR(user_id=_ORIGIN_VLR[0], record_id=_ORIGIN_VLR[1], description="ENU origin", record_data=origin))
-    las = laspy.LasData(header, points=laspy.ScaleAwarePointRecord.zeros(len(model), header=header))  # sized once, not grown per field
-    las.x, las.y, las.z = coords[:, 0], coords[:, 1], coords[:, 2]
-    las.gps_time = model.gps_time
-    las.session_id = model.session.astype(np.uint16)
+    points = laspy.ScaleAwarePointRecord.zeros(len(model), header=header)  # sized once, not grown per field
+    a = points.array  # the records' fields set straight (laspy's setters check and copy each)
+    _scaled(coords, header.offsets, header.scales, a["X"], a["Y"], a["Z"])
+    a["gps_time"] = model.gps_time
+    a["session_id"] = model.session
     if model.intensity is not None:
-        las.intensity = np.clip(np.round(model.intensity * 65535), 0, 65535).astype(np.uint16)
+        a["intensity"] = np.clip(np.round(model.intensity * 65535), 0, 65535)
+    las = laspy.LasData(header, points=points)
     if color_by_height:
         rgb = height_colours(model.xyz[:, 2]).astype(np.uint16) * 257
         las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
