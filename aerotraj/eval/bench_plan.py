@@ -5,6 +5,12 @@ the paper's MTZ ILP on the same sub-graphs (tsp.benchmark_tsp), the recon flight
 the AeroTraj-st rectilinear baseline, and the minimum clearance. Paper (Table "Trajectory
 planning"): small building 50x50x20 m: AeroTraj 864 s total (including recon and re-calibration,
 about 150 s), AeroTraj-st 900 s; large building 100x50x20 m: 1430 s and 1520 s.
+
+`--building FILE` (a GeoJSON or .osm file, e.g. tests/data/helsinki-block.osm) plans every building
+of the file instead, as `aerotraj plan --building FILE` does (the LiDAR preset's recommended distance
+and speed, `--margin` as plan's), and reports per building the planning time, cells, path length,
+the closest approach to any of its parts' surfaces and the planner's coverage check
+(`aerotraj.plan.verify`), against issue 23's goals (FILE_GOALS).
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ PAPER = {
     "large-rect": {"aerotraj_total_s": 1430, "aerotraj_st_s": 1520},
 }
 GOALS = {"planning_s": 2.0, "gap": 0.01, "speedup_vs_mtz": 10.0}
+# Issue 23: each building of a real block plans in <= 3 s, >= distance - 1 m from every surface, every cell at the density.
+FILE_GOALS = {"planning_s": 3.0, "clearance_below_distance_m": 1.0}
 
 
 def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_nodes: int = 1000) -> dict:
@@ -79,8 +87,47 @@ def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_nodes: int = 1000)
     return out
 
 
-def run() -> dict:
+def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0) -> dict:
+    """Every building of a GeoJSON or .osm file planned as `aerotraj plan --building FILE` plans it."""
+    import numpy as np
+
+    from aerotraj.lidar import preset, recommended
+    from aerotraj.plan.collection import PlannerConfig, run_collection
+    from aerotraj.plan.verify import verify_plan
+    from aerotraj.world.building import read_buildings
+
+    got = read_buildings(path)
+    spec, rec = preset(lidar), recommended(lidar)
+    cfg = PlannerConfig(distance=rec.distance, speed=rec.speed, margin=margin)
+    need = cfg.distance - FILE_GOALS["clearance_below_distance_m"]
+    rows = []
+    for b in got.buildings:
+        t0 = time.perf_counter()
+        run = run_collection(b, spec, cfg)
+        seconds = time.perf_counter() - t0
+        check = verify_plan(run.plan, b, spec, cfg.density)
+        cov = check["coverage"]
+        rows.append({"id": b.osm_id, "name": b.name, "parts": len(b.parts), "faces": len(b.faces()), "top_m": round(b.top, 2),
+                     "roof_shape": b.roof_shape, "planning_s": round(seconds, 3),
+                     "cells": sum(t["cells"] for t in run.plan.meta["tours"].values()), "length_m": round(run.plan.length, 1),
+                     "min_clearance_m": round(check["min_clearance_m"], 3), "clear": check["min_clearance_m"] >= need,
+                     "coverage_cells": cov["cells"], "below_density": cov["below_density"], "min_density": cov["min_density"],
+                     "covered": cov["below_density"] == 0})
+    secs = [r["planning_s"] for r in rows]
+    return {"file": str(path), "lidar": lidar, "goals": FILE_GOALS, "planner": {"distance": cfg.distance, "speed": cfg.speed,
+            "margin": cfg.margin, "density": cfg.density}, "warnings": got.warnings, "buildings": rows,
+            "summary": {"buildings": len(rows), "max_planning_s": max(secs), "median_planning_s": float(np.median(secs)),
+                        "min_clearance_m": min(r["min_clearance_m"] for r in rows), "clearance_needed_m": need,
+                        "all_clear": all(r["clear"] for r in rows), "worst_density": min(r["min_density"] for r in rows),
+                        "all_covered": all(r["covered"] for r in rows),
+                        "all_within_planning_s": max(secs) <= FILE_GOALS["planning_s"]}}
+
+
+def run(building: str = "", margin: float = 2.0) -> dict:
+    """The presets (MTZ, recon and baselines beside), or with `building` every building of that file (`bench_file`)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if building:
+        return bench_file(building, margin=margin)
     from aerotraj.world.presets import BUILDING_PRESETS
 
     per = {name: bench_building(name) for name in BUILDING_PRESETS}
