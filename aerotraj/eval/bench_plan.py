@@ -87,8 +87,9 @@ def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_nodes: int = 1000)
     return out
 
 
-def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0) -> dict:
-    """Every building of a GeoJSON or .osm file planned as `aerotraj plan --building FILE` plans it."""
+def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0, select: list[str] | None = None) -> dict:
+    """Every building of a GeoJSON or .osm file (or those `select` names, as `plan --id`) planned as
+    `aerotraj plan --building FILE` plans it."""
     import numpy as np
 
     from aerotraj.lidar import preset, recommended
@@ -96,7 +97,7 @@ def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0) -> di
     from aerotraj.plan.verify import verify_plan
     from aerotraj.world.building import read_buildings
 
-    got = read_buildings(path)
+    got = read_buildings(path, select=select)
     spec, rec = preset(lidar), recommended(lidar)
     cfg = PlannerConfig(distance=rec.distance, speed=rec.speed, margin=margin)
     need = cfg.distance - FILE_GOALS["clearance_below_distance_m"]
