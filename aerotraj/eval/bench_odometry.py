@@ -71,9 +71,8 @@ def _score(estimator, cpu: list[float], wall: list[float], truth: Trajectory) ->
 def run_estimators(estimators: dict, frames, truth: Trajectory, until: dict | None = None) -> dict:
     """Feed each frame to every estimator (those in `until` only up to that time), timing each
     register_frame by the calling thread's CPU clock and by wall clock; frames are consumed as they
-    come (a 5-minute flight does not fit in memory twice). Not the process's CPU clock: it also
-    counts other threads' work during the call (KISS-ICP's thread pool spinning after its own frame
-    made ours read 112.7 ms a frame against 33.8 ms)."""
+    come (a 5-minute flight does not fit in memory twice). Not the process's CPU clock: it counts
+    every thread of the process."""
     until = until or {}
     cpu = {name: [] for name in estimators}
     wall = {name: [] for name in estimators}
