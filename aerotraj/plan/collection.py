@@ -31,6 +31,8 @@ from aerotraj.plan.clearance import Clearance, SafeConnector, face_plane, sample
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
 from aerotraj.plan.effort import check_effort
 from aerotraj.plan.graph import CellGraph, Objective, close_graph, neighbour_pairs, non_parallel
+from aerotraj.plan.occlusion import SPACING as OCCLUSION_SPACING
+from aerotraj.plan.occlusion import Sight, gap_viewpoints, seen_density
 from aerotraj.plan.tsp_budget import TspBudget
 from aerotraj.plan.unfold import (
     Chart,
@@ -45,6 +47,7 @@ from aerotraj.plan.unfold import (
 
 _VERTICAL = np.array([0.0, 0.0, 1.0])
 ORIGIN_LINKS = 8  # cells the origin node is joined to directly
+GAP_LINKS = 4  # waypoints a viewpoint for hidden surface is joined to (its nearest)
 
 
 @dataclass
@@ -126,15 +129,30 @@ def refold_points(charts, cells, spin_axis, distance: float, clearance: Clearanc
     return surf, wp, (clearance.distance(wp) >= limit) & (wp[:, 2] >= clearance.building.base)
 
 
-def graph_stage(surface, charts, cells, spin_axis, origin, cfg, connector: SafeConnector, objective: Objective) -> CellGraph:
+def graph_stage(surface, charts, cells, spin_axis, origin, cfg, connector: SafeConnector, objective: Objective,
+                lidar: LidarSpec, sight: Sight) -> CellGraph:
+    """The tour's graph: the cells' waypoints, and viewpoints for what the building hides from them
+    (`occlusion.gap_viewpoints`: the strip of a podium's roof behind its tower), each linked to its
+    nearest waypoints."""
     require(len(cells) > 0, f"{surface}.cells", 0, "no cells to plan (empty faces)")
     surf, wp, ok = refold_points(charts, cells, spin_axis, cfg.distance, connector.clearance, connector.limit)
     unreachable = [cells[k] for k in np.flatnonzero(~ok)]
     cells, surf, wp = [c for c, k in zip(cells, ok) if k], surf[ok], wp[ok]
     require(len(cells) > 0, f"{surface}.cells", 0, f"no face can be scanned from {cfg.distance:g} m with the clearance; fly closer")
-    points = np.vstack([origin, wp])
-    g = CellGraph(surface, spin_axis, charts, cells, points, surf, unreachable=unreachable)
     pairs = [(i + 1, j + 1) for i, j in neighbour_pairs(cells, surf, cfg.neighbourhood)]
+    gaps, gap_wp, hidden = gap_viewpoints(charts, wp, spin_axis, lidar, cfg.distance, cfg.density, connector.clearance, sight)
+    if gaps:
+        n = len(cells)
+        cells = cells + gaps
+        surf = np.vstack([surf, [charts[c.chart].to_3d(c.uv)[0] for c in gaps]])
+        wp = np.vstack([wp, gap_wp])
+        for k in range(n, len(cells)):
+            others = np.delete(np.arange(len(cells)), k)
+            near = others[np.argsort(np.linalg.norm(wp[others] - wp[k], axis=1))[:GAP_LINKS]]
+            pairs += [(min(k, int(m)) + 1, max(k, int(m)) + 1) for m in near]
+        pairs = sorted(set(pairs))
+    points = np.vstack([origin, wp])
+    g = CellGraph(surface, spin_axis, charts, cells, points, surf, unreachable=unreachable, viewpoints=len(gaps), hidden=hidden)
     # The origin links to its nearest cells; the closure reaches the rest through the graph.
     near = np.argsort(np.linalg.norm(wp - origin, axis=1))[:ORIGIN_LINKS]
     pairs += [(0, int(k) + 1) for k in near]
@@ -280,6 +298,7 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None, 
     limit = cfg.distance - cfg.margin
     require(clearance.distance(origin)[0] >= limit, "origin", origin.tolist(), f"must be at least distance - margin = {limit:g} m from the building")
     connector = SafeConnector(building, clearance, cfg.distance, cfg.margin)
+    sight = Sight(building)
     objective = Objective(cfg.parallel_penalty)
     roof_axis = roof_spin_axis(building)
     stages = [("sides", unfold_sides(building), _VERTICAL, np.array([1.0, 0.0, 0.0])),
@@ -289,7 +308,7 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None, 
         cells, sizes = mesh_stage(charts, axis, lidar, cfg)
         if progress is not None:
             progress(surface, len(cells))
-        g = graph_stage(surface, charts, cells, axis, origin, cfg, connector, objective)
+        g = graph_stage(surface, charts, cells, axis, origin, cfg, connector, objective, lidar, sight)
         tour = route_stage(g, cfg)
         pts, segs = path_stage(g, tour.order)
         first = len(waypoints) - 1 if waypoints else 0
@@ -301,6 +320,7 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None, 
             **g.summary(),
             "face_footprints_m": [[round(a, 3), round(b, 3)] for a, b in sizes],
             "unreachable_cells": [{"chart": c.chart, "kind": g.charts[c.chart].kind, "uv": c.uv.round(2).tolist()} for c in g.unreachable],
+            "occlusion": {"viewpoints": g.viewpoints, "hidden_samples": g.hidden, "sample_spacing_m": OCCLUSION_SPACING},
             "tsp": {k: v for k, v in tour.to_dict().items() if k != "order"},
             "objective": objective.evaluate(lengths, [s.orientation == "perpendicular" for s in segs]),
             "length_m": float(lengths.sum()),
@@ -367,8 +387,10 @@ def surface_samples(faces: list, cell: float = 1.0) -> tuple[np.ndarray, np.ndar
     return np.vstack(pts), np.vstack(normals)
 
 
-def analytic_coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, step: float | None = None, cell: float = 1.0) -> np.ndarray:
-    """Best single-frame density each 1 m² cell of `faces` gets along the plan (no occlusion).
+def analytic_coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, step: float | None = None, cell: float = 1.0,
+                      sight: Sight | None = None) -> np.ndarray:
+    """Best single-frame density each 1 m² cell of `faces` gets along the plan: no occlusion, or
+    with `sight` none where the building stands between the frame and the cell.
 
     Frames are taken every `step` m along the legs (default: the LiDAR's frame spacing at the speed).
     """
@@ -378,6 +400,7 @@ def analytic_coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, step: flo
         R = t.rotation()
         poses = sample_legs(plan.waypoints[t.first : t.last + 1], step or t.speed / lidar.rate_hz)
         for chunk in np.array_split(poses, max(1, len(poses) // 200)):
-            rho = surface_density(lidar, chunk[:, None, :], R, pts[None], normals[None])
+            rho = (surface_density(lidar, chunk[:, None, :], R, pts[None], normals[None]) if sight is None
+                   else seen_density(lidar, sight, chunk, R, pts, normals))
             best = np.maximum(best, rho.max(axis=0))
     return best

@@ -59,6 +59,8 @@ class CellGraph:
     cost: np.ndarray | None = None  # (N+1, N+1) metric closure of Objective.cost
     predecessors: np.ndarray | None = None
     unreachable: list[Cell] = field(default_factory=list)  # cells whose waypoint cannot keep the clearance
+    viewpoints: int = 0  # of the cells, those added for surface the building hides (occlusion.gap_viewpoints), last
+    hidden: int = 0  # samples of the faces still hidden from every waypoint at the target density
 
     @property
     def n_nodes(self) -> int:
