@@ -32,7 +32,8 @@ pentagon), short edges between long ones are cut corners and go, and corners are
 neighbouring lines meet. On flights the outline also jogs inwards where the vote lost a row of
 edge cells, so each wall is moved out to the 75th percentile of its outline's vertices (the outer
 tips). That is for flat roofs: a pitched roof's outline does not run inside (its regularized
-walls, moved out, come out worse), so recon keeps the convex hull of its cells. The effect on the
+walls, moved out, come out worse), so recon keeps the convex hull of its cells on a convex outline
+and regularizes an L, T, U or courtyard without moving its walls out (`outer=None`). The effect on the
 boundary error: docs/measurements.md, "Recon". Roof heights and the eave are still read
 against the cells' own outline, which they were tuned on; only the output footprint is
 regularized. No library does this (shapely has Douglas-Peucker only; footprint regularization
@@ -200,7 +201,7 @@ def _fit(ring: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray, floa
     return centre, direction if np.dot(direction, chord) >= 0 else -direction, float(np.linalg.norm(chord))
 
 
-def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float) -> np.ndarray | None:
+def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float, outer: float | None) -> np.ndarray | None:
     """Corner points of a regularized closed ring (N, 2; not repeated at the end), or None."""
     lines = _edge_lines(ring, cell)
     if lines is None:
@@ -216,7 +217,8 @@ def _regularize_ring(ring: np.ndarray, cell: float, snap_deg: float) -> np.ndarr
             lines, changed = merged, True
     if len(lines) < 3:
         return None
-    _move_out(lines, ring)
+    if outer is not None:
+        _move_out(lines, ring, outer)
     return _corners(lines)
 
 
@@ -292,14 +294,14 @@ def _merge_once(lines: list[list], ring: np.ndarray, cell: float, snap: _Snap) -
     return None
 
 
-def _move_out(lines: list[list], ring: np.ndarray) -> None:
+def _move_out(lines: list[list], ring: np.ndarray, outer: float) -> None:
     """The outermost roof cells lie on the wall; where the vote lost a row, the outline jogs
     inwards. So each wall becomes the line through the outer tips: moved out to a high percentile
     of its vertices (outside = right of the ring: CCW outside, CW holes)."""
     for line in lines:
         if line[0] != line[1]:  # a step's connecting wall has no vertices of its own
             out = np.array([line[3][1], -line[3][0]])
-            line[2] = line[2] + out * np.percentile((_span(ring, line[0], line[1]) - line[2]) @ out, OUTER_PERCENTILE)
+            line[2] = line[2] + out * np.percentile((_span(ring, line[0], line[1]) - line[2]) @ out, outer)
 
 
 def _corners(lines: list[list]) -> np.ndarray:
@@ -315,13 +317,14 @@ def _corners(lines: list[list]) -> np.ndarray:
     return np.array(corners)
 
 
-def regularize(poly, cell: float, snap_deg: float = 15.0):
-    """A footprint polygon with straight walls and square corners where the outline has them
-    (see the module docstring); `poly` itself where that would move it by more than two cells."""
+def regularize(poly, cell: float, snap_deg: float = 15.0, outer: float | None = OUTER_PERCENTILE):
+    """A footprint polygon with straight walls and square corners where the outline has them, each
+    wall moved out to the `outer` percentile of its vertices (None: left on its fitted line; see
+    the module docstring); `poly` itself where that would move it by more than two cells."""
     import shapely
 
     rings = [np.asarray(r.coords)[:-1] for r in [poly.exterior, *poly.interiors]]
-    out = [_regularize_ring(r, cell, snap_deg) for r in rings]
+    out = [_regularize_ring(r, cell, snap_deg, outer) for r in rings]
     if any(o is None or len(o) < 3 for o in out):
         return poly
     new = shapely.Polygon(out[0], out[1:])

@@ -109,6 +109,11 @@ def _planes(xyz: np.ndarray, cfg: RoofConfig) -> list[tuple[np.ndarray, np.ndarr
     return out
 
 
+def is_convex(polygon, cfg: RoofConfig) -> bool:
+    """A footprint without courtyards that covers its convex hull but for `cfg.convex_slack`."""
+    return not polygon.interiors and polygon.convex_hull.area <= (1 + cfg.convex_slack) * polygon.area
+
+
 def _angle_diff(a: float, b: float) -> float:
     return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
 
@@ -229,7 +234,7 @@ def estimate_roof(xy: np.ndarray, height: np.ndarray, polygon, cfg: RoofConfig =
     eave = _eave_from_planes(sloped, xy, dist, polygon, cfg) or eave
     roof_height = max(0.0, top - eave)
     centre_z = [g[0][3] for g in groups]
-    convex = not polygon.interiors and polygon.convex_hull.area <= (1 + cfg.convex_slack) * polygon.area
+    convex = is_convex(polygon, cfg)
     if not convex:  # the centre's heights mean nothing here (the module docstring)
         top = _fitted_top(sloped, xyz)
         centre_z = [top] * len(groups)

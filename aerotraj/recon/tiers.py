@@ -27,8 +27,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aerotraj.recon.boundary import GridTally, RoofCluster, regularize
-from aerotraj.recon.roof import RoofEstimate, estimate_roof
+from aerotraj.recon.boundary import OUTER_PERCENTILE, GridTally, RoofCluster, regularize
+from aerotraj.recon.roof import RoofConfig, RoofEstimate, estimate_roof, is_convex
 
 
 @dataclass(frozen=True)
@@ -42,20 +42,23 @@ class TierConfig:
         return asdict(self)
 
 
-def building_of(name: str, polygon, est: RoofEstimate, base: float, cell: float, floor: float = 0.0):
-    """The `Building` of a roof estimate over `polygon` (regularized for a flat roof, its convex
-    hull for a pitched one), standing on `base`, from `floor` metres above it; None for a pitched
-    roof of no height."""
+def building_of(name: str, polygon, est: RoofEstimate, base: float, cell: float, floor: float = 0.0, roof: RoofConfig = RoofConfig()):
+    """The `Building` of a roof estimate over `polygon` (its convex hull for a pitched roof on a
+    convex outline, else regularized), standing on `base`, from `floor` metres above it; None for
+    a pitched roof of no height."""
     from aerotraj.world.building import Building
 
     flat = est.shape == "flat"
-    # Pitched roofs: the cells' convex hull. Their outline does not run inside the walls the way a
-    # flat roof's does (regularized and moved out, they came further from the truth on the bench's
-    # pitched-roof flights: docs/measurements.md, "Recon").
-    poly = regularize(polygon, cell) if flat else polygon.convex_hull
+    # Pitched roofs on a convex outline: the cells' convex hull. Their outline does not run inside
+    # the walls the way a flat roof's does (regularized and moved out, they came further from the
+    # truth on the bench's pitched-roof flights: docs/measurements.md, "Recon"). An L, T, U or a
+    # courtyard under a pitched roof is regularized as a flat roof's outline is: its hull would
+    # take in the yard.
+    hull = not flat and is_convex(polygon, roof)
+    poly = polygon.convex_hull if hull else regularize(polygon, cell, outer=OUTER_PERCENTILE if flat else None)
     if not flat and est.roof_height <= 0:
         return None
-    holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors) if flat else ()
+    holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors)
     return Building(name, np.asarray(poly.exterior.coords)[:-1], est.eave - floor, est.shape, 0.0 if flat else est.roof_height,
                     est.ridge_direction, base + floor, holes)
 
@@ -182,7 +185,7 @@ def parted_building(name: str, c: RoofCluster, height: np.ndarray, base: float, 
         if len(stack[k]) > 1:
             fp = _hidden_pockets(fp, c, [areas[j] for j in stack[k] - {k}], tally, cfg)
         floor = ests[on[k]].eave if on[k] is not None else 0.0
-        if est.eave - floor <= 0 or (part := building_of(f"{name} part {k + 1}", fp, est, base, cell, floor)) is None:
+        if est.eave - floor <= 0 or (part := building_of(f"{name} part {k + 1}", fp, est, base, cell, floor, recon.roof)) is None:
             return None
         parts.append(part)
     if len(connected_groups(parts)) > 1:
