@@ -64,16 +64,44 @@ def test_each_backend_places_the_frames_of_a_short_flight(flight, name):
     scene, fl = flight
     f = scene.frame
     loop = FrameLoop(PipelineConfig(origin=(f.lat0, f.lon0, f.alt0), positioning=name, detect_drift=False, refine={"enabled": False}))
-    errors = []
+    errors, turns = [], []
     for _, frame in fl.strided(2):
         truth = frame.pose_true
         _, pose = loop.step(frame, 0, truth)
         if pose is not None:
             errors.append(np.linalg.norm(pose[:3, 3] - truth[:3, 3]))
+            turns.append(np.degrees(np.arccos(np.clip((np.trace(truth[:3, :3].T @ pose[:3, :3]) - 1) / 2, -1, 1))))
     result = loop.finish()
     assert len(result.poses) == len(errors) > 20 and len(result.model) > 1000
     bound = {"slam": 0.1, "kiss-icp": 0.5, "gps": 10.0}[name]  # LIO cm-level; GPS metres
     assert np.sqrt(np.mean(np.square(errors))) < bound
+    # GPS too is turned as the drone measures it: the start's heading, tilt from gravity
+    assert max(turns) < {"slam": 0.5, "kiss-icp": 2.0, "gps": 2.0}[name], max(turns)
+
+
+def test_gps_turns_the_frame_by_the_sessions_heading_and_gravity():
+    from scipy.spatial.transform import Rotation
+
+    from aerotraj.frame import Frame, GpsFix
+    from aerotraj.geo import LocalFrame
+    from aerotraj.slam.backends import Context, PositioningConfig
+    from aerotraj.slam.recalibration import OriginAnchor
+
+    geo = LocalFrame(48.0, 11.0, 500.0)
+    mount = np.eye(4)
+    mount[:3, :3] = Rotation.from_euler("y", 90, degrees=True).as_matrix()  # a side-looking LiDAR
+    yaw, roll = np.radians(30.0), np.radians(4.0)
+    body = Rotation.from_euler("z", yaw).as_matrix() @ Rotation.from_euler("x", roll).as_matrix()
+    gravity_in_body = body.T @ np.array([0.0, 0.0, 9.81])  # specific force at rest: up, in the body frame
+    imu = np.array([[0.99, *gravity_in_body, 0.0, 0.0, 0.0]])
+    gps = make_positioning("gps", PositioningConfig(), Context(geo, OriginAnchor()))
+    start = np.eye(4)
+    start[:3, :3] = Rotation.from_euler("z", yaw).as_matrix() @ mount[:3, :3]
+    frame = Frame(seq=0, t=1.0, points=np.ones((3, 3)), gps=GpsFix(1.0, 48.0, 11.0, 510.0), imu=imu, mount=mount)
+    gps.start_session(0, frame, start, True)
+    pose = gps.pose(frame)
+    assert np.allclose(pose[:3, :3], body @ mount[:3, :3], atol=1e-9)
+    assert np.allclose(pose[:3, 3], [0.0, 0.0, 10.0], atol=1e-3)
 
 
 def test_a_deferred_backend_needs_a_folder_for_its_frames():

@@ -118,8 +118,8 @@ def take_off_pose(frame: Frame) -> np.ndarray | None:
 
 def session_start_pose(frame: Frame, geo) -> np.ndarray:
     """Where a flight's first session starts: the take-off state the frame carries; without one (a
-    recorded bag) the GPS fix under the mount's attitude; without a fix either, the mission
-    frame's origin under the mount."""
+    recorded bag) the GPS fix, tilted by gravity in the accelerometer, heading 0 (no compass
+    reading); without a fix either, the mission frame's origin under the mount."""
     from aerotraj.slam.backends.gps import gps_pose
 
     start = take_off_pose(frame)

@@ -1,10 +1,12 @@
 """`gps`: GPS-only positioning, the paper's GPS baseline.
 
-Position = the frame's GPS fix in the mission's ENU frame; attitude = the frame's mount (the
-drone never yaws within a tour). A frame without a valid fix from the last second is not placed.
-Drift is measured against GPS as in the other modes, but GPS against itself is never acted on.
-A rolling sweep's points are placed at their own times: moved along the velocity of the last two
-fixes (the attitude being the mount's, there is no rotation to undo).
+Position = the frame's GPS fix in the mission's ENU frame; attitude = what the drone measures, as
+the GPS-only baseline takes it (aerotraj.slam.baselines.body_rotation): the session's start heading
+(the take-off compass; the drone never yaws within a tour), roll and pitch from gravity in the
+frame's accelerometer samples, then the frame's mount. A frame without a valid fix from the last
+second is not placed. Drift is measured against GPS as in the other modes, but GPS against itself
+is never acted on. A rolling sweep's points are placed at their own times: moved along the velocity
+of the last two fixes (the attitude within a sweep is held: this baseline integrates no gyro).
 """
 
 from __future__ import annotations
@@ -18,15 +20,19 @@ from aerotraj.slam.backends.base import Positioning
 FIX_MAX_AGE_S = 1.0  # a fix older than this relative to its frame does not place it
 
 
-def gps_pose(frame: Frame, geo: LocalFrame) -> np.ndarray | None:
-    """World <- sensor from the frame's GPS position and its mount; None without a fresh valid fix."""
+def gps_pose(frame: Frame, geo: LocalFrame, yaw: float = 0.0) -> np.ndarray | None:
+    """World <- sensor from the frame's GPS position, the body heading `yaw` (rad, ENU), roll and
+    pitch from its accelerometer samples, and its mount; None without a fresh valid fix."""
+    from aerotraj.slam.baselines import body_rotation
+
     g = frame.gps
     if g is None or not g.valid or not abs(frame.t - g.t) <= FIX_MAX_AGE_S:
         return None
-    T = np.eye(4)
-    T[:3, :3] = frame.mount[:3, :3]
-    T[:3, 3] = geo.to_enu(g.lat, g.lon, g.alt)[0]
-    return T
+    body = np.eye(4)
+    body[:3, :3] = body_rotation(frame.imu, yaw)
+    body[:3, 3] = geo.to_enu(g.lat, g.lon, g.alt)[0]
+    mount = np.asarray(frame.mount, float)
+    return body @ mount if np.isfinite(mount).all() else body
 
 
 class GpsPositioning(Positioning):
@@ -34,12 +40,16 @@ class GpsPositioning(Positioning):
     drift_recalibrates = False
     gps_heading = False
     _fixes: tuple = ()  # the last two distinct fixes: (t, ENU position)
+    _yaw = 0.0  # the session's body heading (rad, ENU), from its start pose
 
     def start_session(self, index: int, frame: Frame, start: np.ndarray, anchored: bool) -> None:
-        """GPS has no session state."""
+        """The session's heading is its start pose's (the take-off compass): GPS has no other state."""
+        mount = np.asarray(frame.mount, float)[:3, :3]
+        body = np.asarray(start, float)[:3, :3] @ (mount.T if np.isfinite(mount).all() else np.eye(3))
+        self._yaw = float(np.arctan2(body[1, 0], body[0, 0]))
 
     def pose(self, frame: Frame) -> np.ndarray | None:
-        pose = gps_pose(frame, self.context.geo)
+        pose = gps_pose(frame, self.context.geo, self._yaw)
         if pose is None:
             return None
         if not self._fixes or frame.gps.t > self._fixes[-1][0]:
@@ -50,5 +60,5 @@ class GpsPositioning(Positioning):
             velocity = np.zeros(3)
             if len(self._fixes) == 2 and 0 < self._fixes[1][0] - self._fixes[0][0] <= 2 * FIX_MAX_AGE_S:
                 velocity = (self._fixes[1][1] - self._fixes[0][1]) / (self._fixes[1][0] - self._fixes[0][0])
-            deskew_placed(frame, pose, velocity, np.zeros((0, 7)))  # the attitude is the mount's: nothing turns
+            deskew_placed(frame, pose, velocity, np.zeros((0, 7)))  # the attitude held across the sweep
         return pose
