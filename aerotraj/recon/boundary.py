@@ -7,7 +7,11 @@ paper's majority voting across frames). Voting is also what keeps GPS noise from
 boundary: a cell near a roof edge is called roof in the frames whose fix is off one way and ground
 in the others, and the vote puts the edge at the median. Per cell the grid also sums roof heights
 (above the frame's own ground), the mean height of all points, and absolute ground heights, for
-eave height, the walls-all-around test and the base.
+eave height, the walls-all-around test and the base. Frames looking at a roof's edge from beside
+it see the parapet or the wall's top and many call the edge cell something else, so the vote can
+lose a roof's whole edge row (a podium's ends, 0.6 m inside on the tower-on-podium's recon flight);
+a cell beside the roof that a quarter of its frames called roof and whose returns stand as high as
+the roof beside it is kept (`roof_cells`' `edge_vote`).
 
 Clustering: connected components of the roof cells (scipy.ndimage.label after a one-cell closing);
 on a grid this is DBSCAN with eps = one diagonal cell, exact and without a neighbour search.
@@ -136,12 +140,41 @@ class RoofCluster:
     polygon: object  # shapely Polygon through the outermost cells (regularize makes a footprint of it)
 
 
-def roof_cells(tally: GridTally, min_seen: int, vote: float) -> tuple[np.ndarray, np.ndarray]:
-    """Keys and rows of the cells that the majority of frames seeing them called roof."""
+def roof_cells(tally: GridTally, min_seen: int, vote: float, edge_vote: float | None = None, edge_drop: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Keys and rows of the cells that the majority of frames seeing them called roof; and, when
+    `edge_vote` is given, the roof's edge row where the vote lost it: a cell beside a roof cell that
+    at least `edge_vote` of its frames called roof and whose returns stand no lower on average than
+    `edge_drop` under its neighbours' roof (a parapet, an eave seen past the wall; a cell
+    straddling the wall averages the wall's returns down, the ground beyond far lower)."""
     tally.compact()
     v = tally.values
-    ok = (v[:, SEEN] >= min_seen) & (v[:, ROOF] >= vote * v[:, SEEN]) & (v[:, ROOF] > 0)
+    seen = v[:, SEEN] >= min_seen
+    ok = seen & (v[:, ROOF] >= vote * v[:, SEEN]) & (v[:, ROOF] > 0)
+    if edge_vote is not None and ok.any():
+        ok |= _lost_edge(tally.keys, v, ok, seen & (v[:, ROOF] >= edge_vote * v[:, SEEN]) & (v[:, ROOF] > 0) & ~ok, edge_drop)
     return tally.keys[ok], v[ok]
+
+
+def _lost_edge(keys: np.ndarray, v: np.ndarray, roof: np.ndarray, candidate: np.ndarray, drop: float) -> np.ndarray:
+    """Of the `candidate` cells, those beside a `roof` cell whose mean return height is within `drop`
+    of the lowest roof height among those neighbours, or above it."""
+    out = np.zeros(len(keys), bool)
+    cand = np.flatnonzero(candidate)
+    if not len(cand):
+        return out
+    roof_keys = keys[roof]
+    roof_h = np.where(v[roof, ROOF_HN] > 0, v[roof, ROOF_H] / np.maximum(v[roof, ROOF_HN], 1), np.nan)
+    low = np.full(len(cand), np.inf)
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if di or dj:
+                nb = keys[cand] + (np.int64(di) << 32) + dj
+                at = np.minimum(np.searchsorted(roof_keys, nb), len(roof_keys) - 1)
+                hit = (roof_keys[at] == nb) & np.isfinite(roof_h[at])
+                low[hit] = np.minimum(low[hit], roof_h[at][hit])
+    mean_h = v[cand, ALL_H] / v[cand, SEEN]
+    out[cand] = np.isfinite(low) & (mean_h >= low - drop)
+    return out
 
 
 def alpha_shape(xy: np.ndarray, alpha_edge: float, grow: float, simplify: float, min_hole: float = 0.0):

@@ -60,6 +60,7 @@ class ReconConfig:
     tiers: TierConfig = field(default_factory=TierConfig)  # tiered roofs: a building of parts (recon.tiers)
     vote: float = 0.5  # share of the frames seeing a cell that must call it roof
     min_seen: int = 2  # frames that must have seen a cell before it can vote
+    edge_vote: float | None = 0.25  # share that keeps a roof's edge row the vote lost (recon.boundary.roof_cells); None: off
     alpha_edge: float = 1.6  # m, alpha-shape edge limit (about three cells)
     boundary_grow: float = 0.0  # m added around the roof cells' alpha shape (see recon.boundary)
     min_hole: float = 40.0  # m²; smaller holes in a roof are clutter (HVAC, skylights), not courtyards
@@ -297,7 +298,7 @@ class ReconPipeline:
 
     def result(self) -> ReconResult:
         cfg = self.config
-        keys, rows = roof_cells(self.tally, cfg.min_seen, cfg.vote)
+        keys, rows = roof_cells(self.tally, cfg.min_seen, cfg.vote, cfg.edge_vote)
         clusters = cluster_roofs(keys, rows, self.tally.cell, cfg.alpha_edge, cfg.min_building_area, cfg.min_hole, cfg.boundary_grow)
         buildings, kept, roofs = [], [], []
         for c in clusters:

@@ -46,21 +46,30 @@ def building_of(name: str, polygon, est: RoofEstimate, base: float, cell: float,
     """The `Building` of a roof estimate over `polygon` (its convex hull for a pitched roof on a
     convex outline, else regularized), standing on `base`, from `floor` metres above it; None for
     a pitched roof of no height."""
+    from aerotraj.errors import InputError
     from aerotraj.world.building import Building
 
     flat = est.shape == "flat"
+    if not flat and est.roof_height <= 0:
+        return None
     # Pitched roofs on a convex outline: the cells' convex hull. Their outline does not run inside
     # the walls the way a flat roof's does (regularized and moved out, they came further from the
     # truth on the bench's pitched-roof flights: docs/measurements.md, "Recon"). An L, T, U or a
-    # courtyard under a pitched roof is regularized as a flat roof's outline is: its hull would
-    # take in the yard.
+    # courtyard under a pitched roof is regularized as a flat roof's outline is, its walls left
+    # where they are: its hull would take in the yard. Where the straight skeleton of that outline
+    # fails (an outline regularize could not clean), the hull it is.
     hull = not flat and is_convex(polygon, roof)
-    poly = polygon.convex_hull if hull else regularize(polygon, cell, outer=OUTER_PERCENTILE if flat else None)
-    if not flat and est.roof_height <= 0:
-        return None
-    holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors)
-    return Building(name, np.asarray(poly.exterior.coords)[:-1], est.eave - floor, est.shape, 0.0 if flat else est.roof_height,
-                    est.ridge_direction, base + floor, holes)
+    outlines = [polygon.convex_hull] if hull else [regularize(polygon, cell, outer=OUTER_PERCENTILE if flat else None)]
+    outlines += [] if flat or hull else [polygon.convex_hull]
+    for poly in outlines:
+        holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors)
+        try:
+            return Building(name, np.asarray(poly.exterior.coords)[:-1], est.eave - floor, est.shape, 0.0 if flat else est.roof_height,
+                            est.ridge_direction, base + floor, holes)
+        except InputError:
+            if poly is outlines[-1]:
+                raise
+    return None
 
 
 def levels(c: RoofCluster, cell: float, cfg: TierConfig) -> np.ndarray | None:
