@@ -1,0 +1,96 @@
+"""Recon of issue 23's shapes: pitched roofs on L, T, U and courtyard outlines keep their outline,
+a roof's lost edge row is kept, the pad's gyro bias across the vertical, and a real simulated
+recon flight over an L-shaped hipped house."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+
+def test_pad_gyro_bias_across_the_vertical_from_gravity_turning_in_the_accelerometer():
+    """A body rocking about horizontal axes on the pad (its accelerometer sees gravity turn with
+    it): the horizontal bias is what the gyro turned beyond that, not the rates' mean."""
+    from scipy.spatial.transform import Rotation
+
+    from aerotraj.recon.pipeline import rest_gyro_bias
+
+    rng = np.random.default_rng(0)
+    dt = 0.005
+    t = np.arange(0, 2.0, dt)
+    angles = np.column_stack([0.01 * np.sin(2 * t), 0.008 * np.cos(3 * t) + 0.02, np.full_like(t, 0.7)])
+    body = Rotation.from_euler("xyz", angles)  # world <- body
+    rate = (body[:-1].inv() * body[1:]).as_rotvec() / dt  # R_k+1 = R_k exp(w dt), the body's rate
+    rate = np.vstack([rate, rate[-1:]])
+    R = body.as_matrix()
+    bias = np.array([0.003, -0.002, 0.001])
+    force = np.einsum("nji,j->ni", R, [0.0, 0.0, 9.80665]) + rng.normal(0, 0.028, (len(t), 3))
+    gyro = rate + bias + rng.normal(0, 0.0042, (len(t), 3))
+    est = rest_gyro_bias(np.column_stack([t, force, gyro]))
+    assert np.linalg.norm(est - bias) < 0.0008, est - bias
+    # The rates' mean alone would be off by the rocking's net turn over the rest.
+    assert np.linalg.norm(gyro.mean(axis=0) - bias) > 0.003
+
+
+def test_a_hipped_l_keeps_its_notch_and_a_courtyard_its_yard():
+    """`building_of`: a pitched roof over an L outline or one around a courtyard is that outline,
+    not the cells' convex hull."""
+    import shapely
+
+    from aerotraj.recon.roof import RoofEstimate
+    from aerotraj.recon.tiers import building_of
+
+    est = RoofEstimate("hipped", 7.0, 4.0, 0.0, [])
+    l_shape = shapely.Polygon([(-15, -12), (15, -12), (15, 0), (-3, 0), (-3, 12), (-15, 12)])
+    b = building_of("l", l_shape, est, 0.0, 0.5)
+    assert b.roof_shape == "hipped" and abs(b.polygon.area - l_shape.area) < 1.0
+    yard = shapely.Polygon([(-20, -20), (20, -20), (20, 20), (-20, 20)], [[(-8, -8), (-8, 8), (8, 8), (8, -8)]])
+    b = building_of("c", yard, est, 0.0, 0.5)
+    assert len(b.holes) == 1 and abs(b.polygon.area - yard.area) < 1.0
+
+
+def test_a_roofs_edge_row_lost_to_the_vote_is_kept():
+    """A flat roof whose outermost row most frames called something else (they saw the parapet)
+    but a third called roof, its returns as high as the roof: kept; the ground beyond, or a cell
+    straddling the wall, is not."""
+    from aerotraj.recon.boundary import ALL_H, ROOF, ROOF_H, ROOF_HN, SEEN, GridTally, cell_keys, roof_cells
+
+    cell = 0.5
+    xy = np.stack(np.meshgrid(np.arange(-5, 5, cell) + cell / 2, np.arange(-5, 5, cell) + cell / 2), -1).reshape(-1, 2)
+    v = np.zeros((len(xy), 8))
+    v[:, SEEN] = 30
+    inner, edge = (np.abs(xy) < 3).all(axis=1), (np.abs(xy) < 3.5).all(axis=1) & ~(np.abs(xy) < 3).all(axis=1)
+    v[inner, ROOF], v[inner, ROOF_H], v[inner, ROOF_HN], v[inner, ALL_H] = 30, 30 * 8.0, 30, 30 * 8.0
+    v[edge, ROOF], v[edge, ALL_H] = 10, 30 * 8.3  # the parapet stands above the roof
+    v[~inner & ~edge, ALL_H] = 30 * 0.3  # ground
+    tally = GridTally(cell)
+    tally.add(cell_keys(xy, cell), v)
+    assert len(roof_cells(tally, 2, 0.5)[0]) == inner.sum()
+    assert len(roof_cells(tally, 2, 0.5, edge_vote=0.25)[0]) == (inner | edge).sum()
+    v[edge, ALL_H] = 30 * 4.0  # a cell straddling the wall: half wall returns
+    tally = GridTally(cell)
+    tally.add(cell_keys(xy, cell), v)
+    assert len(roof_cells(tally, 2, 0.5, edge_vote=0.25)[0]) == inner.sum()
+
+
+@pytest.mark.slow
+def test_recon_flight_names_the_l_hipped_house_hipped():
+    """The paper's recon flight over the l-hipped preset (every 10th frame, placed by odometry from
+    the pad, the default): one building of one part, a hipped roof within 0.3 m of its height,
+    the outline within 0.3 m."""
+    from conftest import recon_flight
+
+    from aerotraj.recon.metrics import boundary_scores
+    from aerotraj.world.presets import scene_preset
+
+    scene = scene_preset("l-hipped")
+    (truth,) = scene.buildings
+    res, _ = recon_flight(scene, every=10)
+    (found,) = res.buildings
+    assert len(found.parts) == 1 and found.roof_shape == "hipped", found
+    assert abs(found.height - truth.height) <= 0.3 and abs(found.roof_height - truth.roof_height) <= 0.3, found
+    s = boundary_scores([found.polygon], [truth.polygon])
+    assert s["accuracy"] <= 0.3 and s["completeness"] <= 0.3, s
+    assert not math.isclose(found.polygon.area, found.polygon.convex_hull.area, rel_tol=0.05)  # its notch kept
