@@ -77,10 +77,28 @@ def test_shapes_table_flies_the_osm_shape_presets_only_when_named():
 
     assert "shapes" not in [t.name for t in select(plan_tables(False), None)]
     (shapes,) = select(plan_tables(False), ["shapes"])
-    assert [r.label for r in shapes.rows] == list(OSM_SHAPES) and all(r.case.method == "mission" for r in shapes.rows)
-    assert [building_preset(r.case.building).roof_shape for r in shapes.rows] == ["hipped", "gabled", "hipped", "hipped", "flat"]
-    assert len(building_preset(shapes.rows[-1].case.building).parts) == 2  # the tower on its podium
+    presets = [r for r in shapes.rows if r.label in OSM_SHAPES]  # the code receiver's rows of the building presets
+    assert [r.label for r in presets] == list(OSM_SHAPES) and all(r.case.method == "mission" for r in shapes.rows)
+    assert [building_preset(r.case.building).roof_shape for r in presets] == ["hipped", "gabled", "hipped", "hipped", "flat"]
+    assert len(building_preset(presets[-1].case.building).parts) == 2  # the tower on its podium
     assert "not run yet" in shapes.verdict({})
+
+
+def test_shapes_table_flies_the_neighbourhood_as_one_mission_a_row_per_house():
+    from aerotraj.eval.experiments import NEIGHBOURHOOD, table_results
+
+    (shapes,) = select(plan_tables(True), ["shapes"])
+    rows = {r.label: r for r in shapes.rows}
+    houses = [r for r in shapes.rows if r.part]
+    assert [r.label for r in houses] == [f"neighbourhood: {h}{g}" for h in ("l-hipped", "t-gabled", "u-hipped") for g in ("", " rtk")]
+    assert {r.case.key for r in houses if r.label.endswith(" rtk")} == {rows["neighbourhood: u-hipped rtk"].case.key}  # one mission per receiver
+    assert all(r.case.building == NEIGHBOURHOOD and r.case.scale == 1.0 for r in houses)  # the scene at full size in --quick
+    assert rows["l-hipped"].case.scale == 0.4 and rows["l-hipped rtk"].case.config["gnss"] == "rtk"
+    got = {"accuracy_m": 0.03, "completeness_m": 0.02, "shape_accuracy_m": 0.03, "shape_completeness_m": 0.05}
+    res = table_results(shapes, {houses[0].case.key: {"buildings": {"l-hipped": got}}})
+    assert res["neighbourhood: l-hipped"] == got and res["neighbourhood: t-gabled"] == {} and res["l-hipped"] == {}
+    verdict = shapes.verdict({"a rtk": got, "a": {**got, "accuracy_m": 0.2, "shape_completeness_m": 0.03}})
+    assert "with RTK 1 of 1 rows meet" in verdict and "1 of 2 rows with either receiver" in verdict and "a rtk 0.030/0.050" in verdict
 
 
 @pytest.mark.slow
@@ -136,7 +154,7 @@ def test_quick_tables_say_what_they_leave_out():
     assert "Note: --quick does not run this table" in density and "**Verdict:** not run in this mode (see the note)" in density
     assert "| 1 points/m² | — (0.180) | — (0.240) | — (31 % of 7.5's) | — (—) | not run in --quick |" in density
     assert md.count(f"first {HEAD_S:g} s of the flight only") == 3 and "10 m pass along the wall" in md  # the baselines and ours on their piece
-    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True, True, False, True, True]
+    assert [t["note"] != "" for t in doc["tables"]] == [False, False, True, False, False, False, True, True, True, True, True, True, True]
 
 
 def test_a_run_without_recalibration_is_the_recalibrating_run_only_when_nothing_drifted():

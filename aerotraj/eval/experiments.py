@@ -2,7 +2,7 @@
 the paper's, with one verdict line per table saying whether the paper's ordering holds here.
 
 A *case* is one run: a simulated mission (aerotraj.mission.Mission, buildings taken from the scene,
-no recon flight), one replay of the AeroTraj flight through unmodified KISS-ICP (the paper's
+no recon flight; a scene preset's several buildings flown by one drone in turn, one row per building), one replay of the AeroTraj flight through unmodified KISS-ICP (the paper's
 "SLAM-only" baseline), or one cell of the parameter sweep (aerotraj.eval.sweep, when it is there). A case
 is named by what it runs, so tables share runs (AeroTraj on small-rect is one run for the building,
 recalibration, baseline and compression tables). Each case's figures go to DIR/cases/<key>.json the
@@ -52,6 +52,7 @@ from aerotraj.eval.runs import SEEN_RADIUS, run_replay, run_mission, run_sweep
 
 BUILDINGS = ("tall-rect", "large-rect", "pentagon", "small-rect", "gabled", "plus")  # the paper's order
 OSM_SHAPES = ("l-hipped", "t-gabled", "u-hipped", "courtyard-hipped", "tower-on-podium")  # issue 23: OSM's footprints and parts
+NEIGHBOURHOOD = "neighbourhood"  # issue 23's scene of such houses with trees between them, flown as one mission
 # Where SLAM struggles (issue 19): (row name, building preset, flight conditions of aerotraj.sim.conditions)
 HARD = (("glass-tower", "glass-tower", ()), ("warehouse", "warehouse", ()), ("small-rect, windy", "small-rect", ("windy",)),
         ("tall-rect, gps-multipath", "tall-rect", ("gps-multipath",)))
@@ -64,7 +65,8 @@ QUICK_PASS_M = 10.0  # m of wall each --quick sweep cell flies (aerotraj.eval.sw
 
 
 class Case(BaseModel):
-    """One run. `config`: MissionConfig fields (mission, kiss-icp) or SweepCell fields (sweep).
+    """One run. `building`: a building preset, or (a mission) a scene preset of several, flown whole
+    at full size (aerotraj.eval.runs.case_scene). `config`: MissionConfig fields (mission, kiss-icp) or SweepCell fields (sweep).
     `replay_s`: only the first `replay_s` seconds of the (first) flight are flown (None: all)."""
 
     model_config = ConfigDict(frozen=True)
@@ -89,6 +91,7 @@ class Row:
     case: Case | None  # None: the paper has the row, we cannot run it (the reason in `note`)
     paper: dict = field(default_factory=dict)
     note: str = ""
+    part: str | None = None  # a scene's case: the building of its result this row shows
 
 
 @dataclass
@@ -142,6 +145,9 @@ def plan_tables(quick: bool) -> list[Table]:
 
     def mission(building: str, **cfg) -> Case:
         return Case(building=building, scale=scale, config=canonical(**cfg))
+
+    def scene(name: str, **cfg) -> Case:  # every building of a scene preset in one mission, full size in both modes
+        return Case(building=name, config=canonical(**cfg))
 
     # The baselines fly the first HEAD_S seconds only, also in a full run: there unmodified KISS-ICP
     # took over 13 minutes for the first 300 s of one full-size building on this machine.
@@ -212,8 +218,7 @@ def plan_tables(quick: bool) -> list[Table]:
               "plans are the same flight; a full run flies the paper's tall rectangle at both densities." if quick else ""),
     ]
     tables += _sweep_tables(quick)
-    tables.append(Table("shapes", "Pitched roofs on L, T, U and courtyard footprints, and a tower on a podium", "issue 23 (no paper table; opt-in: --only shapes)",
-                        (FLIGHT, ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL), [Row(b, mission(b)) for b in OSM_SHAPES], verdict_shapes))
+    tables.append(_shapes_table(mission, scene))
     tables.append(_hard_table(mission, paper["small-rect"]))
     tables.append(Table("receivers", "Georeferencing with each GNSS receiver: code (metres) and RTK (centimetres)",
                         "issue 19 (no paper table; opt-in: --only receivers)", (ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL),
@@ -221,6 +226,23 @@ def plan_tables(quick: bool) -> list[Table]:
                         verdict_receivers, "the take-off state from the drone's own sensors; at the end the cloud refines the "
                                            "session's placement from the GPS track (aerotraj.slam.placement)"))
     return tables
+
+
+def _shapes_table(mission: Callable[..., Case], scene: Callable[..., Case]) -> Table:
+    """Issue 23's presets, and its neighbourhood scene's houses, with the code receiver and with RTK
+    ('<row> rtk'): the goal is georeferenced with RTK and on the shape with both."""
+    from aerotraj.world.presets import scene_preset
+
+    receiver = lambda g: {} if g == "code" else {"gnss": g}  # noqa: E731
+    suffix = lambda g: "" if g == "code" else f" {g}"  # noqa: E731
+    houses = [b.name for b in scene_preset(NEIGHBOURHOOD).buildings]
+    rows = ([Row(f"{b}{suffix(g)}", mission(b, **receiver(g))) for b in OSM_SHAPES for g in ("code", "rtk")]
+            + [Row(f"{NEIGHBOURHOOD}: {h}{suffix(g)}", scene(NEIGHBOURHOOD, **receiver(g)), part=h) for h in houses for g in ("code", "rtk")])
+    return Table("shapes", "Pitched roofs on L, T, U and courtyard footprints, a tower on a podium, and a neighbourhood of such houses",
+                 "issue 23 (no paper table; opt-in: --only shapes)", (FLIGHT, ACC, COMP, SHAPE_ACC, SHAPE_COMP, RECAL), rows, verdict_shapes,
+                 f"the {NEIGHBOURHOOD} ({', '.join(houses)} side by side, trees between them) is one mission, one drone flying "
+                 "each house in turn, each judged on its own truth; at full size also in --quick (the 20 m stand-off and the "
+                 "trees' clearance from the walls do not scale, so the gaps between the houses cannot)")
 
 
 def _hard_table(mission: Callable[..., Case], paper: dict[str, dict]) -> Table:
@@ -321,7 +343,12 @@ def _save_case(out: Path, case: Case, result: dict) -> None:
 
 
 def table_results(table: Table, done: dict[str, dict]) -> dict[str, dict]:
-    return {r.label: (done.get(r.case.key, {}) if r.case else {}) for r in table.rows}
+    """{row label: its result}: the case's figures, or for a row of a scene's case its building's."""
+    out = {}
+    for r in table.rows:
+        res = done.get(r.case.key, {}) if r.case else {}
+        out[r.label] = res.get("buildings", {}).get(r.part, {}) if r.part and res else res
+    return out
 
 
 def render(tables: list[Table], done: dict[str, dict], quick: bool) -> tuple[str, dict]:

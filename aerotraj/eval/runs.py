@@ -21,15 +21,21 @@ SEEN_RADIUS = 0.3  # m: a run of part of the flight is judged on the truth withi
 
 def case_scene(case: Case):
     """The case's scene: the building preset (scaled for --quick) with the standard terrain and
-    trees, and the preset's facade style (a curtain wall, a warehouse's cladding)."""
+    trees, and the preset's facade style (a curtain wall, a warehouse's cladding); or a scene
+    preset of several buildings, at full size only (the stand-off and the trees' clearance from the
+    walls do not scale, so the gaps between its buildings cannot either)."""
+    from aerotraj.errors import require
     from aerotraj.world.building import Building
-    from aerotraj.world.presets import building_preset, preset_facades
+    from aerotraj.world.presets import BUILDING_PRESETS, building_preset, preset_facades, scene_preset
     from aerotraj.world.scene import make_scene
 
     def scaled(b: Building, s: float) -> Building:
         return Building(b.name, b.footprint * s, b.height * s, b.roof_shape, b.roof_height * s, b.ridge_direction, b.base * s,
                         tuple(h * s for h in b.holes))
 
+    if case.building not in BUILDING_PRESETS:
+        require(case.scale == 1.0, "scale", case.scale, f"a scene preset ({case.building}) flies at full size (1.0)")
+        return scene_preset(case.building)
     b = building_preset(case.building)
     if case.scale != 1.0:
         b = b.map_parts(lambda p: scaled(p, case.scale))
@@ -79,37 +85,55 @@ def _evaluate_part(crop, frames, max_range: float) -> dict:
 
 
 def run_mission(case: Case, work: Path, progress) -> dict:
-    from aerotraj.cloud.pipeline import PipelineConfig
+    """The case's mission, one drone flying every building of its scene in turn; a building's
+    figures, or for a scene of several {"buildings": {name: its figures}} with the mission's flight time."""
+    from aerotraj.errors import require
     from aerotraj.mission import Mission, MissionConfig
-    from aerotraj.report import TRUTH_SPACING, crop_to_building, model_points, quality, shape_quality, truth_match
+    from aerotraj.report import TRUTH_SPACING
     from aerotraj.sim.conditions import sim_config
     from aerotraj.sim.flight import fly
 
     scene = case_scene(case)
+    require(case.replay_s is None or len(scene.buildings) == 1, "replay_s", case.replay_s, f"a piece of the flight needs a scene of one building ({case.building})")
     config = MissionConfig(**case.config)
-    flights = []
+    flights = []  # (plan, flight) as flown
 
     def keep(plan, flight):  # the flights, whose truth the cloud's trajectory is compared with
         if case.replay_s is not None and not flights:  # the same flight (seed), stopped after replay_s
             flight = fly(scene, plan, flight.spec, seed=flight.seed, config=sim_config(config.conditions, config.gnss, duration=case.replay_s, sweep=config.sweep))
-        flights.append(flight)
+        flights.append((plan, flight))
         return flight
 
     mission = Mission(scene, config, work, progress, on_flight=keep, known_buildings=scene.buildings).run()
-    r = mission.results[0]
-    truth_name, truth_all = truth_match(scene, mission.buildings[0]), scene.truth_points(TRUTH_SPACING)
+    truth_all = scene.truth_points(TRUTH_SPACING)
+    figures = [_building_figures(case, config, scene, mission, i, flights, truth_all) for i in range(len(mission.results))]
+    if len(figures) == 1:
+        return figures[0]
+    return {"buildings": {r.name: f for r, f in zip(mission.results, figures)}, "flight_time_s": round(mission.flight_time_s, 1),
+            "recalibrations": sum(f["recalibrations"] for f in figures)}
+
+
+def _building_figures(case: Case, config, scene, mission, i: int, flights, truth_all) -> dict:
+    """Building `i` of the mission judged on its own truth, and its first collection flight's SLAM error."""
+    from aerotraj.cloud.pipeline import PipelineConfig
+    from aerotraj.report import crop_to_building, model_points, quality, shape_quality, truth_match
+
+    r = mission.results[i]
+    flight = next(f for plan, f in flights if plan is r.plans[0])  # its first collection flight
+    truth_name = truth_match(scene, mission.buildings[i])
     model = model_points(r.summary)
     crop = crop_to_building(scene, truth_name, model, truth_all)
     if case.replay_s is None:
         q = {**quality(crop), **shape_quality(scene, truth_name, model, truth_all)}
     else:
-        q = _evaluate_part(crop, (f for _, f in flights[0].strided(config.frame_stride)), PipelineConfig().model_max_range)
-    # The first collection flight (no recon: it starts the mission clock at 0): its frames' cloud poses against the truth.
-    first = next(s for s in mission.segments if s.kind == "collection")
+        q = _evaluate_part(crop, (f for _, f in flight.strided(config.frame_stride)), PipelineConfig().model_max_range)
+    # The first collection flight (no recon: each building's flights start the clock at 0, laid end to end by
+    # time_shift_s): its frames' cloud poses against the truth.
+    first = next(s for s in mission.segments if s.kind == "collection" and s.building == r.name)
     traj = np.load(r.summary["trajectory"])
-    traj = traj[traj[:, 0] <= first.t1 + 1e-6]
-    k = np.clip(np.rint(traj[:, 0] * mission.spec.rate_hz).astype(int), 0, len(flights[0]) - 1)
-    truth = np.array([flights[0].sensor_pose(i)[:3, 3] for i in k]).reshape(-1, 3)
+    traj = traj[traj[:, 0] <= first.t1 - r.time_shift_s + 1e-6]
+    k = np.clip(np.rint(traj[:, 0] * mission.spec.rate_hz).astype(int), 0, len(flight) - 1)
+    truth = np.array([flight.sensor_pose(j)[:3, 3] for j in k]).reshape(-1, 3)
     errors = np.linalg.norm(traj[:, 2:].reshape(-1, 3, 4)[:, :, 3] - truth, axis=1)
     drift = sum(e.get("event") == "excessive_drift" for e in r.summary.get("events", []))
     return {"accuracy_m": q["accuracy_m"], "completeness_m": q["completeness_m"],
@@ -117,7 +141,7 @@ def run_mission(case: Case, work: Path, progress) -> dict:
             "recalibrations": len(r.recalibrations), "drift_events": drift, "uplink_mbps": _uplink(r.frames, r.bytes, mission.spec.rate_hz),
             **_slam_errors(traj[:, 0], errors, whole=case.replay_s is None),
             "frames_streamed": r.frames, "planned_length_m": round(r.plans[0].length, 1), "model_points": q.get("model_points", 0),
-            **(_lod2_roof(scene, mission.buildings[0], truth_name, model, q.get("alignment")) if case.replay_s is None else {})}
+            **(_lod2_roof(scene, mission.buildings[i], truth_name, model, q.get("alignment")) if case.replay_s is None else {})}
 
 
 def _lod2_roof(scene, building, truth_name: str | None, model, alignment: dict | None) -> dict:

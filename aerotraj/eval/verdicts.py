@@ -41,13 +41,19 @@ def verdict_buildings(res: dict[str, dict]) -> str:
 
 
 def verdict_shapes(res: dict[str, dict]) -> str:
+    """Issue 23's goal georeferenced on the RTK rows ('<name> rtk'), and after the rigid fit onto the
+    truth on every row (the code receiver's georeferenced figures are its take-off placement's)."""
     got = {k: v for k, v in res.items() if v.get("accuracy_m") is not None}
     if not got:
         return "not run yet"
-    goal = [k for k, v in got.items() if v["accuracy_m"] <= 0.05 and v["completeness_m"] <= 0.04]
-    misses = ", ".join(f"{k} {qa(v)}" for k, v in got.items() if k not in goal)
-    return (f"{len(goal)} of {len(got)} pitched-roof presets meet issue 23's goal (accuracy ≤ 0.05 m, completeness ≤ 0.04 m)"
-            + (f"; short of it: {misses}" if misses else ""))
+    meets = lambda v, keys: all(v.get(k) is not None and v[k] <= goal for k, goal in zip(keys, (0.05, 0.04)))  # noqa: E731
+    rtk = {k: v for k, v in got.items() if k.endswith(" rtk")}
+    geo_misses = ", ".join(f"{k} {qa(v)}" for k, v in rtk.items() if not meets(v, QA))
+    shape_misses = ", ".join(f"{k} {fmt(v.get(SHAPE[0]))}/{fmt(v.get(SHAPE[1]))} m" for k, v in got.items() if not meets(v, SHAPE))
+    geo = (f"with RTK {sum(meets(v, QA) for v in rtk.values())} of {len(rtk)} rows meet issue 23's goal (accuracy ≤ 0.05 m, "
+           f"completeness ≤ 0.04 m)" + (f" (short of it: {geo_misses})" if geo_misses else "") + "; " if rtk else "")
+    return (geo + f"after the rigid fit onto the truth {sum(meets(v, SHAPE) for v in got.values())} of {len(got)} rows with either "
+            f"receiver do" + (f" (short of it: {shape_misses})" if shape_misses else ""))
 
 
 def verdict_receivers(res: dict[str, dict]) -> str:
