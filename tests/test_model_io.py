@@ -223,3 +223,5 @@ def test_cap_applies_across_sessions_earlier_session_first():
     assert counts.max() <= asm.cap < np.unique(np.floor(separate.xyz / 0.1).astype(int), axis=0, return_counts=True)[1].max()
     assert (merged.session == 0).sum() == (separate.session == 0).sum()  # session 0 is kept whole
     assert len(asm.model(sessions=[1])) == (separate.session == 1).sum()
+    rows = lambda m: {(*p, t, s) for p, t, s in zip(m.xyz.tolist(), m.gps_time.tolist(), m.session.tolist())}  # noqa: E731
+    assert rows(merged) < rows(separate)  # each kept point with its own time and session

@@ -360,20 +360,33 @@ class ModelAssembler:
                 frames = self._spill.of(*ids)
                 ids = sorted({self._spill.session[f] for f in frames})
                 xyz, t, inten, sid = self._spill.place(frames)
-                across = self._spill.across_of(frames)
+                parts = [([xyz], [t], [inten], [sid], [self._spill.across_of(frames)])]
             else:
                 ids = [i for i in ids if self._sessions[i].xyz]
-                parts = [self._sessions[i] for i in ids]
-                xyz = _join([a for s in parts for a in s.xyz], (0, 3), np.float64)
-                t = _join([a for s in parts for a in s.t], (0,), np.float64)
-                inten = _join([a for s in parts for a in s.intensity], (0,), np.float32)
-                sid = _join([np.full(sum(len(a) for a in s.xyz), i, np.uint16) for i, s in zip(ids, parts)], (0,), np.uint16)
-                across = _join([a for s in parts for a in s.across], (0,), bool)
-        if self.cap is not None and len(ids) > 1 and thin_across_sessions:
-            xyz, t, inten, sid = np.compress(across, xyz, axis=0), t[across], inten[across], sid[across]
+                # the lists as they are now (the frame thread may add to them once the lock is let go)
+                parts = [(list(s.xyz), list(s.t), list(s.intensity), [np.full(len(a), i, np.uint16) for a in s.xyz], list(s.across))
+                         for i, s in ((i, self._sessions[i]) for i in ids)]
+        thin = self.cap is not None and len(ids) > 1 and thin_across_sessions
+        keep = [k if thin else None for p in parts for k in p[4]]
+        xyz, t, inten, sid = (_gather([a for p in parts for a in p[f]], keep, empty, dtype)
+                              for f, empty, dtype in ((0, (0, 3), np.float64), (1, (0,), np.float64), (2, (0,), np.float32), (3, (0,), np.uint16)))
         return PointModel(xyz, t, sid, inten if self._any_intensity else None)
 
 
-def _join(arrays: list, empty: tuple, dtype) -> np.ndarray:
-    """The arrays end to end: the one itself when there is one (no copy), an empty one for none."""
-    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays) if arrays else np.zeros(empty, dtype)
+def _gather(arrays: list, keep: list, empty: tuple, dtype) -> np.ndarray:
+    """The arrays end to end, each cut to its keep-mask (None: all of it), in one copy (one array
+    kept whole is itself, no copy); an empty one for none."""
+    if not arrays:
+        return np.zeros(empty, dtype)
+    if len(arrays) == 1 and keep[0] is None:
+        return arrays[0]
+    sizes = [len(a) if k is None else int(np.count_nonzero(k)) for a, k in zip(arrays, keep)]
+    out = np.empty((sum(sizes), *arrays[0].shape[1:]), arrays[0].dtype)
+    o = 0
+    for a, k, n in zip(arrays, keep, sizes):
+        if k is None:
+            out[o : o + n] = a
+        else:
+            np.compress(k, a, axis=0, out=out[o : o + n])  # several times faster than a boolean index on (N, 3)
+        o += n
+    return out
