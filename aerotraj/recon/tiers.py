@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from aerotraj.recon.boundary import OUTER_PERCENTILE, GridTally, RoofCluster, regularize
+from aerotraj.recon.boundary import GridTally, RoofCluster, regularize
 from aerotraj.recon.roof import RoofConfig, RoofEstimate, estimate_roof, is_convex
 
 
@@ -58,18 +58,23 @@ def building_of(name: str, polygon, est: RoofEstimate, base: float, cell: float,
     # courtyard under a pitched roof is regularized as a flat roof's outline is, its walls left
     # where they are: its hull would take in the yard. Where the straight skeleton of that outline
     # fails (an outline regularize could not clean), the hull it is.
-    hull = not flat and is_convex(polygon, roof)
-    outlines = [polygon.convex_hull] if hull else [regularize(polygon, cell, outer=OUTER_PERCENTILE if flat else None)]
-    outlines += [] if flat or hull else [polygon.convex_hull]
-    for poly in outlines:
-        holes = tuple(np.asarray(r.coords)[:-1] for r in poly.interiors)
+    if flat:
+        outlines = [regularize(polygon, cell)]
+    elif is_convex(polygon, roof):
+        outlines = [polygon.convex_hull]
+    else:
+        outlines = [regularize(polygon, cell, outer=None), polygon.convex_hull]
+
+    def building(poly):
+        return Building(name, np.asarray(poly.exterior.coords)[:-1], est.eave - floor, est.shape, 0.0 if flat else est.roof_height,
+                        est.ridge_direction, base + floor, tuple(np.asarray(r.coords)[:-1] for r in poly.interiors))
+
+    for poly in outlines[:-1]:
         try:
-            return Building(name, np.asarray(poly.exterior.coords)[:-1], est.eave - floor, est.shape, 0.0 if flat else est.roof_height,
-                            est.ridge_direction, base + floor, holes)
+            return building(poly)
         except InputError:
-            if poly is outlines[-1]:
-                raise
-    return None
+            pass
+    return building(outlines[-1])
 
 
 def levels(c: RoofCluster, cell: float, cfg: TierConfig) -> np.ndarray | None:
