@@ -20,6 +20,7 @@ from aerotraj.slam.odometry import OdometryConfig
 from aerotraj.slam.posegraph import PoseGraphConfig
 from aerotraj.slam.recalibration import OriginAnchor
 from aerotraj.slam.refine import RefineConfig
+from aerotraj.slam.session_align import SessionAlignConfig
 
 
 class DriftInjection(BaseModel):
@@ -44,6 +45,7 @@ class PositioningConfig(BaseModel):
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     refine: RefineConfig = Field(default_factory=RefineConfig)
     posegraph: PoseGraphConfig = Field(default_factory=PoseGraphConfig)
+    session_align: SessionAlignConfig = Field(default_factory=SessionAlignConfig, description="slam: each later session aligned onto the earlier ones at the end (aerotraj.slam.session_align)")
     closure_radius_m: float = Field(10.0, gt=0, description="fused: a session's last frame this close to the take-off point is relocalised as a loop closure")
     inject_drift: DriftInjection | None = Field(None, description="tests and benchmarks: a growing odometry error")
 

@@ -9,7 +9,10 @@ what is left; otherwise all of it runs in `finish`. Drift detection runs on the 
 the drone needs them in flight: the worker's estimate could reach it deterministically only a fixed
 number of keyframes late, with the frame waiting whenever the worker is further behind, and it
 would change what calls the drone back (the revisit trigger measures what loops would correct).
-With `refine.enabled` off the online poses are final and the model grows as frames arrive.
+Then each later session is aligned, as one rigid body, onto the earlier ones
+(aerotraj.slam.session_align: a session started at the origin can start a few tenths of a degree
+tilted and keep it). With `refine.enabled` off the online poses are final and the model grows as
+frames arrive.
 """
 
 from __future__ import annotations
@@ -76,4 +79,25 @@ class LioPositioning(OdometryPositioning):
             before = np.array([k.pose for k in keyframes[session]]).reshape(-1, 4, 4)
             poses[mine] = correct_poses(t[mine], poses[mine], [k.t for k in keyframes[session]], before, result.poses)
             done.append({"session": session, "online": self._online is not None, **result.summary()})
+        if self.config.session_align.enabled and len(results) > 1:
+            t0 = time.monotonic()
+            extra["session_align"] = self._align_sessions(sessions, poses, keyframes, {s: r.poses for s, r in results.items()})
+            extra["session_align_s"] = round(time.monotonic() - t0, 2)  # a figure, wall clock
         return poses, {"refine": done, **extra}
+
+    def _align_sessions(self, sessions, poses, keyframes, refined) -> list[dict]:
+        """Each later session moved onto the earlier ones (aerotraj.slam.session_align), in place;
+        keyframes after a session's drift onset (frames the model drops) stay out."""
+        from aerotraj.slam.session_align import align_sessions
+
+        onset = {e["session"]: e["onset_t"] for e in self.context.events if e.get("event") == "excessive_drift"}
+        clouds, placed = {}, {}
+        for s, frames in keyframes.items():
+            keep = [k for k, f in enumerate(frames) if f.t <= onset.get(s, np.inf)]
+            clouds[s], placed[s] = [frames[k].points for k in keep], refined[s][keep]
+        alignments = align_sessions(clouds, placed, self.config.session_align)
+        for a in alignments:
+            if a.applied:
+                mine = sessions == a.session
+                poses[mine] = np.einsum("ij,njk->nik", a.transform, poses[mine])
+        return [a.summary() for a in alignments]

@@ -1,0 +1,141 @@
+"""Cross-session alignment: each later SLAM session's keyframes, as one rigid body, registered onto
+the earlier sessions' keyframes before the model is assembled.
+
+Why: a session after the first starts at the pose its first scan found against the origin map
+(aerotraj.slam.recalibration). One scan at the pad fixes the position but not always the tilt,
+and the session keeps the tilt it started with to its end: a roof tour started a few tenths of a
+degree tilted sees a roof 40 m away decimetres too low, while the sides tour sees it where it is.
+Both tours see the walls' upper parts and the roof's edges, so the whole session's map registered
+onto the earlier ones' fixes its tilt from many keyframes at once (the cross-session step of
+multi-session LiDAR SLAM).
+
+* **Clouds**: each side's keyframe registration clouds placed at their refined poses, merged;
+  keyframes after a session's drift onset (the frames the model drops) stay out of both.
+* **Registration**: small_gicp GICP of the later session onto the earlier ones, from identity.
+* **Applied** only when it is well constrained and plausible: the Hessian's weakest eigenvalue
+  at least `min_constraint` of its strongest (rotation about the session cloud's centroid, in
+  metres at its RMS radius; GICP's plane-like covariances give a sliding direction about a
+  thousandth of a plane's normal, so the ratio, not the Hessian's absolute scale, tells a
+  registration that slides along a flat roof or between two parallel walls), enough of the
+  session matched, and a correction within `max_rotation_deg` / `max_translation`; otherwise the
+  session stays as it was and the summary says why.
+
+Written here because the pieces are small: small_gicp preprocesses and registers; what is left is
+choosing the keyframes and the acceptance test.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
+
+
+class SessionAlignConfig(BaseModel):
+    """Settings of the cross-session alignment; metres, degrees."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="align each later session onto the earlier ones before the model is assembled (slam positioning)")
+    downsampling: float = Field(0.3, gt=0, description="voxel both sides' merged clouds are thinned to")
+    max_correspondence_distance: float = Field(1.0, gt=0)
+    max_iterations: int = Field(30, ge=1)
+    min_constraint: float = Field(0.01, gt=0, le=1, description="applied only when the Hessian's weakest eigenvalue is at least this fraction of its strongest (module docstring)")
+    min_inlier_fraction: float = Field(0.2, gt=0, le=1, description="and at least this much of the session's cloud matched")
+    max_rotation_deg: float = Field(2.0, gt=0, description="and the correction turns less than this")
+    max_translation: float = Field(1.0, gt=0, description="and moves less than this (m)")
+
+
+@dataclass(frozen=True)
+class SessionAlignment:
+    """One session's alignment: `transform` (world <- the session's world) when applied, identity otherwise."""
+
+    session: int
+    transform: np.ndarray
+    applied: bool
+    reason: str | None  # why not applied
+    rotation_deg: float  # the registration's correction, applied or not
+    translation_m: float
+    constraint: float  # the Hessian's weakest eigenvalue over its strongest
+    inlier_fraction: float
+    found: np.ndarray | None = None  # the registration's transform, applied or not
+
+    def summary(self) -> dict:
+        turn = Rotation.from_matrix(self.found[:3, :3]).as_rotvec(degrees=True) if self.found is not None else None
+        figure = lambda v, digits: round(float(v), digits) if math.isfinite(v) else None  # noqa: E731
+        return {"session": self.session, "applied": self.applied, "reason": self.reason, "rotation_deg": figure(self.rotation_deg, 4),
+                "rotvec_deg": None if turn is None else [figure(v, 4) for v in turn], "translation_m": figure(self.translation_m, 4),
+                "constraint": figure(self.constraint, 4),
+                "inlier_fraction": figure(self.inlier_fraction, 3)}
+
+
+def world_cloud(clouds: list[np.ndarray], poses: np.ndarray) -> np.ndarray:
+    """Sensor-frame clouds placed at their poses (world <- sensor), merged."""
+    if not len(clouds):
+        return np.zeros((0, 3))
+    return np.concatenate([np.asarray(c, float) @ P[:3, :3].T + P[:3, 3] for c, P in zip(clouds, poses)])
+
+
+def align_session(session: int, target: np.ndarray, source: np.ndarray, config: SessionAlignConfig) -> SessionAlignment:
+    """`source` (the session's world points) registered onto `target` (the earlier sessions')."""
+    import small_gicp as sg
+
+    def refused(reason: str, **figures) -> SessionAlignment:
+        base = {"rotation_deg": math.nan, "translation_m": math.nan, "constraint": math.nan, "inlier_fraction": 0.0}
+        return SessionAlignment(session, np.eye(4), False, reason, **{**base, **figures})
+
+    if len(target) < 100 or len(source) < 100:
+        return refused("too few points")
+    c = config
+    target_cloud, tree = sg.preprocess_points(np.asarray(target, float), downsampling_resolution=c.downsampling, num_threads=1)
+    source_cloud, _ = sg.preprocess_points(np.asarray(source, float), downsampling_resolution=c.downsampling, num_threads=1)
+    r = sg.align(target_cloud, source_cloud, tree, init_T_target_source=np.eye(4), registration_type="GICP",
+                 max_correspondence_distance=c.max_correspondence_distance, num_threads=1, max_iterations=c.max_iterations,
+                 rotation_epsilon=1e-5, translation_epsilon=1e-4)
+    T, H = np.asarray(r.T_target_source), np.asarray(r.H)
+    if not (np.isfinite(T).all() and np.isfinite(H).all()):
+        return refused("registration failed")
+    inliers = r.num_inliers / max(source_cloud.size(), 1)
+    rotation = float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec())))
+    translation = float(np.linalg.norm(T[:3, 3]))
+    constraint = constraint_ratio(H, source_cloud.points()[:, :3])
+    figures = {"rotation_deg": rotation, "translation_m": translation, "constraint": constraint, "inlier_fraction": float(inliers), "found": T}
+    reason = (f"matched {inliers:.2f} of the session < {c.min_inlier_fraction}" if inliers < c.min_inlier_fraction
+              else f"constraint {constraint:.4f} < {c.min_constraint}" if not constraint >= c.min_constraint
+              else f"rotation {rotation:.2f} deg > {c.max_rotation_deg}" if rotation > c.max_rotation_deg
+              else f"translation {translation:.2f} m > {c.max_translation}" if translation > c.max_translation else None)
+    if reason is not None:
+        return refused(reason, **figures)
+    return SessionAlignment(session, T, True, None, **figures)
+
+
+def constraint_ratio(H: np.ndarray, points: np.ndarray) -> float:
+    """The weakest eigenvalue of a registration's Hessian over its strongest, the Hessian (small_gicp's,
+    over T exp(delta), delta = [rotation, translation], T near identity) taken about the points'
+    centroid with rotation in metres at their RMS radius, so the ratio has no units."""
+    c = points.mean(axis=0)
+    radius = float(np.sqrt(((points - c) ** 2).sum(axis=1).mean())) or 1.0
+    # delta about the origin from delta' about c: t = t' - rotation x c; rotation = rotation' / radius.
+    A = np.eye(6)
+    A[3:, :3] = np.array([[0.0, c[2], -c[1]], [-c[2], 0.0, c[0]], [c[1], -c[0], 0.0]])
+    A[:, :3] /= radius
+    eig = np.linalg.eigvalsh(A.T @ (0.5 * (H + H.T)) @ A)
+    return float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
+
+
+def align_sessions(clouds: dict[int, list[np.ndarray]], poses: dict[int, np.ndarray], config: SessionAlignConfig) -> list[SessionAlignment]:
+    """Each session after the first (in order) aligned onto all before it, as they are once aligned.
+
+    `clouds[s]`: session s's keyframe clouds (sensor frame); `poses[s]`: their poses (k, 4, 4)."""
+    order = sorted(s for s in clouds if len(clouds[s]))
+    placed = {s: np.asarray(poses[s], float).reshape(-1, 4, 4) for s in order}
+    out = []
+    for n, s in enumerate(order[1:], start=1):
+        target = np.concatenate([world_cloud(clouds[e], placed[e]) for e in order[:n]])
+        alignment = align_session(s, target, world_cloud(clouds[s], placed[s]), config)
+        placed[s] = np.einsum("ij,njk->nik", alignment.transform, placed[s])
+        out.append(alignment)
+    return out

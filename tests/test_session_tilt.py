@@ -1,0 +1,76 @@
+"""Cross-session alignment (aerotraj.slam.session_align): a later session started tilted at the pad
+is turned back onto the earlier ones when the registration pins it, and left alone when not."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from aerotraj.slam.session_align import SessionAlignConfig, align_session, align_sessions
+
+PAD = np.array([-40.0, -32.0, -1.7])
+
+
+def hall(spacing: float = 0.25, seed: int = 0) -> np.ndarray:
+    """Points on a 40 x 24 m hall with 10 m walls and a gabled roof (ridge 16 m) and the ground around it."""
+    rng = np.random.default_rng(seed)
+
+    def grid(u, v):
+        a, b = np.meshgrid(np.arange(0, u, spacing), np.arange(0, v, spacing))
+        return a.ravel(), b.ravel()
+
+    parts = []
+    for x0, y0, dx, dy, length in ((-20, -12, 1, 0, 40), (-20, 12, 1, 0, 40), (-20, -12, 0, 1, 24), (20, -12, 0, 1, 24)):
+        s, z = grid(length, 10.0)
+        parts.append(np.column_stack([x0 + dx * s, y0 + dy * s, z]))
+    s, w = grid(40.0, 12.0)
+    for side in (-1, 1):  # the roof's two planes rise from the eaves to the ridge along y = 0
+        parts.append(np.column_stack([s - 20, side * (12 - w), 10 + 6 * w / 12]))
+    gx, gy = grid(70.0, 60.0)
+    ground = np.column_stack([gx - 45, gy - 35, np.zeros_like(gx)])
+    parts.append(ground[(np.abs(ground[:, 0]) > 20) | (np.abs(ground[:, 1]) > 12)])
+    points = np.concatenate(parts)
+    return points + rng.normal(0, 0.01, points.shape)
+
+
+def tilted(points: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray]:
+    """The points turned `degrees` about east through the pad, as a session relocalised tilted
+    there sees them; and that turn (4 x 4)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([np.radians(degrees), 0.0, 0.0]).as_matrix()
+    T[:3, 3] = PAD - T[:3, :3] @ PAD
+    return points @ T[:3, :3].T + T[:3, 3], T
+
+
+def test_a_tilted_roof_session_is_turned_back_onto_the_sides_session():
+    truth = hall()
+    sides = truth[truth[:, 2] < 11.0]  # the sides tour: walls, ground, the roof's lowest strip
+    roof = truth[truth[:, 2] > 6.0]  # the roof tour: the roof and the walls' upper parts
+    seen, T = tilted(roof, -0.33)
+    a = align_session(1, sides, seen, SessionAlignConfig())
+    assert a.applied, a.reason
+    err = Rotation.from_matrix(a.transform[:3, :3] @ T[:3, :3]).as_rotvec(degrees=True)
+    assert np.abs(err).max() < 0.03
+    moved = seen @ a.transform[:3, :3].T + a.transform[:3, 3]
+    assert np.abs(moved - roof).max() < 0.03  # the roof 40 m from the pad back where it is (0.23 m low before)
+
+
+def test_a_registration_that_does_not_pin_the_session_leaves_it_alone():
+    truth = hall()
+    ground = truth[truth[:, 2] < 0.5]  # only the flat ground in common: slides along it
+    a = align_session(1, ground, tilted(ground, -0.33)[0], SessionAlignConfig())
+    assert not a.applied and "constraint" in a.reason
+    assert np.array_equal(a.transform, np.eye(4))
+    walls = truth[(truth[:, 2] > 6.0) & (np.abs(truth[:, 1]) > 11.9)]  # two parallel walls: slides along them
+    assert not align_session(1, walls, tilted(walls, 0.2)[0], SessionAlignConfig()).applied
+
+
+def test_sessions_align_in_order_onto_all_before_them():
+    truth = hall()
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    sides, roof = truth[truth[:, 2] < 11.0], truth[truth[:, 2] > 6.0]
+    seen1, T1 = tilted(roof, -0.3)
+    seen2, T2 = tilted(roof, 0.2)
+    clouds = {0: [sides[::2], sides[1::2]], 1: [seen1[::2], seen1[1::2]], 2: [seen2], 3: []}
+    out = align_sessions(clouds, {0: poses, 1: poses, 2: poses[:1], 3: poses[:0]}, SessionAlignConfig())
+    assert [a.session for a in out] == [1, 2] and all(a.applied for a in out)
+    for a, T in zip(out, (T1, T2)):
+        assert np.abs(Rotation.from_matrix(a.transform[:3, :3] @ T[:3, :3]).as_rotvec(degrees=True)).max() < 0.03
