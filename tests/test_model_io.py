@@ -137,6 +137,28 @@ def test_laz_records_are_those_laspy_s_own_setters_make():
     assert las.points.array.tobytes() == ref.points.array.tobytes()
 
 
+@pytest.mark.parametrize("colour", [False, True])
+def test_laz_written_piece_by_piece_is_the_file_of_the_whole_records(tmp_path, monkeypatch, colour):
+    """write_laz compresses the records piece by piece (here 3 pieces and a rest): the same header
+    and compressed points as las_data's records written at once, lazrs reads every point back, and
+    the session's range in the extra-bytes record is the true one (laspy's whole-data write keeps
+    the maximum as the minimum too)."""
+    import aerotraj.model.io as mio
+
+    monkeypatch.setattr(mio, "_PIECE", 50_000)
+    model = model_near_origin(170_000)
+    whole = tmp_path / "whole.laz"
+    mio.las_data(model, DEFAULT_ORIGIN, color_by_height=colour).write(whole, laz_backend=laspy.LazBackend.LazrsParallel)
+    pieces = mio.write_laz(tmp_path / "pieces.laz", model, DEFAULT_ORIGIN, color_by_height=colour)
+    las = laspy.read(pieces, laz_backend=laspy.LazBackend.Lazrs)
+    start, a, b = las.header.offset_to_point_data, pieces.read_bytes(), whole.read_bytes()
+    assert a[:375] == b[:375] and a[start:] == b[start:]  # the LAS 1.4 header; the points and their chunk table
+    assert len(las.points) == len(model) and las.header.parse_crs().to_epsg() == DEFAULT_ORIGIN.utm_epsg
+    eb = las.header.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs[0]
+    assert (eb.min[0], eb.max[0]) == (model.session.min(), model.session.max())
+    np.testing.assert_array_equal(las.gps_time, model.gps_time)
+
+
 def test_laz_refuses_a_model_wider_than_its_integers():
     from aerotraj.errors import InputError
     from aerotraj.model.io import las_data

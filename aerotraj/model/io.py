@@ -8,7 +8,9 @@ in [0, 1] maps to the full uint16 range. The mission's ENU origin goes into an "
 backend), and the CRS coordinates come from a quadratic polynomial fitted to the exact transform
 over the model's box (`crs_coords`): pyproj's call per point was most of a large model's writing.
 The polynomial and the records' integers are compiled loops filling laspy's record array straight
-(its scale-aware setters copy and check field by field); the file is the one laspy's setters make.
+(its scale-aware setters copy and check field by field), and `write_laz` builds and compresses the
+records a piece at a time through laspy's LasWriter (no whole copy of them; the GIL, which lazrs
+holds while it compresses, is free between pieces for the threads writing the other files).
 
 PLY: written by hand (a header plus one NumPy structured array, binary little endian) because
 Open3D's writer cannot carry gps_time / session attributes; Open3D reads the files (tested).
@@ -36,6 +38,7 @@ _UMASK = os.umask(0o022)  # read once, at import (setting it is process-wide: no
 os.umask(_UMASK)
 _PLY_TYPES = {"f8": "double", "f4": "float", "u2": "ushort", "u1": "uchar", "i4": "int"}
 _PLY_DTYPES = {v: k for k, v in _PLY_TYPES.items()} | {"float64": "f8", "float32": "f4", "uint16": "u2", "uint8": "u1", "int32": "i4"}
+_PIECE = 20 * 50_000  # points compressed per call: whole LAZ chunks (laspy's 50,000 points)
 FIT_TOLERANCE_M = 1e-4  # crs_coords' polynomial is used where it is this close to the exact transform (a tenth of the files' 1 mm)
 
 
@@ -119,13 +122,17 @@ def _scaled(coords, offsets, scales, X, Y, Z):
 
 
 def crs_coords(frame: LocalFrame, enu: np.ndarray, epsg: int) -> np.ndarray:
-    """ENU (N, 3) -> EPSG `epsg` as `frame.enu_to_crs` gives it, through a quadratic polynomial
-    least-squares fitted to the exact transform at 5 x 5 x 5 nodes over the points' box. The map is
-    smooth at the scale of a site (third-order terms ~ d³/R²): the fit is checked at the nodes and
-    the centres of their cells, and a box where it is further than half FIT_TOLERANCE_M from the
-    exact transform there (one kilometres across) gets the exact transform point by point."""
+    """ENU (N, 3) -> EPSG `epsg` as `frame.enu_to_crs` gives it (`_crs_map` over the points' box)."""
     enu = np.asarray(enu, np.float64).reshape(-1, 3)
-    lo, hi = _column_bounds(enu)
+    return _crs_map(frame, *_column_bounds(enu), epsg)(enu)
+
+
+def _crs_map(frame: LocalFrame, lo: np.ndarray, hi: np.ndarray, epsg: int):
+    """ENU -> EPSG `epsg` for points in the box [lo, hi]: a quadratic polynomial least-squares
+    fitted to the exact transform at 5 x 5 x 5 nodes over the box. The map is smooth at the scale of
+    a site (third-order terms ~ d³/R²): the fit is checked at the nodes and the centres of their
+    cells, and a box where it is further than half FIT_TOLERANCE_M from the exact transform there
+    (one kilometres across) gets the exact transform point by point."""
     centre, scale = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1.0)
     axes = [np.linspace(-1, 1, 5) * scale[i] + centre[i] for i in range(3)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -135,10 +142,47 @@ def crs_coords(frame: LocalFrame, enu: np.ndarray, epsg: int) -> np.ndarray:
     coef = np.linalg.lstsq(_terms(nodes, centre, scale), exact - base, rcond=None)[0].T  # (3, 10)
     check = np.concatenate([nodes, mids])
     if np.abs(_terms(check, centre, scale) @ coef.T + base - frame.enu_to_crs(check, epsg)).max() > FIT_TOLERANCE_M / 2:  # a margin: the worst point lies between them
-        return frame.enu_to_crs(enu, epsg)
-    out = np.empty_like(enu)
-    _quadratic(enu, centre, scale, np.ascontiguousarray(coef), base, out)
-    return out
+        return lambda enu: frame.enu_to_crs(enu, epsg)
+    coef = np.ascontiguousarray(coef)
+
+    def fitted(enu: np.ndarray) -> np.ndarray:
+        out = np.empty_like(enu)
+        _quadratic(enu, centre, scale, coef, base, out)
+        return out
+
+    return fitted
+
+
+def _header(frame: LocalFrame, crs, lo: np.ndarray, hi: np.ndarray, color_by_height: bool):
+    """The LAS 1.4 header of points whose CRS coordinates span [lo, hi]."""
+    import laspy
+
+    require(float((hi - lo).max()) < 2**31 * 0.001, "model.xyz", f"{(hi - lo).max():.0f} m across", "must fit LAS's 32-bit integers at 1 mm (2147 km)")
+    header = laspy.LasHeader(point_format=7 if color_by_height else 6, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.floor(lo)
+    header.add_extra_dim(laspy.ExtraBytesParams(name="session_id", type=np.uint16, description="SLAM session"))
+    header.add_crs(crs)
+    origin = json.dumps({"lat0": frame.lat0, "lon0": frame.lon0, "alt0": frame.alt0}).encode()
+    header.vlrs.append(laspy.VLR(user_id=_ORIGIN_VLR[0], record_id=_ORIGIN_VLR[1], description="ENU origin", record_data=origin))
+    return header
+
+
+def _records(header, coords: np.ndarray, model: PointModel, part: slice, rgb: np.ndarray | None):
+    """The records of the model's points `part` (their CRS coordinates `coords`), the fields set
+    straight (laspy's scale-aware setters check and copy each)."""
+    import laspy
+
+    points = laspy.ScaleAwarePointRecord.zeros(len(coords), header=header)  # sized once, not grown per field
+    a = points.array
+    _scaled(coords, header.offsets, header.scales, a["X"], a["Y"], a["Z"])
+    a["gps_time"] = model.gps_time[part]
+    a["session_id"] = model.session[part]
+    if model.intensity is not None:
+        a["intensity"] = np.clip(np.round(model.intensity[part] * 65535), 0, 65535)
+    if rgb is not None:
+        a["red"], a["green"], a["blue"] = (rgb[part, i].astype(np.uint16) * 257 for i in range(3))
+    return points
 
 
 def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False):
@@ -149,35 +193,31 @@ def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, colo
     _check_model(model)
     crs = projected_crs(frame, epsg)
     coords = crs_coords(frame, model.xyz, crs.to_epsg())
-    header = laspy.LasHeader(point_format=7 if color_by_height else 6, version="1.4")
-    header.scales = np.array([0.001, 0.001, 0.001])
-    lo, hi = _column_bounds(coords)
-    require(float((hi - lo).max()) < 2**31 * 0.001, "model.xyz", f"{(hi - lo).max():.0f} m across", "must fit LAS's 32-bit integers at 1 mm (2147 km)")
-    header.offsets = np.floor(lo)
-    header.add_extra_dim(laspy.ExtraBytesParams(name="session_id", type=np.uint16, description="SLAM session"))
-    header.add_crs(crs)
-    origin = json.dumps({"lat0": frame.lat0, "lon0": frame.lon0, "alt0": frame.alt0}).encode()
-    header.vlrs.append(laspy.VLR(user_id=_ORIGIN_VLR[0], record_id=_ORIGIN_VLR[1], description="ENU origin", record_data=origin))
-    points = laspy.ScaleAwarePointRecord.zeros(len(model), header=header)  # sized once, not grown per field
-    a = points.array  # the records' fields set straight (laspy's setters check and copy each)
-    _scaled(coords, header.offsets, header.scales, a["X"], a["Y"], a["Z"])
-    a["gps_time"] = model.gps_time
-    a["session_id"] = model.session
-    if model.intensity is not None:
-        a["intensity"] = np.clip(np.round(model.intensity * 65535), 0, 65535)
-    las = laspy.LasData(header, points=points)
-    if color_by_height:
-        rgb = height_colours(model.xyz[:, 2]).astype(np.uint16) * 257
-        las.red, las.green, las.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    return las
+    header = _header(frame, crs, *_column_bounds(coords), color_by_height)
+    rgb = height_colours(model.xyz[:, 2]) if color_by_height else None
+    return laspy.LasData(header, points=_records(header, coords, model, slice(None), rgb))
 
 
 def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = None, color_by_height: bool = False) -> Path:
-    """Write the model (ENU in `frame`) as LAZ in EPSG `epsg` (default: the origin's UTM zone)."""
+    """Write the model (ENU in `frame`) as LAZ in EPSG `epsg` (default: the origin's UTM zone):
+    las_data's records, built and compressed a piece at a time."""
     import laspy
 
-    las = las_data(model, frame, epsg, color_by_height)
-    return _atomic(path, lambda tmp: las.write(tmp, laz_backend=laspy.LazBackend.LazrsParallel))
+    _check_model(model)
+    crs = projected_crs(frame, epsg)
+    xyz = np.asarray(model.xyz, np.float64)
+    to_crs = _crs_map(frame, *_column_bounds(xyz), crs.to_epsg())
+    parts = [slice(a, a + _PIECE) for a in range(0, len(model), _PIECE)]
+    bounds = np.array([_column_bounds(to_crs(xyz[p])) for p in parts])  # the offsets first: a pass for the box
+    header = _header(frame, crs, bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0), color_by_height)
+    rgb = height_colours(model.xyz[:, 2]) if color_by_height else None
+
+    def write(tmp):
+        with laspy.open(tmp, mode="w", header=header, laz_backend=laspy.LazBackend.LazrsParallel) as out:
+            for p in parts:
+                out.write_points(_records(header, to_crs(xyz[p]), model, p, rgb))
+
+    return _atomic(path, write)
 
 
 def read_laz(path, frame: LocalFrame | None = None) -> tuple[PointModel, LocalFrame, object]:
