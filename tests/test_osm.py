@@ -444,8 +444,9 @@ def test_plan_every_building_of_the_block(block, tmp_path, no_pictures):
     rows = {row["id"]: row for row in summary["buildings"]}
     assert set(rows) == set(WHOLE)
     assert f"7 buildings -> {out} (summary.json)" in r.output and "Corner shop (2 parts)" in r.output
-    # The corner shop is one flight around both parts: the stand-off from each, every exposed face covered.
-    assert [(p["id"], p["below_density"]) for p in rows["way/205"]["parts"]] == [("way/206", 0), ("way/207", 0)]
+    # The corner shop is one flight around both parts: the stand-off from each (and from the neighbours), every exposed face
+    # covered but where the neighbours leave no room for the stand-off (out of reach, said).
+    assert [(p["id"], p["below_density"] - p["out_of_reach"]) for p in rows["way/205"]["parts"]] == [("way/206", 0), ("way/207", 0)]
     assert min(p["min_clearance_m"] for p in rows["way/205"]["parts"]) >= summary["planner"]["distance"] - summary["planner"]["margin"]
     distance, margin = summary["planner"]["distance"], summary["planner"]["margin"]
     for oid, row in rows.items():
@@ -454,15 +455,16 @@ def test_plan_every_building_of_the_block(block, tmp_path, no_pictures):
         cfg = json.loads((folder / "config.json").read_text())
         assert cfg["id"] == oid and cfg["frame"] == summary["frame"]
         assert row["planning_s"] < 3.0, (oid, row["planning_s"])  # the issue's goal: <= 3 s per building
-        assert row["min_clearance_m"] >= distance - margin
+        assert row["min_clearance_m"] >= distance - margin  # from the building and its neighbours (each planned among them)
         assert row["nearest_other"] not in (None, oid)  # every flight here comes near a neighbour, never "near" itself
+        assert row["clearance_from_others_m"] >= distance - margin, (oid, row["clearance_from_others_m"])
         # The exported sides tour, in WGS84, against the walls exactly as the file draws them.
         tour, wps, _ = _sides_waypoints(folder)
         rings = [_edge_samples(_lonlat(refs), step=0.2) for refs in WHOLE[oid]]
-        outer = _distance_to_edges(tour[:, 0], tour[:, 1], rings[0])
+        low = tour[:, 2] < row["top_m"]  # beside the walls, not above the roof (pushed up out of a street, or flying over)
+        outer = _distance_to_edges(tour[:, 0], tour[:, 1], rings[0])[low]
         assert abs(outer.min() - distance) <= 1.0, (oid, outer.min())
         every = np.minimum.reduce([_distance_to_edges(tour[:, 0], tour[:, 1], s) for s in rings])
-        low = tour[:, 2] < row["top_m"]  # beside the walls, not above the roof
         assert np.all(every[low] >= distance - 1.0), (oid, every[low].round(2))
         assert wps[:, 2].min() >= -0.5, (oid, wps[:, 2].min())  # never below the ground it takes off from
     # The chapel's 8 x 8 m roof is one cell: a tour of two nodes (take-off and the cell), there and back.
@@ -470,9 +472,8 @@ def test_plan_every_building_of_the_block(block, tmp_path, no_pictures):
     # The courtyard is narrower than twice the stand-off: its walls inside are reported, not flown into.
     court = json.loads((out / "relation-301" / "plan.json").read_text())["meta"]["tours"]["sides"]
     assert court["unreachable_cells"]
-    # Flights planned one building at a time pass through the neighbours in a block this dense: said.
-    assert rows["way/202"]["clearance_from_others_m"] < distance - margin
-    assert any(w.startswith("way/202: its flight passes") and "not safe to fly as planned" in w for w in summary["warnings"])
+    # Each flight planned among the neighbours: none passes through one (planned one building at a time, way/202's did).
+    assert not any("its flight passes" in w for w in summary["warnings"])
     assert "warning: way/208: roof:shape=dome is not modelled" in r.output
 
 

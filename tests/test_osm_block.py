@@ -1,8 +1,9 @@
 """A real OpenStreetMap block (tests/data/helsinki-block.*, central Helsinki, © OpenStreetMap
 contributors, ODbL): the .osm XML and the overpass-turbo GeoJSON give the same buildings, an
-outline that its building:part covers only in part keeps its rest, and buildings of it plan with
-the stand-off held (>= distance - 1 m from every surface) and every cell at the target density, as
-`aerotraj bench plan --building FILE` reports them."""
+outline that its building:part covers only in part keeps its rest, and buildings of it plan among
+the others with the stand-off held (>= distance - 1 m from every surface, theirs too) and every cell
+a viewpoint at the stand-off reaches at the target density, as `aerotraj bench plan --building FILE`
+reports them."""
 
 from __future__ import annotations
 
@@ -45,12 +46,56 @@ def test_an_outline_covered_by_its_part_only_in_part_keeps_its_rest():
     assert any("leave 2835 m² of it uncovered" in w for w in got.warnings)
 
 
-def test_buildings_of_the_block_plan_clear_and_covered():
+def test_buildings_of_the_block_plan_clear_of_the_block_and_covered_where_reachable():
     """An apartment block and a bridge of the file, planned as `aerotraj plan --margin 1` plans them
-    (the goal's distance - 1 m): each within 3 s, clear and covered."""
+    (the goal's distance - 1 m), each among the file's other buildings: clear of its own parts and
+    of every neighbour, every cell at the density but those no viewpoint at the stand-off reaches
+    (the apartment block's walls across streets narrower than twice the stand-off), said as such."""
     r = bench_file(str(OSM), margin=1.0, select=["way/396371524", "way/396370569"])
     assert [b["id"] for b in r["buildings"]] == ["way/396371524", "way/396370569"]
+    need = r["planner"]["distance"] - 1.0
     for b in r["buildings"]:
-        assert b["clear"] and b["min_clearance_m"] >= r["planner"]["distance"] - 1.0
-        assert b["covered"] and b["below_density"] == 0 and b["min_density"] >= r["planner"]["density"]
-    assert r["summary"]["all_clear"] and r["summary"]["all_covered"]
+        assert b["neighbours"] >= 5 and b["clear"] and b["min_clearance_m"] >= need and b["own_clearance_m"] >= need
+        assert b["reachable_covered"] and b["below_density"] == b["out_of_reach"]
+    flat = r["buildings"][0]
+    assert flat["out_of_reach"] > 0 and not flat["covered"]
+    assert r["summary"]["all_clear"] and r["summary"]["all_reachable_covered"]
+
+
+def test_a_neighbour_hides_the_faces_it_covers_and_is_kept_clear_of():
+    """A bridge (building=roof at 16-18 m) spans the street between two blocks: its end walls, against
+    the blocks' walls, are no surface to scan; the clearance knows the blocks' surfaces; a point under
+    UPM's bridge part is as near as the part's underside (10 m up), not only the walls."""
+    from aerotraj.plan.clearance import Clearance
+    from aerotraj.world.neighbours import Among, among
+
+    got = read_buildings(OSM)
+    by_id = {b.osm_id: b for b in got.buildings}
+    bridge = by_id["way/396370569"]
+    a = among(bridge, got.buildings, 20.0)
+    assert isinstance(a, Among) and {n.osm_id for n in a.neighbours} >= {"way/396371525", "way/224479206"}
+    assert len(a.faces()) == len(bridge.faces()) - 2 and a.roof_faces() == bridge.roof_faces()
+    assert sum(f.kind == "wall" for f in a.faces()) == sum(f.kind == "wall" for f in bridge.faces()) - 2
+    assert among(bridge, [bridge], 20.0) is bridge  # nobody else near: the building itself
+    # The clearance from the bridge alone and among the blocks, on a wall of a block it rests on.
+    fp = np.asarray(by_id["way/396371525"].footprint)
+    corner = np.r_[fp[np.argmax(np.linalg.norm(fp - np.asarray(bridge.footprint).mean(axis=0), axis=1))], 5.0]
+    assert Clearance(a).distance(corner)[0] < 1e-3 and Clearance(bridge).distance(corner)[0] > 20.0
+    upm = by_id["way/224479206"]
+    import shapely
+    from shapely.ops import polylabel
+
+    (under,) = upm.undersides()
+    below = np.r_[np.asarray(polylabel(shapely.Polygon(under.polygon[:, :2])).coords)[0], 9.0]  # 1 m under it
+    from aerotraj.model.lod2 import surface_distances
+
+    assert Clearance(upm).distance(below)[0] == pytest.approx(1.0, abs=1e-3) and surface_distances(below[None], upm.faces())[0] > 2.0
+
+
+@pytest.mark.slow
+def test_upm_plans_clear_of_its_bridge_part_and_its_neighbours():
+    """UPM (an office outline with a bridge part at 10-18 m over an open passage): planned among the
+    block, clear of everything at distance - 1 m, every cell it can reach covered."""
+    r = bench_file(str(OSM), margin=1.0, select=["UPM"])
+    (b,) = r["buildings"]
+    assert b["parts"] == 3 and b["clear"] and b["reachable_covered"] and b["out_of_reach"] > 0

@@ -161,11 +161,11 @@ def test_an_osm_outline_with_two_parts_plans_as_one_building(tmp_path, monkeypat
     assert meta["building"] == "Tower block" and meta["coverage"]["below_density"] == 0 and meta["min_clearance_m"] >= 19.0
     assert [(p["id"], p["below_density"]) for p in meta["parts"]] == [("way/11", 0), ("way/12", 0)]
     assert "warning" not in r.output.replace("warning: way/10: an outline of 2 building:parts", "")
-    # Each part a flight of its own, as before multi-part planning: each says it passes through the other.
+    # Each part a flight of its own: each planned among the other (aerotraj.world.neighbours), keeping the stand-off from it too.
     r = CliRunner().invoke(app, ["plan", "--building", str(path), "--each-part", "--out", str(tmp_path / "each")])
     assert r.exit_code == 0, r.output
     rows = json.loads((tmp_path / "each" / "summary.json").read_text())["buildings"]
-    assert [row["id"] for row in rows] == ["way/11", "way/12"] and all(row["clearance_from_others_m"] < 18.0 for row in rows)
+    assert [row["id"] for row in rows] == ["way/11", "way/12"] and all(row["clearance_from_others_m"] >= 18.0 for row in rows)
 
 
 def test_geojson_round_trip_and_parts_that_do_not_touch(tmp_path):

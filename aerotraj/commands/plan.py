@@ -8,9 +8,12 @@ a preset lives at the presets' origin. A file of several buildings (or several `
 into its own subfolder (named by its OSM id, else its name) and writes summary.json beside them;
 an outline's building:parts are one building (`aerotraj.world.parts`), planned as one flight that
 covers every part's exposed faces and keeps the stand-off from all of them (`--each-part`: a flight
-per part), and each flight's clearance from the file's other buildings is in the summary, with a
-warning where it is below the stand-off less the margin. Every plan reports its clearance and the
-planner's coverage check (`aerotraj.plan.verify`), a building of parts per part.
+per part). Each building of a file is planned among the file's other buildings
+(`aerotraj.world.neighbours`): its flight keeps the stand-off from theirs too, and the faces they
+cover (a shared wall) are not scanned; each flight's clearance from the others is in the summary,
+with a warning where it is below the stand-off less the margin. Every plan reports its clearance
+and the planner's coverage check (`aerotraj.plan.verify`: the cells below the density and, of
+them, those out of reach at the stand-off), a building of parts per part.
 """
 
 from __future__ import annotations
@@ -150,22 +153,26 @@ def plan_cmd(
                      "servo_pwm_horizontal": servo_pwm_horizontal}
     mount_cfg = MountConfig(kind=mount, **{k: v for k, v in mount_options.items() if v is not None})
     common = {"frame": frame.to_dict(), "lidar": spec.to_dict(), "planner": cfg.to_dict(), "recommended": rec.to_dict(), "mount": mount_cfg.to_dict()}
+    others = _obstacles(building, frame, targets, warnings, each_part) if _is_file(building) else []
+    if others:
+        from aerotraj.world.neighbours import among
+
+        targets = [among(b, others, cfg.distance) for b in targets]
     if len(targets) == 1:
         _plan_building(targets[0], frame, spec, cfg, mount_cfg, out, {"building": building, **common}, warnings)
     else:
-        _plan_each(building, targets, frame, spec, cfg, mount_cfg, out, common, warnings, each_part)
+        _plan_each(building, targets, others, frame, spec, cfg, mount_cfg, out, common, warnings)
     for w in warnings:
         typer.echo(f"warning: {w}", err=True)
 
 
-def _plan_each(building: str, targets, frame, spec, cfg, mount_cfg, out: Path, common: dict, warnings: list, each_part: bool) -> None:
+def _plan_each(building: str, targets, others, frame, spec, cfg, mount_cfg, out: Path, common: dict, warnings: list) -> None:
     """Plan each of a file's buildings into its subfolder (each one's size checked before the first
-    is planned) and write summary.json with each flight's clearance from the others."""
+    is planned) and write summary.json with each flight's clearance from the `others`."""
     from aerotraj.plan.effort import check_effort
 
     for b in targets:
         check_effort(b, spec, cfg)
-    others = _obstacles(building, frame, targets, warnings, each_part)
     rows = []
     for b, folder in zip(targets, _folders(targets)):
         run = _plan_building(b, frame, spec, cfg, mount_cfg, out / folder, {"building": building, "id": b.osm_id, "name": b.name, **common},
@@ -179,7 +186,7 @@ def _plan_each(building: str, targets, frame, spec, cfg, mount_cfg, out: Path, c
                      "coverage": m["coverage"], **({"parts": m["parts"]} if "parts" in m else {})})
         if who and near < cfg.distance - cfg.margin:
             warnings.append(f"{b.osm_id or b.name}: its flight passes {near:.1f} m from {who}, inside the stand-off ({cfg.distance:g} m "
-                            f"less the {cfg.margin:g} m margin): not safe to fly as planned (neighbouring buildings are not planned around yet)")
+                            f"less the {cfg.margin:g} m margin): not safe to fly as planned")
     (out / "summary.json").write_text(json.dumps({"building": building, **common, "buildings": rows, "warnings": warnings}, indent=1))
     typer.echo(_summary_table(rows, out))
 
@@ -205,7 +212,7 @@ def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict, warnings
                         f"{LEGAL_CEILING:g} m ceiling of the EU open category (US Part 107: 400 ft, or 400 ft above a structure "
                         "within 400 ft of it): check the airspace rules and permits where it flies")
     out.mkdir(parents=True, exist_ok=True)
-    run.plan.meta.update(verify_plan(run.plan, b, spec, cfg.density))
+    run.plan.meta.update(verify_plan(run.plan, b, spec, cfg.density, cfg.distance, cfg.margin))
     run.plan.save(out / "plan.json")
     export_all(run.plan, out, frame, mount=mount)
     (out / "config.json").write_text(json.dumps(config, indent=1))
@@ -218,7 +225,7 @@ def _plan_building(b, frame, spec, cfg, mount, out: Path, config: dict, warnings
         typer.echo(f"  part {who}: {row['base_m']:g}-{row['top_m']:g} m, {row['roof_shape']}, {row['faces']} faces, "
                    f"clearance {row['min_clearance_m']:.1f} m, {_covered(row, cfg.density)}")
     if m["coverage"]["below_density"]:
-        warnings.append(f"{b.osm_id or b.name}: {_covered(m['coverage'], cfg.density)} (the planner's density model, no occlusion)")
+        warnings.append(f"{b.osm_id or b.name}: {_covered(m['coverage'], cfg.density)} (the planner's density model, the building in the way)")
     return run
 
 
@@ -226,12 +233,14 @@ def _covered(c: dict, density: float) -> str:
     """A coverage row (`aerotraj.plan.verify`) in words: every 1 m² cell at the density, or how many are not."""
     if c["below_density"] == 0:
         return f"all {c['cells']} cells at >= {density:g} points/m² in one frame"
-    return f"{c['below_density']} of {c['cells']} cells below {density:g} points/m² (worst {c['min_density']:.2f})"
+    reach = f", {c['out_of_reach']} of them out of reach at the stand-off" if c.get("out_of_reach") else ""
+    return f"{c['below_density']} of {c['cells']} cells below {density:g} points/m² (worst {c['min_density']:.2f}{reach})"
 
 
 def _obstacles(spec: str, frame, targets, warnings: list, each_part: bool) -> list:
-    """Every building of the file (read as the targets were), to measure each flight's clearance
-    from the others; when some other building's tags do not read (an --id run), the planned ones only."""
+    """Every building of the file (read as the targets were): each flight's neighbours, and its
+    clearance from them is measured; when some other building's tags do not read (an --id run), the
+    planned ones only."""
     from aerotraj.errors import InputError
     from aerotraj.world.building import read_buildings
 

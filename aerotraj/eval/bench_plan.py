@@ -7,10 +7,11 @@ planning"): small building 50x50x20 m: AeroTraj 864 s total (including recon and
 about 150 s), AeroTraj-st 900 s; large building 100x50x20 m: 1430 s and 1520 s.
 
 `--building FILE` (a GeoJSON or .osm file, e.g. tests/data/helsinki-block.osm) plans every building
-of the file instead, as `aerotraj plan --building FILE` does (the LiDAR preset's recommended distance
-and speed, `--margin` as plan's), and reports per building the planning time, cells, path length,
-the closest approach to any of its parts' surfaces and the planner's coverage check
-(`aerotraj.plan.verify`), against issue 23's goals (FILE_GOALS).
+of the file instead, as `aerotraj plan --building FILE` does (among the file's other buildings, the
+LiDAR preset's recommended distance and speed, `--margin` as plan's), and reports per building the
+planning time, cells, path length, the closest approach to any of its parts' surfaces and to the
+other buildings', and the planner's coverage check (`aerotraj.plan.verify`: the cells below the
+density, and of them those out of reach at the stand-off), against issue 23's goals (FILE_GOALS).
 """
 
 from __future__ import annotations
@@ -95,32 +96,41 @@ def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0, selec
     from aerotraj.lidar import preset, recommended
     from aerotraj.plan.collection import PlannerConfig, run_collection
     from aerotraj.plan.verify import verify_plan
+    from aerotraj.plan.clearance import min_clearance
     from aerotraj.world.building import read_buildings
+    from aerotraj.world.neighbours import among
+
+    import open3d  # noqa: F401  the clearance's library, imported once per process: not the first building's planning time
 
     got = read_buildings(path, select=select)
+    others = read_buildings(path, got.frame).buildings if select else got.buildings
     spec, rec = preset(lidar), recommended(lidar)
     cfg = PlannerConfig(distance=rec.distance, speed=rec.speed, margin=margin)
     need = cfg.distance - FILE_GOALS["clearance_below_distance_m"]
     rows = []
     for b in got.buildings:
+        a = among(b, others, cfg.distance)
         t0 = time.perf_counter()
-        run = run_collection(b, spec, cfg)
+        run = run_collection(a, spec, cfg)
         seconds = time.perf_counter() - t0
-        check = verify_plan(run.plan, b, spec, cfg.density)
+        check = verify_plan(run.plan, a, spec, cfg.density, cfg.distance, cfg.margin)
         cov = check["coverage"]
         rows.append({"id": b.osm_id, "name": b.name, "parts": len(b.parts), "faces": len(b.faces()), "top_m": round(b.top, 2),
                      "roof_shape": b.roof_shape, "planning_s": round(seconds, 3),
                      "cells": sum(t["cells"] for t in run.plan.meta["tours"].values()), "length_m": round(run.plan.length, 1),
+                     "neighbours": len(getattr(a, "neighbours", ())), "own_clearance_m": round(min_clearance(run.plan, b), 3),
                      "min_clearance_m": round(check["min_clearance_m"], 3), "clear": check["min_clearance_m"] >= need,
-                     "coverage_cells": cov["cells"], "below_density": cov["below_density"], "min_density": cov["min_density"],
-                     "covered": cov["below_density"] == 0})
+                     "coverage_cells": cov["cells"], "below_density": cov["below_density"], "out_of_reach": cov["out_of_reach"],
+                     "min_density": cov["min_density"], "covered": cov["below_density"] == 0,
+                     "reachable_covered": cov["below_density"] == cov["out_of_reach"]})
     secs = [r["planning_s"] for r in rows]
     return {"file": str(path), "lidar": lidar, "goals": FILE_GOALS, "planner": {"distance": cfg.distance, "speed": cfg.speed,
             "margin": cfg.margin, "density": cfg.density}, "warnings": got.warnings, "buildings": rows,
             "summary": {"buildings": len(rows), "max_planning_s": max(secs), "median_planning_s": float(np.median(secs)),
                         "min_clearance_m": min(r["min_clearance_m"] for r in rows), "clearance_needed_m": need,
                         "all_clear": all(r["clear"] for r in rows), "worst_density": min(r["min_density"] for r in rows),
-                        "all_covered": all(r["covered"] for r in rows),
+                        "all_covered": all(r["covered"] for r in rows), "all_reachable_covered": all(r["reachable_covered"] for r in rows),
+                        "out_of_reach": sum(r["out_of_reach"] for r in rows),
                         "all_within_planning_s": max(secs) <= FILE_GOALS["planning_s"]}}
 
 

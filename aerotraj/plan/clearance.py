@@ -1,5 +1,5 @@
-"""Clearance from a building, for planning and for checking plans: exact point-to-face distances
-(shapely, per face), the safe connection between two waypoints (around the footprint offset by
+"""Clearance from a building, for planning and for checking plans: point-to-face distances
+(Open3D's RaycastingScene), the safe connection between two waypoints (around the footprint offset by
 the stand-off, or over the roof), and `min_clearance(plan, building)`, which samples every leg.
 
 Edges that would cut a corner follow the footprint offset by `distance` (shapely mitre buffer);
@@ -25,44 +25,69 @@ def face_plane(face):
     return o, B, n, shapely.Polygon((face.polygon - o) @ B.T, [(h - o) @ B.T for h in getattr(face, "holes", ())])
 
 
+def triangles(face) -> np.ndarray:
+    """(T, 3, 3) a planar face (holes too) as triangles (shapely's constrained Delaunay in its plane)."""
+    import shapely
+
+    o, B, _, poly = face_plane(face)
+    tri = shapely.constrained_delaunay_triangles(poly)
+    return np.array([np.asarray(t.exterior.coords)[:3] @ B + o for t in shapely.get_parts(tri)]).reshape(-1, 3, 3)
+
+
+def solid_faces(building) -> list:
+    """Every face of every part of a building, its bottom included (a bridge at 16 m seen from a
+    neighbour's flight): faces inside the solid are never nearer to a point outside it than its
+    surface, so the distance to these is the distance to the building."""
+    return [f for p in building.parts for f in p.faces() + [p.bottom_face()]]
+
+
 class Clearance:
-    """Exact distance from points to a building's faces (walls and roof; not the ground)."""
+    """Distance from points to a building's faces (walls, roofs and undersides; not the ground) and
+    to those of its `neighbours` (`aerotraj.world.neighbours.Among`: the other buildings of a block),
+    by Open3D's RaycastingScene (a BVH over the faces' triangles; float32 in coordinates local to
+    the surface, so within about 1e-5 m)."""
 
     def __init__(self, building):
-        import shapely
+        import open3d as o3d
 
         self.building = building
-        self._faces = [face_plane(f) for f in building.faces()]
-        for *_, poly in self._faces:
-            shapely.prepare(poly)
+        faces = building.faces() + building.undersides() + [f for o in getattr(building, "neighbours", ()) for f in solid_faces(o)]
+        tris = np.concatenate([triangles(f) for f in faces])  # (T, 3, 3)
+        self._o = tris.reshape(-1, 3).mean(axis=0)
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor((tris.reshape(-1, 3) - self._o).astype(np.float32)),
+                                  o3d.core.Tensor(np.arange(3 * len(tris), dtype=np.uint32).reshape(-1, 3)))
+
+    def _query(self, points) -> "o3d.core.Tensor":  # noqa: F821
+        import open3d as o3d
+
+        return o3d.core.Tensor((np.atleast_2d(np.asarray(points, float)) - self._o).astype(np.float32))
 
     def distance(self, points) -> np.ndarray:
-        import shapely
+        return self._scene.compute_distance(self._query(points)).numpy().astype(float)
 
-        p = np.atleast_2d(np.asarray(points, float))
-        best = np.full(len(p), np.inf)
-        for o, B, n, poly in self._faces:
-            rel = p - o
-            h = np.abs(rel @ n)
-            near = np.flatnonzero(h < best)  # the plane distance bounds the face distance from below
-            if len(near):
-                d2 = shapely.distance(shapely.points(rel[near] @ B.T), poly)
-                best[near] = np.minimum(best[near], np.hypot(h[near], d2))
-        return best
+    def nearest(self, points) -> np.ndarray:
+        """(N,3) nearest point of the surfaces to each point."""
+        return self._scene.compute_closest_points(self._query(points))["points"].numpy().astype(float) + self._o
 
-    def nearest(self, point) -> np.ndarray:
-        """Nearest point of the building's surface to one point."""
-        import shapely
+    def pushed_out(self, points, distance: float, rounds: int = 8) -> np.ndarray:
+        """The points, each moved along the line from its nearest surface point to `distance` from it
+        where it is nearer (a concave corner's other face), a few rounds."""
+        p = np.array(points, float).reshape(-1, 3)
+        for _ in range(rounds):
+            bad = np.flatnonzero(self.distance(p) < distance * (1 - 1e-3))
+            if not len(bad):
+                break
+            q = self.nearest(p[bad])
+            away = p[bad] - q
+            p[bad] = q + away / np.maximum(np.linalg.norm(away, axis=1, keepdims=True), 1e-9) * distance
+        return p
 
-        best, arg = np.inf, None
-        for o, B, n, poly in self._faces:
-            rel = np.asarray(point, float) - o
-            q = np.asarray(shapely.shortest_line(shapely.Point(rel @ B.T), poly).coords)[-1]
-            c = o + q @ B
-            d = np.linalg.norm(point - c)
-            if d < best:
-                best, arg = d, c
-        return arg
+    def viewpoints_ok(self, points, limit: float) -> np.ndarray:
+        """Which points a flight may scan from: `limit` from every surface, not below the building's
+        ground (pushed out of a courtyard narrower than twice the distance, a point goes under it)."""
+        p = np.asarray(points, float).reshape(-1, 3)
+        return (self.distance(p) >= limit) & (p[:, 2] >= self.building.base)
 
 
 def sample_legs(points: np.ndarray, step: float) -> np.ndarray:
@@ -81,6 +106,14 @@ def min_clearance(plan: FlightPlan, building, step: float = 0.25) -> float:
     return float(Clearance(building).distance(sample_legs(plan.waypoints, step)).min())
 
 
+def crossing_top(building, distance: float) -> float:
+    """The highest surface a flight over the building may meet: its own and those of its neighbours
+    within twice `distance` of its footprint's convex hull (the legs' reach)."""
+    hull = building.polygon.convex_hull.buffer(2 * distance)
+    near = [building] + [o for o in getattr(building, "neighbours", ()) if o.polygon.intersects(hull)]
+    return max(float(np.max(f.polygon[:, 2])) for b in near for f in b.faces())
+
+
 class SafeConnector:
     """Via points between two waypoints so that the path keeps `limit` from the building."""
 
@@ -90,7 +123,7 @@ class SafeConnector:
         self.building, self.clearance = building, clearance
         self.limit = distance - margin
         self.distance = distance
-        self.top = max(float(np.max(f.polygon[:, 2])) for f in building.faces())
+        self.top = crossing_top(building, distance)
         self.ring = shapely.Polygon(building.footprint).buffer(distance, join_style="mitre", mitre_limit=4.0).exterior
 
     def segments_ok(self, A: np.ndarray, B: np.ndarray, step: float = 0.5) -> np.ndarray:
@@ -143,8 +176,9 @@ class SafeConnector:
         z = self.top + self.distance
         return np.array([[a[0], a[1], max(z, a[2])], [b[0], b[1], max(z, b[2])]])
 
-    def via(self, a, b) -> np.ndarray:
-        """Via points for a -> b (empty when the straight segment is safe)."""
+    def find(self, a, b) -> np.ndarray | None:
+        """Via points for a -> b, the shorter safe one of around and over; None when neither is safe
+        (a column under a neighbour's bridge, a ring through the next house)."""
         a, b = np.asarray(a, float), np.asarray(b, float)
         candidates = []
         if max(a[2], b[2]) < self.top + self.limit:
@@ -154,7 +188,14 @@ class SafeConnector:
         for k in np.argsort([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths]):
             if self.segments_ok(paths[k][:-1], paths[k][1:]).all():  # the shortest safe one
                 return candidates[k]
-        raise RuntimeError(f"no safe path from {a.round(2)} to {b.round(2)}")
+        return None
+
+    def via(self, a, b) -> np.ndarray:
+        """Via points for a -> b (empty when the straight segment is safe); an error when there is no safe one."""
+        found = self.find(a, b)
+        if found is None:
+            raise RuntimeError(f"no safe path from {np.round(a, 2)} to {np.round(b, 2)}")
+        return found
 
 
 # ----------------------------------------------------------------------------------- the stages

@@ -12,8 +12,11 @@ to the roof's dominant direction (the ridge, or the long side of the footprint's
 rectangle), azimuth zero pointing down. Both tours start and end at the origin (loop closure).
 
 Safety (aerotraj.plan.clearance): every waypoint and every straight leg stays at least
-`distance - margin` from the building. Waypoints are the cell centres refolded along the face's
-stand-off, pushed out where another face is nearer (concave corners).
+`distance - margin` from the building, and from its neighbours for a building of a block
+(`aerotraj.world.neighbours.Among`; the default origin then is a ground point clear of them).
+Waypoints are the cell centres refolded along the face's stand-off, pushed out where another face
+is nearer (concave corners; aerotraj.plan.viewpoints, which also finds room for part of a cell
+where its centre has none); an edge no safe path joins is left out of the graph.
 """
 
 from __future__ import annotations
@@ -27,10 +30,11 @@ from aerotraj.defaults import DEFAULT_DENSITY, DEFAULT_DISTANCE, DEFAULT_SPEED
 from aerotraj.errors import InputError, require, require_finite
 from aerotraj.limits import MAX_FACE_CELLS, MAX_TOUR_CELLS, check_building
 from aerotraj.lidar import LidarSpec, Orientation, scan_footprint
-from aerotraj.plan.clearance import Clearance, SafeConnector, face_plane, sample_legs
+from aerotraj.plan.clearance import Clearance, SafeConnector, crossing_top, face_plane, sample_legs
 from aerotraj.plan.flightplan import FlightPlan, Segment, SubTour
 from aerotraj.plan.effort import check_effort
-from aerotraj.plan.graph import CellGraph, Objective, close_graph, neighbour_pairs, non_parallel
+from aerotraj.plan.graph import CellGraph, Objective, link_graph, neighbour_pairs, non_parallel, without
+from aerotraj.plan.viewpoints import nearest_links, reach_cells
 from aerotraj.plan.occlusion import SPACING as OCCLUSION_SPACING
 from aerotraj.plan.occlusion import Sight, gap_viewpoints, seen_density
 from aerotraj.plan.tsp_budget import TspBudget
@@ -39,7 +43,6 @@ from aerotraj.plan.unfold import (
     footprint_on_face,
     mesh_chart,
     roof_spin_axis,
-    standoff,
     surface_density,
     unfold_roof,
     unfold_sides,
@@ -47,7 +50,7 @@ from aerotraj.plan.unfold import (
 
 _VERTICAL = np.array([0.0, 0.0, 1.0])
 ORIGIN_LINKS = 8  # cells the origin node is joined to directly
-GAP_LINKS = 4  # waypoints a viewpoint for hidden surface is joined to (its nearest)
+ORIGIN_REACH = 3.0  # x distance: how far around the building a default origin clear of its neighbours is looked for
 
 
 @dataclass
@@ -94,10 +97,31 @@ def validate_inputs(building, lidar: LidarSpec, cfg: PlannerConfig):
     return scan_footprint(lidar, cfg.distance, cfg.density, Orientation.PARALLEL, cfg.speed)
 
 
-def default_origin(building, distance: float) -> np.ndarray:
-    """On the ground, `distance` outside the footprint's bounding-box corner (south-west)."""
-    lo = np.asarray(building.footprint).min(axis=0)
-    return np.array([lo[0] - distance, lo[1] - distance, building.base])
+def default_origin(building, distance: float, clearance: Clearance | None = None) -> np.ndarray:
+    """On the ground, `distance` outside the footprint's bounding-box corner (south-west); where that
+    is nearer than `distance` to a surface `clearance` knows (a neighbour's, in a block), the point
+    of a 1 m ground grid around the building that keeps `distance` from all of them and is nearest
+    to the building."""
+    fp = np.asarray(building.footprint)
+    lo, hi = fp.min(axis=0), fp.max(axis=0)
+    corner = np.array([lo[0] - distance, lo[1] - distance, building.base])
+    if clearance is None or clearance.distance(corner)[0] >= distance:
+        return corner
+    reach = ORIGIN_REACH * distance
+    gx, gy = np.meshgrid(np.arange(lo[0] - reach, hi[0] + reach, 1.0), np.arange(lo[1] - reach, hi[1] + reach, 1.0))
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, building.base)])
+    ok = np.flatnonzero(clearance.distance(ground) >= distance)
+    ok = ok[np.argsort(Clearance(getattr(building, "building", building)).distance(ground[ok]), kind="stable")]
+    # ... and with the column above it clear up to the connector's crossing height (the climb to fly over)
+    z = np.arange(building.base, crossing_top(building, distance) + distance, 1.0)
+    for batch in np.array_split(ok, max(1, len(ok) // 64)):
+        col = np.repeat(ground[batch], len(z), axis=0)
+        col[:, 2] = np.tile(z, len(batch))
+        clear = np.flatnonzero((clearance.distance(col) >= distance).reshape(len(batch), len(z)).all(axis=1))
+        if len(clear):
+            return ground[batch[clear[0]]]
+    raise InputError("origin", None, f"no point on the ground within {reach:g} m of {building.name} is {distance:g} m from every "
+                                     "building near it, up to the height flown over them; give the origin")
 
 
 def mesh_stage(charts: list[Chart], spin_axis, lidar: LidarSpec, cfg: PlannerConfig):
@@ -111,63 +135,30 @@ def mesh_stage(charts: list[Chart], spin_axis, lidar: LidarSpec, cfg: PlannerCon
     return cells, sizes
 
 
-def refold_points(charts, cells, spin_axis, distance: float, clearance: Clearance, limit: float):
-    """Cell centres on the faces, their waypoints at `distance` (pushed out of concave corners), and
-    which waypoints keep `limit` and stay above the building's base (a courtyard narrower than twice
-    the distance cannot be entered: pushed out of it, its waypoints would go under the building)."""
-    surf = np.array([charts[c.chart].to_3d(c.uv)[0] for c in cells])
-    offs = np.array([standoff(charts[c.chart], spin_axis, distance) for c in cells])
-    wp = surf + offs
-    for _ in range(8):
-        d = clearance.distance(wp)
-        bad = np.flatnonzero(d < distance * (1 - 1e-3))
-        if not len(bad):
-            break
-        for k in bad:
-            q = clearance.nearest(wp[k])
-            wp[k] = q + (wp[k] - q) / max(np.linalg.norm(wp[k] - q), 1e-9) * distance
-    return surf, wp, (clearance.distance(wp) >= limit) & (wp[:, 2] >= clearance.building.base)
-
-
 def graph_stage(surface, charts, cells, spin_axis, origin, cfg, connector: SafeConnector, objective: Objective,
                 lidar: LidarSpec, sight: Sight) -> CellGraph:
     """The tour's graph: the cells' waypoints, and viewpoints for what the building hides from them
     (`occlusion.gap_viewpoints`: the strip of a podium's roof behind its tower), each linked to its
     nearest waypoints."""
     require(len(cells) > 0, f"{surface}.cells", 0, "no cells to plan (empty faces)")
-    surf, wp, ok = refold_points(charts, cells, spin_axis, cfg.distance, connector.clearance, connector.limit)
-    unreachable = [cells[k] for k in np.flatnonzero(~ok)]
-    cells, surf, wp = [c for c, k in zip(cells, ok) if k], surf[ok], wp[ok]
+    cells, surf, wp, unreachable = reach_cells(charts, cells, spin_axis, cfg.distance, connector.clearance, connector.limit)
     require(len(cells) > 0, f"{surface}.cells", 0, f"no face can be scanned from {cfg.distance:g} m with the clearance; fly closer")
     pairs = [(i + 1, j + 1) for i, j in neighbour_pairs(cells, surf, cfg.neighbourhood)]
+    pairs += nearest_links(wp, [k for k, c in enumerate(cells) if c.level > 0])
     gaps, gap_wp, hidden = gap_viewpoints(charts, wp, spin_axis, lidar, cfg.distance, cfg.density, connector.clearance, sight)
     if gaps:
         n = len(cells)
         cells = cells + gaps
         surf = np.vstack([surf, [charts[c.chart].to_3d(c.uv)[0] for c in gaps]])
         wp = np.vstack([wp, gap_wp])
-        for k in range(n, len(cells)):
-            others = np.delete(np.arange(len(cells)), k)
-            near = others[np.argsort(np.linalg.norm(wp[others] - wp[k], axis=1))[:GAP_LINKS]]
-            pairs += [(min(k, int(m)) + 1, max(k, int(m)) + 1) for m in near]
-        pairs = sorted(set(pairs))
+        pairs = sorted(set(pairs + nearest_links(wp, range(n, len(cells)))))
     points = np.vstack([origin, wp])
     g = CellGraph(surface, spin_axis, charts, cells, points, surf, unreachable=unreachable, viewpoints=len(gaps), hidden=hidden)
     # The origin links to its nearest cells; the closure reaches the rest through the graph.
     near = np.argsort(np.linalg.norm(wp - origin, axis=1))[:ORIGIN_LINKS]
     pairs += [(0, int(k) + 1) for k in near]
-    while pairs:
-        P = np.array(pairs)
-        ok = connector.segments_ok(points[P[:, 0]], points[P[:, 1]])
-        for (i, j), straight in zip(pairs, ok):
-            via = np.zeros((0, 3)) if straight else connector.via(points[i], points[j])
-            legs = np.diff(np.vstack([points[i], via, points[j]]), axis=0)
-            p = 0 if i == 0 else int(any(non_parallel(d, spin_axis) for d in legs))
-            g.edges[(i, j)] = (via, float(np.linalg.norm(legs, axis=1).sum()), p)
-        close_graph(g, objective)
-        # A part of the graph that the origin's links do not reach gets its own link.
-        pairs = [(0, int(k)) for k in np.flatnonzero(~np.isfinite(g.cost[0]))[:1]]
-    return g
+    lost = link_graph(g, pairs, connector, objective)
+    return without(g, lost, objective) if lost else g
 
 
 def route_stage(graph: CellGraph, cfg: PlannerConfig):
@@ -293,8 +284,8 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None, 
     t0 = time.perf_counter()
     fp = validate_inputs(building, lidar, cfg)
     check_effort(building, lidar, cfg)
-    origin = default_origin(building, cfg.distance) if origin is None else np.asarray(origin, float).reshape(3)
     clearance = Clearance(building)
+    origin = default_origin(building, cfg.distance, clearance) if origin is None else np.asarray(origin, float).reshape(3)
     limit = cfg.distance - cfg.margin
     require(clearance.distance(origin)[0] >= limit, "origin", origin.tolist(), f"must be at least distance - margin = {limit:g} m from the building")
     connector = SafeConnector(building, clearance, cfg.distance, cfg.margin)
@@ -319,7 +310,8 @@ def run_collection(building, lidar: LidarSpec, cfg: PlannerConfig, origin=None, 
         meta_tours[surface] = {
             **g.summary(),
             "face_footprints_m": [[round(a, 3), round(b, 3)] for a, b in sizes],
-            "unreachable_cells": [{"chart": c.chart, "kind": g.charts[c.chart].kind, "uv": c.uv.round(2).tolist()} for c in g.unreachable],
+            "unreachable_cells": [{"chart": c.chart, "kind": g.charts[c.chart].kind, "uv": c.uv.round(2).tolist(),
+                                   "size": [round(x, 2) for x in c.size]} for c in g.unreachable],
             "occlusion": {"viewpoints": g.viewpoints, "hidden_samples": g.hidden, "sample_spacing_m": OCCLUSION_SPACING},
             "tsp": {k: v for k, v in tour.to_dict().items() if k != "order"},
             "objective": objective.evaluate(lengths, [s.orientation == "perpendicular" for s in segs]),

@@ -5,7 +5,7 @@ centre refolded to 3D at the stand-off). Edges: the 8-neighbourhood (or 4) of ea
 chart's grid, cells of different charts whose surface centres are within one cell diagonal (edges
 across face boundaries: wall corners, ridges, hips), and the origin to its nearest cells. Each edge
 carries the 3D length of its *safe* path (the straight segment, or the detour that keeps the
-clearance; see collection.SafeConnector) and p_ij = 1 when the motion leaves the scan plane
+clearance; see clearance.SafeConnector; a pair with neither gets no edge, `link_graph`) and p_ij = 1 when the motion leaves the scan plane
 (not the parallel orientation). The TSP runs on the metric closure (all-pairs shortest paths,
 scipy.sparse.csgraph) of `Objective.cost`; a tour step between non-neighbours flies the
 shortest path through the graph, so every flown leg is one of the checked safe edges.
@@ -21,7 +21,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from aerotraj.plan.clearance import SafeConnector
 from aerotraj.plan.unfold import Cell, Chart
+
+LINK_TRIES = 8  # reached nodes a part of the graph the origin does not reach is tried against
 
 PARALLEL_SIN = np.sin(np.radians(10.0))  # motion within 10 deg of the scan plane counts as parallel
 
@@ -83,15 +86,16 @@ class CellGraph:
 
 
 def neighbour_pairs(cells: list[Cell], surface_points: np.ndarray, neighbourhood: int = 8) -> list[tuple[int, int]]:
-    """Cell index pairs: grid neighbours within a chart, and near cells across chart boundaries."""
+    """Cell index pairs: grid neighbours within a chart (cells of one level: quarters with quarters), and
+    near cells across chart boundaries."""
     from scipy.spatial import cKDTree
 
     step = ((1, 0), (0, 1), (1, 1), (1, -1)) if neighbourhood == 8 else ((1, 0), (0, 1))
-    index = {(c.chart, c.i, c.j): k for k, c in enumerate(cells)}
+    index = {(c.chart, c.level, c.i, c.j): k for k, c in enumerate(cells)}
     pairs = set()
     for k, c in enumerate(cells):
         for di, dj in step:
-            m = index.get((c.chart, c.i + di, c.j + dj))
+            m = index.get((c.chart, c.level, c.i + di, c.j + dj))
             if m is not None:
                 pairs.add((min(k, m), max(k, m)))
     diag = max(float(np.hypot(*c.size)) for c in cells)
@@ -111,3 +115,47 @@ def close_graph(graph: CellGraph, objective: Objective) -> None:
     w = np.array([objective.cost(length, p) for _, length, p in graph.edges.values()])
     m = coo_matrix((np.concatenate([w, w]), (np.concatenate([ij[:, 0], ij[:, 1]]), np.concatenate([ij[:, 1], ij[:, 0]]))), shape=(n, n))
     graph.cost, graph.predecessors = shortest_path(m.tocsr(), method="D", directed=False, return_predecessors=True)
+
+
+def link_graph(g: CellGraph, pairs: list, connector: SafeConnector, objective: Objective) -> list[int]:
+    """Join the node `pairs` by safe paths (a pair with none gets no edge: the graph goes round it)
+    and close the graph; a part of it the origin does not reach gets a link to the origin, else to
+    one of the LINK_TRIES reached nodes nearest to it. Returns the nodes no safe path joins."""
+    tried, dead = set(), set()
+    while True:
+        pairs = [p for p in dict.fromkeys(pairs) if p not in tried]
+        tried.update(pairs)
+        if pairs:
+            P = np.array(pairs)
+            ok = connector.segments_ok(g.points[P[:, 0]], g.points[P[:, 1]])
+            for (i, j), straight in zip(pairs, ok):
+                via = np.zeros((0, 3)) if straight else connector.find(g.points[i], g.points[j])
+                if via is None:
+                    continue
+                legs = np.diff(np.vstack([g.points[i], via, g.points[j]]), axis=0)
+                p = 0 if i == 0 else int(any(non_parallel(d, g.spin_axis) for d in legs))
+                g.edges[(i, j)] = (via, float(np.linalg.norm(legs, axis=1).sum()), p)
+            close_graph(g, objective)
+        reached = np.isfinite(g.cost[0])
+        lost = [int(k) for k in np.flatnonzero(~reached) if k not in dead]
+        if not lost:
+            return sorted(dead)
+        k = lost[0]
+        near = np.flatnonzero(reached)
+        near = near[np.argsort(np.linalg.norm(g.points[near] - g.points[k], axis=1), kind="stable")]
+        pairs = [(int(min(k, m)), int(max(k, m))) for m in [0, *[m for m in near if m][:LINK_TRIES]]]
+        if all(p in tried for p in pairs):  # its part cannot be joined: out of reach
+            dead.update(int(m) for m in np.flatnonzero(np.isfinite(g.cost[k])))
+
+
+def without(g: CellGraph, lost: list[int], objective: Objective) -> CellGraph:
+    """The graph without the nodes `lost` (their cells moved to `unreachable`), closed again."""
+    keep = np.array([k for k in range(g.n_nodes) if k not in set(lost)])
+    new = {int(old): n for n, old in enumerate(keep)}
+    cells = [g.cells[k - 1] for k in keep[1:]]
+    n_view = sum(1 for k in keep[1:] if k - 1 >= len(g.cells) - g.viewpoints)
+    out = CellGraph(g.surface, g.spin_axis, g.charts, cells, g.points[keep], g.surface_points[keep[1:] - 1],
+                    unreachable=g.unreachable + [g.cells[k - 1] for k in lost], viewpoints=n_view, hidden=g.hidden)
+    out.edges = {(new[i], new[j]): e for (i, j), e in g.edges.items() if i in new and j in new}
+    close_graph(out, objective)
+    return out

@@ -2,7 +2,7 @@
 viewpoints that see it.
 
 A tour's cells are sized by the density footprint, and a waypoint that would come closer than the
-stand-off to another face is pushed away from it (`collection.refold_points`): over a tower on a
+stand-off to another face is pushed away from it (`viewpoints.refold_points`): over a tower on a
 podium the podium roof's waypoint goes up above the tower, from where the tower stands between the
 drone and the roof strip at its foot. The density model (`unfold.surface_density`) does not see
 that; `Sight` does: a line of sight is free when it crosses none of the building's faces before

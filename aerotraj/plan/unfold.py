@@ -211,6 +211,21 @@ class Cell:
     j: int  # grid row (along v)
     uv: np.ndarray  # centre in chart coordinates
     size: tuple[float, float]  # (along u, along v)
+    level: int = 0  # times split in four (a cell whose waypoint the clearance forbids is tried as its quarters)
+
+    def quarters(self, chart: Chart) -> list[Cell]:
+        """Its four quarters that overlap the face, one level finer (grid index 2i, 2i + 1 along u, as along v)."""
+        import shapely
+
+        h = np.array(self.size) / 2
+        out = []
+        for a in (0, 1):
+            for b in (0, 1):
+                uv = self.uv + (np.array([a, b]) - 0.5) * h
+                box = shapely.box(*(uv - h / 2), *(uv + h / 2))
+                if box.intersection(chart.shapely()).area > 1e-6 * h[0] * h[1]:
+                    out.append(Cell(self.chart, 2 * self.i + a, 2 * self.j + b, uv, (float(h[0]), float(h[1])), self.level + 1))
+        return out
 
 
 def mesh_chart(chart_index: int, chart: Chart, cell_u: float, cell_v: float) -> list[Cell]:

@@ -169,6 +169,17 @@ def exposed(f: Face, i: int, parts: tuple[Building, ...]) -> list[Face]:
     return _pieces(left, lift, f.normal, f.kind)
 
 
+def surface(parts: tuple[Building, ...], own: int | None = None) -> list[tuple[int, Face]]:
+    """(part index, exposed face) of the first `own` parts (all by default), the others hiding what
+    they cover: walls, roofs, then bottoms."""
+    out = []
+    for kind in ("wall", "roof", "bottom"):
+        for i, p in enumerate(parts[:own]):
+            faces = p.wall_faces() if kind == "wall" else p.roof_faces() if kind == "roof" else [p.bottom_face()]
+            out += [(i, piece) for f in faces for piece in exposed(f, i, parts)]
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class PartedBuilding:
     """A building of several parts (each a `Building`, own base, height and roof); see the module."""
@@ -225,13 +236,7 @@ class PartedBuilding:
 
     @cached_property
     def _surface(self) -> list[tuple[int, Face]]:
-        """(part index, exposed face) of every part: walls, roofs, then bottoms."""
-        out = []
-        for kind in ("wall", "roof", "bottom"):
-            for i, p in enumerate(self.parts):
-                faces = p.wall_faces() if kind == "wall" else p.roof_faces() if kind == "roof" else [p.bottom_face()]
-                out += [(i, piece) for f in faces for piece in exposed(f, i, self.parts)]
-        return out
+        return surface(self.parts)
 
     def wall_faces(self) -> list[Face]:
         return [f for _, f in self._surface if f.kind == "wall"]
