@@ -41,6 +41,20 @@ def solid_faces(building) -> list:
     return [f for p in building.parts for f in p.faces() + [p.bottom_face()]]
 
 
+def surface_scene(building):
+    """(Open3D RaycastingScene, its origin): the building's faces and undersides and its neighbours'
+    (`solid_faces`) as triangles, in float32 coordinates relative to the origin."""
+    import open3d as o3d
+
+    faces = building.faces() + building.undersides() + [f for o in getattr(building, "neighbours", ()) for f in solid_faces(o)]
+    tris = np.concatenate([triangles(f) for f in faces])  # (T, 3, 3)
+    o = tris.reshape(-1, 3).mean(axis=0)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((tris.reshape(-1, 3) - o).astype(np.float32)),
+                        o3d.core.Tensor(np.arange(3 * len(tris), dtype=np.uint32).reshape(-1, 3)))
+    return scene, o
+
+
 class Clearance:
     """Distance from points to a building's faces (walls, roofs and undersides; not the ground) and
     to those of its `neighbours` (`aerotraj.world.neighbours.Among`: the other buildings of a block),
@@ -48,15 +62,8 @@ class Clearance:
     the surface, so within about 1e-5 m)."""
 
     def __init__(self, building):
-        import open3d as o3d
-
         self.building = building
-        faces = building.faces() + building.undersides() + [f for o in getattr(building, "neighbours", ()) for f in solid_faces(o)]
-        tris = np.concatenate([triangles(f) for f in faces])  # (T, 3, 3)
-        self._o = tris.reshape(-1, 3).mean(axis=0)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(o3d.core.Tensor((tris.reshape(-1, 3) - self._o).astype(np.float32)),
-                                  o3d.core.Tensor(np.arange(3 * len(tris), dtype=np.uint32).reshape(-1, 3)))
+        self._scene, self._o = surface_scene(building)
 
     def _query(self, points) -> "o3d.core.Tensor":  # noqa: F821
         import open3d as o3d

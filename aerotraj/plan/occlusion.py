@@ -6,7 +6,8 @@ stand-off to another face is pushed away from it (`viewpoints.refold_points`): o
 podium the podium roof's waypoint goes up above the tower, from where the tower stands between the
 drone and the roof strip at its foot. The density model (`unfold.surface_density`) does not see
 that; `Sight` does: a line of sight is free when it crosses none of the building's faces before
-the point (the planner's building, as the clearance knows it: no facade detail or roof clutter).
+the point (the planner's building, as the clearance knows it: no facade detail or roof clutter;
+in a block, the neighbours' too).
 
 `gap_viewpoints` samples a tour's charts on a grid and finds the gaps: samples that the tour's
 waypoints reach at the target density by the density model, but not with the building in the way
@@ -24,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aerotraj.lidar import LidarSpec
-from aerotraj.plan.clearance import face_plane
+from aerotraj.plan.clearance import surface_scene
 from aerotraj.plan.unfold import Cell, Chart, mount_rotation, standoff, surface_density
 
 SPACING = 0.5  # m between the samples a tour's charts are checked on (strips narrower than a cell)
@@ -37,33 +38,23 @@ _SHY = 1e-3  # m: a hit this close before the target is the target
 
 
 class Sight:
-    """Free lines of sight past a building's faces (walls, roofs, undersides): a segment is blocked
-    where it crosses a face's plane inside the face's polygon (shapely), short of its end."""
+    """Free lines of sight past a building's faces (walls, roofs, undersides) and its neighbours'
+    (`clearance.surface_scene`): a segment is blocked where a ray along it hits a face short of its
+    end (Open3D's ray casting)."""
 
     def __init__(self, building):
-        import shapely
-
-        self._faces = [face_plane(f) for f in building.faces() + building.undersides()]
-        for *_, poly in self._faces:
-            shapely.prepare(poly)
+        self._scene, self._o = surface_scene(building)
 
     def free(self, sensors, points) -> np.ndarray:
         """(N,) whether the segment from each sensor to its point (both (N,3)) meets no face before the point."""
-        import shapely
+        import open3d as o3d
 
         s, p = np.asarray(sensors, float).reshape(-1, 3), np.asarray(points, float).reshape(-1, 3)
         d = p - s
         r = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-        ok = np.ones(len(p), bool)
-        for o, B, n, poly in self._faces:
-            hs, hp = (s - o) @ n, (p - o) @ n
-            # Crossing the plane before the end (the point's own face, or one it lies on, is no block).
-            k = np.flatnonzero(ok & (hs * hp < 0) & (np.abs(hp) > _SHY))
-            if len(k):
-                t = hs[k] / (hs[k] - hp[k])
-                hit = s[k] + t[:, None] * d[k] - o
-                ok[k[(t * r[k] < r[k] - _SHY) & shapely.contains_xy(poly, *(hit @ B.T).T)]] = False
-        return ok
+        rays = np.hstack([s - self._o, d / r[:, None]]).astype(np.float32)
+        hit = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        return ~(hit < r - _SHY)  # the point's own face is hit at r: no block
 
 
 def seen_density(spec: LidarSpec, sight: Sight, sensors, rotation, points, normals) -> np.ndarray:
