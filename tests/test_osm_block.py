@@ -99,3 +99,33 @@ def test_upm_plans_clear_of_its_bridge_part_and_its_neighbours():
     r = bench_file(str(OSM), margin=1.0, select=["UPM"])
     (b,) = r["buildings"]
     assert b["parts"] == 3 and b["clear"] and b["reachable_covered"] and b["out_of_reach"] > 0
+
+
+def test_a_building_without_height_or_levels_is_refused_by_name_or_read_at_a_default_height(tmp_path):
+    """Most outlines of the Helsinki extract carry neither height nor building:levels: the reader
+    names the way and the way out, and `default_height` (plan's --default-height) reads them at it,
+    a warning naming each."""
+    from aerotraj.errors import InputError
+
+    text = OSM.read_text()
+    start = text.index('<way id="396371524"')
+    end = text.index("</way>", start)
+    way = text[start:end].replace('  <tag k="building:levels" v="6"/>\n', "").replace('  <tag k="height" v="18"/>\n', "")
+    path = tmp_path / "no-height.osm"
+    path.write_text(text[:start] + way + text[end:])
+    with pytest.raises(InputError, match=r"way/396371524 height.*is missing.*--default-height"):
+        read_buildings(path)
+    got = read_buildings(path, default_height=12.0)
+    (b,) = [b for b in got.buildings if b.osm_id == "way/396371524"]
+    assert (b.base, b.top) == (0.0, 12.0) and all(o.top == 18.0 for o in got.buildings if o is not b and o.parts == (o,))
+    assert [w for w in got.warnings if "default height" in w] == [
+        "way/396371524: neither height nor building:levels: read at the default height 12 m (--default-height)"]
+    with pytest.raises(InputError, match="default_height = -1.0"):
+        read_buildings(path, default_height=-1.0)
+    # aerotraj plan says the same before it plans anything.
+    from typer.testing import CliRunner
+
+    from aerotraj.cli import app
+
+    r = CliRunner().invoke(app, ["plan", "--building", str(path), "--out", str(tmp_path / "run")])
+    assert r.exit_code != 0 and "way/396371524 height" in r.output and "--default-height" in r.output

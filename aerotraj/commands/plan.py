@@ -26,7 +26,7 @@ from typing import Annotated
 import typer
 
 from aerotraj.commands import friendly_errors
-from aerotraj.defaults import DEFAULT_DENSITY, DEFAULT_LIDAR
+from aerotraj.defaults import DEFAULT_DENSITY, DEFAULT_LIDAR, PLAN_MARGIN
 
 PROGRESS_CELLS = 200  # a tour with more cells may take a while to route: `plan` says so before it starts
 
@@ -35,15 +35,16 @@ def _is_file(spec: str) -> bool:
     return spec.lower().endswith((".geojson", ".json", ".osm")) or Path(spec).is_file()
 
 
-def _buildings(spec: str, ids: list[str] | None, each_part: bool = False):
+def _buildings(spec: str, ids: list[str] | None, each_part: bool = False, default_height: float | None = None):
     """(buildings, frame, warnings): a preset at the presets' origin, or a GeoJSON / .osm file's
-    buildings (those `ids` name, else all; `each_part`: an outline's parts each a building) in the file's frame."""
+    buildings (those `ids` name, else all; `each_part`: an outline's parts each a building; those
+    without height or levels at `default_height`) in the file's frame."""
     from aerotraj.errors import require
 
     if _is_file(spec):
         from aerotraj.world.building import read_buildings
 
-        got = read_buildings(spec, select=ids or None, each_part=each_part)
+        got = read_buildings(spec, select=ids or None, each_part=each_part, default_height=default_height)
         return got.buildings, got.frame, got.warnings
     require(not ids, "id", ids, "selects buildings of a GeoJSON or .osm file; a preset is one building")
     from aerotraj.geo import DEFAULT_ORIGIN
@@ -120,7 +121,8 @@ def plan_cmd(
     distance: Annotated[float | None, typer.Option(help="metres from each face (default: the LiDAR preset's recommended distance)")] = None,
     speed: Annotated[float | None, typer.Option(help="m/s (default: the LiDAR preset's recommended speed)")] = None,
     parallel_penalty: Annotated[float, typer.Option(help="lambda: metres per non-parallel edge")] = 5.0,
-    margin: Annotated[float, typer.Option(help="clearance margin: never closer than distance - margin")] = 2.0,
+    margin: Annotated[float, typer.Option(help="clearance margin: never closer than distance - margin (waypoints pushed out of "
+                                               "corners, connections between them)")] = PLAN_MARGIN,
     solver: Annotated[str, typer.Option(help="TSP method: auto, dfj, mtz, heuristic")] = "auto",
     mount: Annotated[str, typer.Option("--mount", help="how the autopilot exports turn the LiDAR between tours: gimbal-manager "
                                                        "(MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW), mount-control (MAV_CMD_DO_MOUNT_CONTROL), "
@@ -133,6 +135,9 @@ def plan_cmd(
     servo_pwm_horizontal: Annotated[int | None, typer.Option(help="--mount servo: PWM µs for the spin axis horizontal (roof)")] = None,
     each_part: Annotated[bool, typer.Option("--each-part", help="plan each building:part of an outline as a flight of its own "
                                                                 "(default: the outline's parts one building, one flight)")] = False,
+    default_height: Annotated[float | None, typer.Option("--default-height", help="m: the total height of the file's buildings "
+                                                                            "with neither height nor building:levels (each one "
+                                                                            "warned of; default: such a building is an error)")] = None,
     force: Annotated[bool, typer.Option("--force", help="plan a building past the planning-effort limits (aerotraj.limits: "
                                                         "MAX_TOUR_CELLS, MAX_FACE_CELLS): may take many minutes")] = False,
     out: Annotated[Path, typer.Option("--out", help="run folder")],
@@ -142,7 +147,7 @@ def plan_cmd(
     from aerotraj.plan.collection import PlannerConfig
     from aerotraj.plan.mount import MountConfig
 
-    targets, frame, warnings = _buildings(building, ids, each_part)
+    targets, frame, warnings = _buildings(building, ids, each_part, default_height)
     spec = preset(lidar)
     rec = recommended(lidar)  # the preset's pre-computed parameters (aerotraj sweep --write-preset)
     distance = rec.distance if distance is None else distance
@@ -153,7 +158,7 @@ def plan_cmd(
                      "servo_pwm_horizontal": servo_pwm_horizontal}
     mount_cfg = MountConfig(kind=mount, **{k: v for k, v in mount_options.items() if v is not None})
     common = {"frame": frame.to_dict(), "lidar": spec.to_dict(), "planner": cfg.to_dict(), "recommended": rec.to_dict(), "mount": mount_cfg.to_dict()}
-    others = _obstacles(building, frame, targets, warnings, each_part) if _is_file(building) else []
+    others = _obstacles(building, frame, targets, warnings, each_part, default_height) if _is_file(building) else []
     if others:
         from aerotraj.world.neighbours import among
 
@@ -237,7 +242,7 @@ def _covered(c: dict, density: float) -> str:
     return f"{c['below_density']} of {c['cells']} cells below {density:g} points/m² (worst {c['min_density']:.2f}{reach})"
 
 
-def _obstacles(spec: str, frame, targets, warnings: list, each_part: bool) -> list:
+def _obstacles(spec: str, frame, targets, warnings: list, each_part: bool, default_height: float | None) -> list:
     """Every building of the file (read as the targets were): each flight's neighbours, and its
     clearance from them is measured; when some other building's tags do not read (an --id run), the
     planned ones only."""
@@ -245,7 +250,7 @@ def _obstacles(spec: str, frame, targets, warnings: list, each_part: bool) -> li
     from aerotraj.world.building import read_buildings
 
     try:
-        return read_buildings(spec, frame, each_part=each_part).buildings
+        return read_buildings(spec, frame, each_part=each_part, default_height=default_height).buildings
     except InputError as e:
         warnings.append(f"clearance from the buildings not planned is not checked ({e})")
         return list(targets)

@@ -8,7 +8,7 @@ about 150 s), AeroTraj-st 900 s; large building 100x50x20 m: 1430 s and 1520 s.
 
 `--building FILE` (a GeoJSON or .osm file, e.g. tests/data/helsinki-block.osm) plans every building
 of the file instead, as `aerotraj plan --building FILE` does (among the file's other buildings, the
-LiDAR preset's recommended distance and speed, `--margin` as plan's), and reports per building the
+LiDAR preset's recommended distance and speed, `--margin` and `--default-height` as plan's), and reports per building the
 planning time, cells, path length, the closest approach to any of its parts' surfaces and to the
 other buildings', and the planner's coverage check (`aerotraj.plan.verify`: the cells below the
 density, and of them those out of reach at the stand-off), against issue 23's goals (FILE_GOALS).
@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 import time
 
-from aerotraj.defaults import DEFAULT_LIDAR
+from aerotraj.defaults import DEFAULT_LIDAR, PLAN_MARGIN
 
 PAPER = {
     "small-rect": {"aerotraj_total_s": 864, "aerotraj_st_s": 900, "recon_and_recalibration_s": 150},
@@ -88,9 +88,10 @@ def bench_building(name: str, lidar: str = DEFAULT_LIDAR, mtz_nodes: int = 1000)
     return out
 
 
-def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0, select: list[str] | None = None) -> dict:
+def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = PLAN_MARGIN, select: list[str] | None = None,
+               default_height: float | None = None) -> dict:
     """Every building of a GeoJSON or .osm file (or those `select` names, as `plan --id`) planned as
-    `aerotraj plan --building FILE` plans it."""
+    `aerotraj plan --building FILE [--default-height H]` plans it."""
     import numpy as np
 
     from aerotraj.lidar import preset, recommended
@@ -102,8 +103,8 @@ def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0, selec
 
     import open3d  # noqa: F401  the clearance's library, imported once per process: not the first building's planning time
 
-    got = read_buildings(path, select=select)
-    others = read_buildings(path, got.frame).buildings if select else got.buildings
+    got = read_buildings(path, select=select, default_height=default_height)
+    others = read_buildings(path, got.frame, default_height=default_height).buildings if select else got.buildings
     spec, rec = preset(lidar), recommended(lidar)
     cfg = PlannerConfig(distance=rec.distance, speed=rec.speed, margin=margin)
     need = cfg.distance - FILE_GOALS["clearance_below_distance_m"]
@@ -134,11 +135,12 @@ def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = 2.0, selec
                         "all_within_planning_s": max(secs) <= FILE_GOALS["planning_s"]}}
 
 
-def run(building: str = "", margin: float = 2.0) -> dict:
-    """The presets (MTZ, recon and baselines beside), or with `building` every building of that file (`bench_file`)."""
+def run(building: str = "", margin: float = PLAN_MARGIN, default_height: float = 0.0) -> dict:
+    """The presets (MTZ, recon and baselines beside), or with `building` every building of that file
+    (`bench_file`; `default_height` > 0: plan's --default-height)."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if building:
-        return bench_file(building, margin=margin)
+        return bench_file(building, margin=margin, default_height=default_height or None)
     from aerotraj.world.presets import BUILDING_PRESETS
 
     per = {name: bench_building(name) for name in BUILDING_PRESETS}

@@ -260,9 +260,10 @@ def _short(v):
 
 
 def buildings_from_feature(feature: dict, frame: LocalFrame, index: int = 0, prefix: str | None = None,
-                           warnings: list | None = None, part_of: str | None = None) -> list[Building]:
+                           warnings: list | None = None, part_of: str | None = None, default_height: float | None = None) -> list[Building]:
     """The buildings of one GeoJSON Feature in `frame`: one per polygon of a Polygon, MultiPolygon or
-    closed LineString, heights and roof from its OSM tags (`aerotraj.world.osm.building_shape`).
+    closed LineString, heights and roof from its OSM tags (`aerotraj.world.osm.building_shape`, with
+    its `default_height`).
     Messages name the feature by its OSM id ("way/123 height") or by `prefix` / features[index];
     `warnings` collects the documented fallbacks; `part_of` marks a building:part."""
     from aerotraj.world import osm
@@ -283,7 +284,7 @@ def buildings_from_feature(feature: dict, frame: LocalFrame, index: int = 0, pre
     out = []
     for n, (coords, gfield) in enumerate(parts):
         rings = _project_rings(coords, gfield, frame)
-        shape = osm.building_shape(tags, _ring(rings[0], f"{gfield}[0]"), field_of)
+        shape = osm.building_shape(tags, _ring(rings[0], f"{gfield}[0]"), field_of, default_height)
         check_height(shape.height + shape.roof_height, field_of("height"))
         notes = [f"{who}: {w}" for w in shape.warnings]
         ridge = None
@@ -359,13 +360,16 @@ def read_geojson(path_or_dict, field: str = "path") -> dict:
     return data
 
 
-def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None, each_part: bool = False) -> GeoBuildings:
+def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None, each_part: bool = False,
+                   default_height: float | None = None) -> GeoBuildings:
     """Buildings from a GeoJSON Feature or FeatureCollection (a dict, or a file as str or Path) or an
     .osm XML file, in `frame`, or when None in the file's own frame at its centroid. `select`: ids
     or names (`aerotraj.world.osm.select`); only those are read, so another building's bad tag does
     not stop them. Outlines holding building:part ways are read as their parts, together one
     `aerotraj.world.parts.PartedBuilding` named after the outline (`each_part`: each its own building);
-    the outline's rest outside its parts is one more part (`aerotraj.world.osmrest`)."""
+    the outline's rest outside its parts is one more part (`aerotraj.world.osmrest`). `default_height`:
+    the total height of a building with neither height nor building:levels (each one warned of), else
+    such a building is an error naming it."""
     from aerotraj.world import osm, parts
     from aerotraj.world.osmrest import outline_rests
 
@@ -377,7 +381,7 @@ def read_buildings(path_or_dict, frame: LocalFrame | None = None, select=None, e
         warnings += osm.link_parts(src.features, _outer_rings(src.features, frame))
         warnings += outline_rests(src.features, frame)
     chosen = osm.select(src.features, select)
-    buildings = [b for f in chosen for b in buildings_from_feature(f.feature, frame, f.index, f.prefix, warnings, f.part_of)]
+    buildings = [b for f in chosen for b in buildings_from_feature(f.feature, frame, f.index, f.prefix, warnings, f.part_of, default_height)]
     return GeoBuildings(buildings if each_part else parts.join_parts(buildings, src.features, chosen, warnings), frame, warnings)
 
 

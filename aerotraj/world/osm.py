@@ -26,11 +26,12 @@
 * `min_height` may be negative: aerotraj's own GeoJSON (`Building.to_geojson_feature`, recon's
   buildings.geojson) writes the ground's elevation in the mission frame there, and `height` as the
   top in that frame.
+* No `height` and no `building:levels`: an `InputError` naming the way and the way out, or given a
+  `default_height` (`read_buildings(default_height=)`, `plan --default-height`) that height, warned of.
 * A wrong value (not a number, negative, `min_height` at or above the top, a roof taller than the
-  building, no `height` and no `building:levels`) is an `InputError` naming the way (or feature),
-  the tag and the value. A tag that a stronger one makes unnecessary (`building:levels` beside
-  `height`) is not read. Selecting buildings (`read_buildings(..., select=)`, `plan --id`) reads
-  only their tags, so one bad tag elsewhere in a district does not stop them.
+  building) is an `InputError` naming the way (or feature), the tag and the value. A tag that a
+  stronger one makes unnecessary (`building:levels` beside `height`) is not read. Selecting buildings
+  (`read_buildings(..., select=)`, `plan --id`) reads only their tags: one bad tag elsewhere does not stop them.
 
 **Files** (`read_source`): GeoJSON FeatureCollections as overpass-turbo exports them (feature `id`
 "way/123" or `properties["@id"]`, tags in `properties` or nested under `properties.tags` as
@@ -171,9 +172,23 @@ def _roof_height(get, shape: str, footprint: np.ndarray, field_of) -> tuple[floa
     return _DEFAULT_PITCH * w, "roof at the default pitch"
 
 
-def building_shape(tags: dict, footprint: np.ndarray, field_of) -> BuildingShape:
+def _top(get, field_of, roof_h: float, roof_src: str, default_height: float | None, warnings: list) -> tuple[float, str, object, str]:
+    """(total height, its field, value and source): `height`, `building:levels`, else `default_height` (warned of)."""
+    if get("height") is not None:
+        return parse_length(get("height"), field_of("height")), field_of("height"), get("height"), f"height={get('height')}"
+    if get("building:levels") is not None:
+        levels = parse_count(get("building:levels"), field_of("building:levels"))
+        source = f"{levels:g} levels x {LEVEL_HEIGHT:g} m" + (f" + {roof_src}" if roof_src else "")
+        return levels * LEVEL_HEIGHT + roof_h, field_of("building:levels"), get("building:levels"), source
+    require(default_height is not None, field_of("height"), None, "is missing: height or building:levels is required to plan around "
+            "a building (or --default-height H, read_buildings(default_height=H))")
+    warnings.append(f"neither height nor building:levels: read at the default height {default_height:g} m (--default-height)")
+    return float(default_height), "default_height", default_height, f"the default height {default_height:g} m"
+
+
+def building_shape(tags: dict, footprint: np.ndarray, field_of, default_height: float | None = None) -> BuildingShape:
     """Heights and roof from OSM tags (see the module docstring); `footprint` (M,2) ENU metres;
-    `field_of(tag)` names a tag in error messages."""
+    `field_of(tag)` names a tag in error messages; `default_height`: the top when no tag gives one."""
     get = lambda k: tags.get(k) if tags.get(k) not in (None, "") else None  # noqa: E731
     warnings = []
     raw = get("roof:shape")
@@ -197,26 +212,16 @@ def building_shape(tags: dict, footprint: np.ndarray, field_of) -> BuildingShape
         base, base_tag = 0.0, None
 
     roof_h, roof_src = (0.0, "") if shape == "flat" else _roof_height(get, shape, footprint, field_of)
-    if get("height") is not None:
-        total = parse_length(get("height"), field_of("height"))
-        top_tag, source = "height", f"height={get('height')}"
-    elif get("building:levels") is not None:
-        levels = parse_count(get("building:levels"), field_of("building:levels"))
-        total = levels * LEVEL_HEIGHT + roof_h
-        top_tag = "building:levels"
-        source = f"{levels:g} levels x {LEVEL_HEIGHT:g} m" + (f" + {roof_src}" if roof_src else "")
-    else:
-        raise InputError(field_of("height"), None, "is missing: height or building:levels is required to plan around a building")
+    total, top_field, top_value, source = _top(get, field_of, roof_h, roof_src, default_height, warnings)
     if base_tag is not None:
-        require(base < total, field_of(base_tag), get(base_tag), f"must be below the building's top ({total:g} m from {top_tag})")
-    require(total > 0, field_of(top_tag), get(top_tag), "must give a height > 0 m")
+        require(base < total, field_of(base_tag), get(base_tag), f"must be below the building's top ({total:g} m from {source})")
+    require(math.isfinite(total) and total > 0, top_field, top_value, "must give a height > 0 m")
     if roof_src == "roof at the default pitch" and base + roof_h >= total:  # a guess that does not fit under the top
         roof_h, roof_src = 0.5 * (total - base), "roof of half the height (the default pitch is too high for it)"
     if fallback:
         return BuildingShape(base, total - base, "flat", 0.0, None, False, True, source, tuple(warnings))
     if shape != "flat":
-        require(base + roof_h < total, field_of(top_tag), get(top_tag),
-                f"total height must exceed min_height + roof:height = {base + roof_h:g} m (and be > 0)")
+        require(base + roof_h < total, top_field, top_value, f"total height must exceed min_height + roof:height = {base + roof_h:g} m (and be > 0)")
     direction = None
     if get("roof:direction") is not None and shape != "flat":
         direction = parse_compass(get("roof:direction"), field_of("roof:direction"))
