@@ -9,7 +9,7 @@ about 150 s), AeroTraj-st 900 s; large building 100x50x20 m: 1430 s and 1520 s.
 `--building FILE` (a GeoJSON or .osm file, e.g. tests/data/helsinki-block.osm) plans every building
 of the file instead, as `aerotraj plan --building FILE` does (among the file's other buildings, the
 LiDAR preset's recommended distance and speed, `--margin` and `--default-height` as plan's), and reports per building the
-planning time, cells, path length, the closest approach to any of its parts' surfaces and to the
+planning time (wall clock, and the process's CPU time, which a loaded machine does not stretch), cells, path length, the closest approach to any of its parts' surfaces and to the
 other buildings', and the planner's coverage check (`aerotraj.plan.verify`: the cells below the
 density, and of them those out of reach at the stand-off), against issue 23's goals (FILE_GOALS).
 """
@@ -111,13 +111,13 @@ def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = PLAN_MARGI
     rows = []
     for b in got.buildings:
         a = among(b, others, cfg.distance)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run = run_collection(a, spec, cfg)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         check = verify_plan(run.plan, a, spec, cfg.density, cfg.distance, cfg.margin)
         cov = check["coverage"]
         rows.append({"id": b.osm_id, "name": b.name, "parts": len(b.parts), "faces": len(b.faces()), "top_m": round(b.top, 2),
-                     "roof_shape": b.roof_shape, "planning_s": round(seconds, 3),
+                     "roof_shape": b.roof_shape, "planning_s": round(seconds, 3), "planning_cpu_s": round(cpu, 3),
                      "cells": sum(t["cells"] for t in run.plan.meta["tours"].values()), "length_m": round(run.plan.length, 1),
                      "neighbours": len(getattr(a, "neighbours", ())), "own_clearance_m": round(min_clearance(run.plan, b), 3),
                      "min_clearance_m": round(check["min_clearance_m"], 3), "clear": check["min_clearance_m"] >= need,
