@@ -1,6 +1,5 @@
 """Recon of issue 23's shapes: pitched roofs on L, T, U and courtyard outlines keep their outline,
-a roof's lost edge row is kept, the pad's gyro bias across the vertical, and a real simulated
-recon flight over an L-shaped hipped house."""
+a roof's lost edge row is kept, and a real simulated recon flight over an L-shaped hipped house."""
 
 from __future__ import annotations
 
@@ -8,30 +7,6 @@ import math
 
 import numpy as np
 import pytest
-
-
-def test_pad_gyro_bias_across_the_vertical_from_gravity_turning_in_the_accelerometer():
-    """A body rocking about horizontal axes on the pad (its accelerometer sees gravity turn with
-    it): the horizontal bias is what the gyro turned beyond that, not the rates' mean."""
-    from scipy.spatial.transform import Rotation
-
-    from aerotraj.recon.pipeline import rest_gyro_bias
-
-    rng = np.random.default_rng(0)
-    dt = 0.005
-    t = np.arange(0, 2.0, dt)
-    angles = np.column_stack([0.01 * np.sin(2 * t), 0.008 * np.cos(3 * t) + 0.02, np.full_like(t, 0.7)])
-    body = Rotation.from_euler("xyz", angles)  # world <- body
-    rate = (body[:-1].inv() * body[1:]).as_rotvec() / dt  # R_k+1 = R_k exp(w dt), the body's rate
-    rate = np.vstack([rate, rate[-1:]])
-    R = body.as_matrix()
-    bias = np.array([0.003, -0.002, 0.001])
-    force = np.einsum("nji,j->ni", R, [0.0, 0.0, 9.80665]) + rng.normal(0, 0.028, (len(t), 3))
-    gyro = rate + bias + rng.normal(0, 0.0042, (len(t), 3))
-    est = rest_gyro_bias(np.column_stack([t, force, gyro]))
-    assert np.linalg.norm(est - bias) < 0.0008, est - bias
-    # The rates' mean alone would be off by the rocking's net turn over the rest.
-    assert np.linalg.norm(gyro.mean(axis=0) - bias) > 0.003
 
 
 def test_a_hipped_l_keeps_its_notch_and_a_courtyard_its_yard():

@@ -73,7 +73,7 @@ class ReconConfig:
     # aerotraj.slam.odometry.OdometryConfig overrides: at 1 Hz the drone moves 4 m between frames, so
     # the velocity must survive 1 s gaps and registrations may move the pose further from the prior.
     odometry: dict = field(default_factory=lambda: {"max_frame_gap": 2.5, "max_correction": 3.0})
-    # "odometry": the gyro bias measured while the drone stands on the pad (see PadGyroBias).
+    # "odometry": the vertical gyro bias measured while the drone stands on the pad (see PadGyroBias).
     pad_gyro_calibration: bool = True
 
     def __post_init__(self):
@@ -126,19 +126,18 @@ def sensor_pose(frame: Frame, origin: LocalFrame, position: str = "gps", yaw: fl
 
 
 class PadGyroBias:
-    """The gyro's bias, measured from the IMU samples before take-off, and taken out of every
-    frame's gyro samples before the odometry sees them.
+    """The gyro's bias about the vertical, measured from the IMU samples before take-off, and taken
+    out of every frame's gyro samples before the odometry sees them.
 
     Why: on the pad the LiDAR sees flat ground (a few hundred returns), which does not constrain
     the heading, and the first registrations after lift-off are rejected while the view opens up;
-    for those seconds the odometry's attitude follows the gyro, and its turn-on bias turns it by
+    for those seconds the odometry's heading follows the gyro, and its turn-on bias turns it by
     tenths of a degree. The session map is then built in that rotated frame, so the whole flight is
-    turned about the pad: metres of error a few hundred metres from it, and tilted, which moves
-    the roofs sideways (docs/measurements.md, "Recon"). Standing still, the true turn rate about
-    the vertical (specific force direction) is zero, so the mean rate there is the bias; a second
-    of samples averages the gyro noise well below the bias. Roll and pitch rock with the wind on
-    the pad, so across the vertical the bias is what the gyro turned beyond what gravity's
-    direction in the accelerometer did (`rest_gyro_bias`).
+    rotated about the pad: metres of error a few hundred metres from it (docs/measurements.md,
+    "Recon"). Standing still, the true turn rate is zero, so the mean rate about the vertical
+    (specific force direction) is the bias there; a second of samples averages the gyro noise
+    well below the bias. Only that component:
+    roll and pitch rock with the wind on the pad and are observed anyway (gravity, ground plane).
     Rest ends at the first sample whose specific-force norm (mean over `window` samples) departs
     from its initial value by `max_accel_change` or whose vertical rate exceeds `max_rate`.
     Written here because the odometry's bias estimate (aerotraj.slam.odometry) learns from
@@ -171,29 +170,14 @@ class PadGyroBias:
             self.moving = end < len(rows)  # (or rested long enough: the estimate is as good as it gets)
             self._rest = rows[:end]
             if len(self._rest) >= self.min_samples:
-                self.bias = rest_gyro_bias(self._rest)
+                up = self._rest[:, 1:4].mean(axis=0)
+                up /= np.linalg.norm(up)
+                self.bias = float(np.mean(self._rest[:, 4:7] @ up)) * up
         if not self.bias.any():
             return imu
         out = imu.copy()
         out[:, 4:7] -= self.bias
         return out
-
-
-def rest_gyro_bias(rows: np.ndarray) -> np.ndarray:
-    """The gyro's bias (body frame, rad/s) from IMU rows (t, accel, gyro) of a body at rest that
-    may rock about horizontal axes but does not turn about the vertical. About the vertical u: the
-    mean rate. Across it: gravity's direction in the body turns as u' = u x w, so after the gyro's
-    angle theta(t) (its rate integrated) the measured direction less u x theta(t) drifts at
-    b x u; that drift's slope (a straight-line fit over the samples, which averages the
-    accelerometer's noise) crossed with u is the bias's horizontal part."""
-    t, acc, gyro = rows[:, 0], rows[:, 1:4], rows[:, 4:7]
-    up = acc.mean(axis=0)
-    up /= np.linalg.norm(up)
-    dt = np.diff(t, append=t[-1])
-    theta = np.concatenate([np.zeros((1, 3)), np.cumsum(gyro[:-1] * dt[:-1, None], axis=0)])
-    drift = acc / np.linalg.norm(acc, axis=1, keepdims=True) - np.cross(up, theta)
-    slope = np.polyfit(t - t[0], drift, 1)[0] if np.ptp(t) > 0 else np.zeros(3)
-    return float(np.mean(gyro @ up)) * up + np.cross(up, slope)
 
 
 class ReconPipeline:
