@@ -132,6 +132,8 @@ class SafeConnector:
         self.distance = distance
         self.top = crossing_top(building, distance)
         self.ring = shapely.Polygon(building.footprint).buffer(distance, join_style="mitre", mitre_limit=4.0).exterior
+        self._corners = np.asarray(self.ring.coords)[:-1]
+        self._corner_s = shapely.line_locate_point(self.ring, shapely.points(self._corners))  # each corner's position along the ring
 
     def segments_ok(self, A: np.ndarray, B: np.ndarray, step: float = 0.5) -> np.ndarray:
         """For each segment A[k] -> B[k]: whether it keeps the limit (one batched query)."""
@@ -152,8 +154,7 @@ class SafeConnector:
         r = self.ring
         L = r.length
         sa, sb = r.project(shapely.Point(a[:2])), r.project(shapely.Point(b[:2]))
-        coords = np.asarray(r.coords)[:-1]
-        sv = np.array([r.project(shapely.Point(c)) for c in coords])
+        coords, sv = self._corners, self._corner_s
         fwd = (sb - sa) % L
         if fwd <= L / 2:
             rel = (sv - sa) % L
