@@ -147,6 +147,8 @@ def plan_cmd(
     from aerotraj.plan.collection import PlannerConfig
     from aerotraj.plan.mount import MountConfig
 
+    import open3d  # noqa: F401  the clearance's ray casting: loaded once, before the first building's planning clock starts
+
     targets, frame, warnings = _buildings(building, ids, each_part, default_height)
     spec = preset(lidar)
     rec = recommended(lidar)  # the preset's pre-computed parameters (aerotraj sweep --write-preset)
