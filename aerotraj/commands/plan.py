@@ -152,8 +152,7 @@ def plan_cmd(
     targets, frame, warnings = _buildings(building, ids, each_part, default_height)
     spec = preset(lidar)
     rec = recommended(lidar)  # the preset's pre-computed parameters (aerotraj sweep --write-preset)
-    distance = rec.distance if distance is None else distance
-    speed = rec.speed if speed is None else speed
+    distance, speed = (rec.distance if distance is None else distance), (rec.speed if speed is None else speed)
     cfg = PlannerConfig(density=density, distance=distance, speed=speed, parallel_penalty=parallel_penalty, margin=margin, solver=solver,
                         **({"max_cells": None, "max_face_cells": None} if force else {}))
     mount_options = {"hover_s": hover, "servo_channel": servo_channel, "servo_pwm_vertical": servo_pwm_vertical,
