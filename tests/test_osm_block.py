@@ -129,3 +129,12 @@ def test_a_building_without_height_or_levels_is_refused_by_name_or_read_at_a_def
 
     r = CliRunner().invoke(app, ["plan", "--building", str(path), "--out", str(tmp_path / "run")])
     assert r.exit_code != 0 and "way/396371524 height" in r.output and "--default-height" in r.output
+    # and so does aerotraj demo --scene, which takes the same --default-height for the world it builds
+    r = CliRunner().invoke(app, ["demo", "--scene", str(path), "--out", str(tmp_path / "demo")])
+    assert r.exit_code != 0 and "way/396371524 height" in r.output and "--default-height" in r.output
+    from aerotraj.world.scene import scene_from_geojson
+
+    warnings: list[str] = []
+    scene = scene_from_geojson(path, default_height=12.0, warnings=warnings)
+    assert sorted(b.top for b in scene.buildings if b.osm_id == "way/396371524") == [12.0]
+    assert any("default height 12 m" in w for w in warnings)

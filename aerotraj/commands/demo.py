@@ -40,6 +40,9 @@ def demo(
     rerun: Annotated[str | None, typer.Option("--rerun", help='live view of each building\'s session: "spawn", a viewer URL, '
                                                              'or FILE.rrd (one FILE.<session>.rrd per session)')] = None,
     copc: Annotated[bool, typer.Option("--copc", help="the merged model also as COPC (model.copc.laz) for QGIS, Potree and CesiumJS")] = False,
+    default_height: Annotated[float | None, typer.Option("--default-height", help="--scene FILE: m, the total height of its buildings "
+                                                                            "with neither height nor building:levels (each warned of; "
+                                                                            "default: such a building is an error)")] = None,
     gnss: Annotated[str, typer.Option("--gnss", help="the drone's simulated GNSS receiver: code (single-frequency, metres) or rtk (centimetres, as survey drones carry)")] = "code",
     ctx: typer.Context = None,  # set by typer: which options the command line gave (None when called from Python)
 ):
@@ -54,9 +57,12 @@ def demo(
                    recalibrate=recalibrate, refine=refine, lte=lte, seed=seed, workers=workers, rerun=rerun,
                    copc=copc, gnss=gnss)
     cfg = demo_config(config, **given(ctx, demo, options))
-    the_scene = _load_scene(scene, cfg.seed)
+    warnings: list[str] = []
+    the_scene = _load_scene(scene, cfg.seed, default_height, warnings)
     _check_cloud(cfg, the_scene.frame)
     console = Console()
+    for w in warnings:
+        console.print(f"[yellow]warning[/]: {w}")
     console.print(f"[bold]aerotraj demo[/]: {the_scene.name}, {len(the_scene.buildings)} buildings, {cfg.lidar}, "
                   f"{cfg.density:g} points/m², {cfg.distance:g} m, {cfg.speed:g} m/s, profile {cfg.profile}, "
                   f"every {cfg.frame_stride}. frame -> {out}")
@@ -117,7 +123,7 @@ def _check_cloud(cfg, frame) -> None:
         raise InputError(field, e.get("input"), e["msg"]) from None
 
 
-def _load_scene(scene: str, seed: int):
+def _load_scene(scene: str, seed: int, default_height: float | None = None, warnings: list | None = None):
     """A scene preset (at its own place), or the buildings of a GeoJSON or .osm file in that file's frame."""
     from aerotraj.errors import InputError
     from aerotraj.world.presets import SCENE_PRESETS, scene_preset
@@ -127,7 +133,7 @@ def _load_scene(scene: str, seed: int):
     if path.suffix.lower() in (".geojson", ".json", ".osm"):
         if not path.exists():
             raise InputError("scene", scene, "file does not exist")
-        return scene_from_geojson(path, seed=seed)
+        return scene_from_geojson(path, seed=seed, default_height=default_height, warnings=warnings)
     if scene not in SCENE_PRESETS:
         raise InputError("scene", scene, f"neither a .geojson / .osm file nor a scene preset ({', '.join(SCENE_PRESETS)})")
     return scene_preset(scene)

@@ -308,10 +308,15 @@ def area_of_interest(buildings, pad: float = AREA_PAD):
     return area_polygon(list(buildings), pad)
 
 
-def scene_from_geojson(path, name: str = "", seed: int = 0, frame: LocalFrame | None = None) -> Scene:
+def scene_from_geojson(path, name: str = "", seed: int = 0, frame: LocalFrame | None = None,
+                       default_height: float | None = None, warnings: list | None = None) -> Scene:
     """A scene around the buildings of a GeoJSON or .osm file (OSM tags; an outline's parts one
-    `PartedBuilding`), in the file's frame unless `frame` (the frame a plan of them was made in) is given."""
+    `PartedBuilding`), in the file's frame unless `frame` (the frame a plan of them was made in) is given.
+    `default_height`: the top of buildings without height or levels (`read_buildings`); the reader's
+    warnings are appended to `warnings`."""
     from pathlib import Path
 
-    buildings, frame = read_buildings(path, frame)
-    return make_scene(buildings, name=name or Path(path).stem, seed=seed, frame=frame)
+    got = read_buildings(path, frame, default_height=default_height)
+    if warnings is not None:
+        warnings.extend(got.warnings)
+    return make_scene(got.buildings, name=name or Path(path).stem, seed=seed, frame=got.frame)
