@@ -61,6 +61,8 @@ def test_a_registration_that_does_not_pin_the_session_leaves_it_alone():
     assert np.array_equal(a.transform, np.eye(4))
     walls = truth[(truth[:, 2] > 6.0) & (np.abs(truth[:, 1]) > 11.9)]  # two parallel walls: slides along them
     assert not align_session(1, walls, tilted(walls, 0.2)[0], SessionAlignConfig()).applied
+    lane = truth[(truth[:, 2] < 0.5) | ((np.abs(truth[:, 1]) > 11.9) & (truth[:, 2] < 10.0))]  # and the ground between them
+    assert not align_session(1, lane, tilted(lane, 0.2)[0], SessionAlignConfig()).applied
 
 
 def test_sessions_align_in_order_onto_all_before_them():

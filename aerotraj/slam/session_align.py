@@ -12,13 +12,12 @@ multi-session LiDAR SLAM).
 * **Clouds**: each side's keyframe registration clouds placed at their refined poses, merged;
   keyframes after a session's drift onset (the frames the model drops) stay out of both.
 * **Registration**: small_gicp GICP of the later session onto the earlier ones, from identity.
-* **Applied** only when it is well constrained and plausible: the Hessian's weakest eigenvalue
-  at least `min_constraint` of its strongest (rotation about the session cloud's centroid, in
-  metres at its RMS radius; GICP's plane-like covariances give a sliding direction about a
-  thousandth of a plane's normal, so the ratio, not the Hessian's absolute scale, tells a
-  registration that slides along a flat roof or between two parallel walls), enough of the
-  session matched, and a correction within `max_rotation_deg` / `max_translation`; otherwise the
-  session stays as it was and the summary says why.
+* **Applied** only when it is well constrained and plausible: the weakest eigenvalue of the
+  matched points' point-to-plane information at least `min_constraint` of its strongest
+  (`constraint_ratio`: a registration that slides along a flat ground or between two parallel
+  walls has none in that direction), enough of the session matched, and a correction within
+  `max_rotation_deg` / `max_translation`; otherwise the session stays as it was and the summary
+  says why.
 
 Written here because the pieces are small: small_gicp preprocesses and registers; what is left is
 choosing the keyframes and the acceptance test.
@@ -43,7 +42,7 @@ class SessionAlignConfig(BaseModel):
     downsampling: float = Field(0.3, gt=0, description="voxel both sides' merged clouds are thinned to")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(30, ge=1)
-    min_constraint: float = Field(0.003, gt=0, le=1, description="applied only when the Hessian's weakest eigenvalue is at least this fraction of its strongest (module docstring)")
+    min_constraint: float = Field(0.02, gt=0, le=1, description="applied only when the weakest eigenvalue of the point-to-plane information is at least this fraction of its strongest (constraint_ratio)")
     min_inlier_fraction: float = Field(0.2, gt=0, le=1, description="and at least this much of the session's cloud matched")
     max_rotation_deg: float = Field(2.0, gt=0, description="and the correction turns less than this")
     max_translation: float = Field(1.0, gt=0, description="and moves less than this (m)")
@@ -59,7 +58,7 @@ class SessionAlignment:
     reason: str | None  # why not applied
     rotation_deg: float  # the registration's correction, applied or not
     translation_m: float
-    constraint: float  # the Hessian's weakest eigenvalue over its strongest
+    constraint: float  # constraint_ratio: the point-to-plane information's weakest eigenvalue over its strongest
     inlier_fraction: float
     found: np.ndarray | None = None  # the registration's transform, applied or not
 
@@ -101,7 +100,8 @@ def align_session(session: int, target: np.ndarray, source: np.ndarray, config: 
     inliers = r.num_inliers / max(source_cloud.size(), 1)
     rotation = float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec())))
     translation = float(np.linalg.norm(T[:3, 3]))
-    constraint = constraint_ratio(H, source_cloud.points()[:, :3])
+    aligned = source_cloud.points()[:, :3] @ T[:3, :3].T + T[:3, 3]
+    constraint = constraint_ratio(target_cloud, tree, aligned, c.max_correspondence_distance)
     figures = {"rotation_deg": rotation, "translation_m": translation, "constraint": constraint, "inlier_fraction": float(inliers), "found": T}
     reason = (f"matched {inliers:.2f} of the session < {c.min_inlier_fraction}" if inliers < c.min_inlier_fraction
               else f"constraint {constraint:.4f} < {c.min_constraint}" if not constraint >= c.min_constraint
@@ -112,17 +112,25 @@ def align_session(session: int, target: np.ndarray, source: np.ndarray, config: 
     return SessionAlignment(session, T, True, None, **figures)
 
 
-def constraint_ratio(H: np.ndarray, points: np.ndarray) -> float:
-    """The weakest eigenvalue of a registration's Hessian over its strongest, the Hessian (small_gicp's,
-    over T exp(delta), delta = [rotation, translation], T near identity) taken about the points'
-    centroid with rotation in metres at their RMS radius, so the ratio has no units."""
-    c = points.mean(axis=0)
-    radius = float(np.sqrt(((points - c) ** 2).sum(axis=1).mean())) or 1.0
-    # delta about the origin from delta' about c: t = t' - rotation x c; rotation = rotation' / radius.
-    A = np.eye(6)
-    A[3:, :3] = np.array([[0.0, c[2], -c[1]], [-c[2], 0.0, c[0]], [c[1], -c[0], 0.0]])
-    A[:, :3] /= radius
-    eig = np.linalg.eigvalsh(A.T @ (0.5 * (H + H.T)) @ A)
+def constraint_ratio(target_cloud, tree, points: np.ndarray, max_distance: float) -> float:
+    """How well `points` (the registered source, world) pin a rigid motion against the target's
+    surfaces: the weakest eigenvalue of their point-to-plane information over its strongest
+    (rotation about the points' centroid, in metres at their RMS radius, so the ratio has no
+    units). Each matched point constrains only along its surface's normal, so a direction the
+    surfaces slide along (a flat ground alone, two parallel walls) has none; GICP's own Hessian
+    gives such a direction the in-plane share of its regularised covariances instead, which many
+    ground points make look like a constraint."""
+    idx, d2 = tree.batch_nearest_neighbor_search(np.asarray(points, float), num_threads=1)
+    idx, d2 = np.asarray(idx).ravel(), np.asarray(d2).ravel()
+    ok = (idx >= 0) & (d2 < max_distance**2)
+    if ok.sum() < 6:
+        return 0.0
+    normals = np.linalg.eigh(np.asarray(target_cloud.covs())[idx[ok], :3, :3])[1][:, :, 0]  # the smallest spread's axis
+    p = np.asarray(points, float)[ok]
+    p = p - p.mean(axis=0)
+    radius = float(np.sqrt((p**2).sum(axis=1).mean())) or 1.0
+    J = np.hstack([np.cross(p, normals) / radius, normals])  # d(n . (R p + t)) / d(rotation * radius, translation)
+    eig = np.linalg.eigvalsh(J.T @ J)
     return float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
 
 
