@@ -88,6 +88,7 @@ def test_injected_drift_calls_the_drone_back_and_a_new_session_starts_at_the_ori
     summary = pipe.finish()  # the model is assembled from the refined poses at the end
     assert summary["sessions"] == 2 and summary["odometry"]["sessions"] == 2
     assert [r["session"] for r in summary["refine"]] == [0, 1] and all(r["online"] for r in summary["refine"])
+    assert [a["session"] for a in summary["session_align"]] == [1]  # aligned onto session 0's keyframes before the onset, or said why not
     assert summary["model_ready_s"] > 0 and set(summary["finish_s"]) == {"frame_loop", "assembly_wait", "poses", "model", "points", "model_files"}  # no files asked for
     model = pipe.assembler.model()
     assert set(np.unique(model.session)) == {0, 1}
