@@ -42,7 +42,7 @@ class SessionAlignConfig(BaseModel):
     downsampling: float = Field(0.3, gt=0, description="voxel both sides' merged clouds are thinned to")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(30, ge=1)
-    min_constraint: float = Field(0.02, gt=0, le=1, description="applied only when the weakest eigenvalue of the point-to-plane information is at least this fraction of its strongest (constraint_ratio)")
+    min_constraint: float = Field(0.012, gt=0, le=1, description="applied only when the weakest eigenvalue of the point-to-plane information is at least this fraction of its strongest (constraint_ratio)")
     min_inlier_fraction: float = Field(0.2, gt=0, le=1, description="and at least this much of the session's cloud matched")
     max_rotation_deg: float = Field(2.0, gt=0, description="and the correction turns less than this")
     max_translation: float = Field(1.0, gt=0, description="and moves less than this (m)")
