@@ -109,20 +109,14 @@ class ReconResult:
 def sensor_pose(frame: Frame, origin: LocalFrame, position: str = "gps", yaw: float = 0.0) -> np.ndarray | None:
     """World ENU <- sensor pose. "true": the simulation's truth (a comparison for the benches;
     None outside a simulation). "gps": what the drone measures, as the GPS-only baseline places a
-    frame (aerotraj.slam.baselines.body_rotation): the fix for the position (antenna = body
+    frame (aerotraj.slam.baselines.gps_pose): the fix for the position (antenna = body
     origin; the mount's lever arm applied), the take-off compass heading `yaw` with roll and pitch
     from gravity in the frame's accelerometer for the attitude. None when the frame cannot be placed."""
-    from aerotraj.slam.baselines import body_rotation
+    from aerotraj.slam.baselines import gps_pose
 
     if position == "true":
         return frame.pose_true
-    if frame.gps is None or not frame.gps.valid:
-        return None
-    body_R = body_rotation(frame.imu, yaw)
-    T = np.eye(4)
-    T[:3, :3] = body_R @ frame.mount[:3, :3]
-    T[:3, 3] = origin.to_enu(frame.gps.lat, frame.gps.lon, frame.gps.alt)[0] + body_R @ frame.mount[:3, 3]
-    return T
+    return gps_pose(frame, origin, yaw)
 
 
 class PadGyroBias:

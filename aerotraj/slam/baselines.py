@@ -133,6 +133,23 @@ def body_rotation(imu: np.ndarray, yaw: float) -> np.ndarray:
     return R_yaw @ Rotation.from_euler("xyz", [roll, pitch, 0.0]).as_matrix()
 
 
+FIX_MAX_AGE_S = 1.0  # a fix older than this relative to its frame does not place it
+
+
+def gps_pose(frame: Frame, geo: LocalFrame, yaw: float = 0.0) -> np.ndarray | None:
+    """World <- sensor from the frame's GPS position, the body heading `yaw` (rad, ENU), roll and
+    pitch from its accelerometer samples (`body_rotation`), and its mount (the antenna at the body
+    origin: the mount's lever arm applied); None without a fresh valid fix."""
+    g = frame.gps
+    if g is None or not g.valid or not abs(frame.t - g.t) <= FIX_MAX_AGE_S:
+        return None
+    body = np.eye(4)
+    body[:3, :3] = body_rotation(frame.imu, yaw)
+    body[:3, 3] = geo.to_enu(g.lat, g.lon, g.alt)[0]
+    mount = np.asarray(frame.mount, float)
+    return body @ mount if np.isfinite(mount).all() else body
+
+
 class GpsOdometry(_FrameStepper):
     """GPS-only positioning behind `register_frame(frame) -> world <- sensor`."""
 
@@ -147,13 +164,8 @@ class GpsOdometry(_FrameStepper):
     def register_frame(self, frame: Frame) -> np.ndarray:
         if not self._accept_time(frame):
             return self._poses[-1].copy() if self._poses else np.eye(4)
-        fix = frame.gps
-        if fix is None or not fix.valid:
+        pose = gps_pose(frame, self.origin, self.yaw)
+        if pose is None:
             self.stats["held"] += 1
             return self._record(float(frame.t), self._poses[-1] if self._poses else np.eye(4))
-        body = np.eye(4)
-        body[:3, :3] = body_rotation(frame.imu, self.yaw)
-        body[:3, 3] = self.origin.to_enu(fix.lat, fix.lon, fix.alt)[0]
-        mount = np.asarray(frame.mount, float)
-        pose = body @ mount if np.isfinite(mount).all() else body
         return self._record(float(frame.t), pose)

@@ -120,7 +120,7 @@ def session_start_pose(frame: Frame, geo) -> np.ndarray:
     """Where a flight's first session starts: the take-off state the frame carries; without one (a
     recorded bag) the GPS fix, tilted by gravity in the accelerometer, heading 0 (no compass
     reading); without a fix either, the mission frame's origin under the mount."""
-    from aerotraj.slam.backends.gps import gps_pose
+    from aerotraj.slam.baselines import gps_pose
 
     start = take_off_pose(frame)
     if start is None:

@@ -14,25 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from aerotraj.frame import Frame
-from aerotraj.geo import LocalFrame
 from aerotraj.slam.backends.base import Positioning
-
-FIX_MAX_AGE_S = 1.0  # a fix older than this relative to its frame does not place it
-
-
-def gps_pose(frame: Frame, geo: LocalFrame, yaw: float = 0.0) -> np.ndarray | None:
-    """World <- sensor from the frame's GPS position, the body heading `yaw` (rad, ENU), roll and
-    pitch from its accelerometer samples, and its mount; None without a fresh valid fix."""
-    from aerotraj.slam.baselines import body_rotation
-
-    g = frame.gps
-    if g is None or not g.valid or not abs(frame.t - g.t) <= FIX_MAX_AGE_S:
-        return None
-    body = np.eye(4)
-    body[:3, :3] = body_rotation(frame.imu, yaw)
-    body[:3, 3] = geo.to_enu(g.lat, g.lon, g.alt)[0]
-    mount = np.asarray(frame.mount, float)
-    return body @ mount if np.isfinite(mount).all() else body
+from aerotraj.slam.baselines import FIX_MAX_AGE_S, gps_pose
 
 
 class GpsPositioning(Positioning):
