@@ -58,9 +58,13 @@ def _violated(n, iu, ju, x, s) -> bool:
 
 def _fractional_cuts(n, iu, ju, x) -> list[np.ndarray]:
     """Violated subtour cuts x(delta(S)) < 2: components of the support graph, then components of
-    the graph thresholded higher, else exact separation: a max flow from node 0 to every other node
-    on the support graph (SciPy's maximum_flow wants integer capacities, hence the scaling), taking
-    node 0's side of each cut below 2.
+    the graph thresholded higher, else exact separation on the support graph with its edges at 1
+    shrunk (Padberg & Rinaldi 1990): a max flow from node 0's super-node to every other one (SciPy's
+    maximum_flow wants integer capacities, hence the scaling), taking node 0's side of each cut
+    below 2.
+
+    Shrinking keeps the separation exact: with every degree at 2, moving v to u's side of a cut
+    that splits an edge uv at 1 does not raise the cut, so some minimum cut splits no such edge.
     """
     from scipy.sparse.csgraph import breadth_first_order, maximum_flow
 
@@ -76,19 +80,24 @@ def _fractional_cuts(n, iu, ju, x) -> list[np.ndarray]:
                 found.append(s)
     if found:
         return found
+    ones = x >= 1.0 - EPS
+    k, label = connected_components(coo_matrix((np.ones(int(ones.sum())), (iu[ones], ju[ones])), shape=(n, n)), directed=False)
     scale = 1e6
-    support = x > EPS
-    cap = np.round(x[support] * scale).astype(np.int32)
-    a, b = iu[support], ju[support]
-    graph = coo_matrix((np.concatenate([cap, cap]), (np.concatenate([a, b]), np.concatenate([b, a]))), shape=(n, n)).tocsr()
-    for t in range(1, n):
-        res = maximum_flow(graph, 0, t)
+    between = (x > EPS) & (label[iu] != label[ju])
+    cap = np.round(x[between] * scale).astype(np.int32)
+    a, b = label[iu[between]], label[ju[between]]
+    graph = coo_matrix((np.concatenate([cap, cap]), (np.concatenate([a, b]), np.concatenate([b, a]))), shape=(k, k)).tocsr()
+    source = label[0]
+    for t in range(k):
+        if t == source:
+            continue
+        res = maximum_flow(graph, source, t)
         if res.flow_value >= (2.0 - EPS) * scale:
             continue
         residual = (graph - res.flow).tocsr()
         residual.data[residual.data <= 0] = 0
         residual.eliminate_zeros()
-        side = np.sort(breadth_first_order(residual, 0, directed=True, return_predecessors=False))
+        side = np.flatnonzero(np.isin(label, breadth_first_order(residual, source, directed=True, return_predecessors=False)))
         # The scaled capacities are rounded, so a cut at 2 may flow a little less: not violated, and
         # adding it would not move the LP (the cut loop would add it again every round).
         key = side.tobytes()
