@@ -140,15 +140,20 @@ def surface_density(spec: LidarSpec, sensor, rotation, points, normals) -> np.nd
     containing the spin axis). Zero outside the beams, outside the range, or on back faces.
     Occlusion is not modelled (the simulator does that).
     """
-    d = np.asarray(points, float) - np.asarray(sensor, float)
-    r = np.linalg.norm(d, axis=-1)
-    r = np.maximum(r, 1e-9)
-    e = np.arcsin(np.clip((d @ np.asarray(rotation, float))[..., 2] / r, -1, 1))
-    cos_inc = -np.sum(d * normals, axis=-1) / r
+    # Per axis, not as one (..., 3) array: NumPy's reductions over a last axis of 3 are slow, and the
+    # planner calls this on (waypoints, samples) grids. The elevation only where the rest lets a return in.
+    p, s, nrm = np.asarray(points, float), np.asarray(sensor, float), np.asarray(normals, float)
+    d = [p[..., k] - s[..., k] for k in range(3)]
+    r = np.maximum(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 1e-9)
+    cos_inc = -(d[0] * nrm[..., 0] + d[1] * nrm[..., 1] + d[2] * nrm[..., 2]) / r
+    inside = (r <= spec.max_range) & (r >= spec.min_range) & (cos_inc > 0)
+    z, ri = np.asarray(rotation, float)[:, 2], r[inside]
+    e = np.arcsin(np.clip((d[0][inside] * z[0] + d[1][inside] * z[1] + d[2][inside] * z[2]) / ri, -1, 1))
     elev = spec.beam_elevations()
-    inside = (e >= elev[0] - 1e-12) & (e <= elev[-1] + 1e-12) & (r <= spec.max_range) & (r >= spec.min_range) & (cos_inc > 0)
-    rho = (1 - spec.dropout) * cos_inc / (r**2 * np.cos(e) * spec.azimuth_spacing * spec.beam_spacing)
-    return np.where(inside, rho, 0.0)
+    rho = (1 - spec.dropout) * cos_inc[inside] / (ri**2 * np.cos(e) * spec.azimuth_spacing * spec.beam_spacing)
+    out = np.zeros(inside.shape)
+    out[inside] = np.where((e >= elev[0] - 1e-12) & (e <= elev[-1] + 1e-12), rho, 0.0)
+    return out
 
 
 def mount_rotation(spin_axis) -> np.ndarray:

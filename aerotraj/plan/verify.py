@@ -26,12 +26,11 @@ from aerotraj.plan.unfold import surface_density
 STEP = 0.5  # m between the frames the coverage is evaluated at (fewer than the LiDAR takes: a lower bound)
 
 
-def _coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, density: float, sight: Sight, reach) -> dict:
+def _coverage(plan: FlightPlan, faces: list, lidar: LidarSpec, density: float, sight: Sight, connector: SafeConnector | None) -> dict:
     best = analytic_coverage(plan, faces, lidar, step=STEP, sight=sight) if faces else np.zeros(0)
     row = {"cells": int(len(best)), "below_density": int(np.sum(best < density)),
            "min_density": round(float(best.min()), 3) if len(best) else None}
-    if reach is not None:
-        connector = reach
+    if connector is not None:
         below = np.flatnonzero(best < density)
         pts, normals = surface_samples(faces) if len(below) else (np.zeros((0, 3)),) * 2
         pts, normals = pts[below], normals[below]
