@@ -24,25 +24,31 @@ def _local_search(c: np.ndarray, tour) -> list[int]:
     n = len(t)
     idx = np.arange(n)
     nx = np.roll(idx, -1)
+    # What depends on n only, not on the tour: the 2-opt pairs that are no move (scored 0), and per
+    # Or-opt segment length the insertion points that are none (j = p, or inside the segment: +inf).
+    keep_two = np.triu(np.ones((n, n)), 2)
+    keep_two[0, n - 1] = 0.0  # those two edges are adjacent through the wrap
+    ors = []
+    for L in (1, 2, 3):
+        e, p, q = (idx + L - 1) % n, (idx - 1) % n, (idx + L) % n
+        no_move = np.where((idx[None, :] - p[:, None]) % n <= L, np.inf, 0.0)
+        ors.append((L, e, p, q, no_move, ((idx, e),) if L == 1 else ((idx, e), (e, idx))))  # 1 node reversed is itself
     while True:
         D = c[np.ix_(t, t)]
+        DT, Dn = np.ascontiguousarray(D.T), D[:, nx]
         edge = D[idx, nx]  # cost of the edge from position k to k+1
         # 2-opt: edges (i, i+1), (j, j+1) become (i, j), (i+1, j+1), reversing positions i+1..j.
-        two = np.triu(D + D[np.ix_(nx, nx)] - edge[:, None] - edge[None, :], 2)
-        two[0, n - 1] = 0.0  # those two edges are adjacent through the wrap
+        two = (D + Dn[nx] - edge[:, None] - edge[None, :]) * keep_two
         i, j = np.unravel_index(np.argmin(two), two.shape)
         best, move = two[i, j], ("2opt", i, j, 0, False)
         # Or-opt: cut the segment at positions s..s+L-1 out and insert it between positions j and j+1.
-        for L in (1, 2, 3):
-            e, p, q = (idx + L - 1) % n, (idx - 1) % n, (idx + L) % n
+        for L, e, p, q, no_move, orients in ors:
             removed = D[p, idx] + D[e, q] - D[p, q]
-            inside = (idx[None, :] - p[:, None]) % n <= L  # j = p (no move) or j inside the segment
-            for reverse, first, last in ((False, idx, e), (True, e, idx)):
-                delta = D[:, first].T + D[last][:, nx] - edge[None, :] - removed[:, None]
-                delta[inside] = np.inf
+            for first, last in orients:
+                delta = DT[first] + Dn[last] - edge[None, :] - removed[:, None] + no_move
                 a, b = np.unravel_index(np.argmin(delta), delta.shape)
                 if delta[a, b] < best:
-                    best, move = delta[a, b], ("or", a, b, L, reverse)
+                    best, move = delta[a, b], ("or", a, b, L, first is e)
         if best > -1e-9 * max(1.0, float(edge.max())):
             return t.tolist()
         kind, a, b, L, reverse = move
