@@ -121,6 +121,9 @@ def crossing_top(building, distance: float) -> float:
     return max(float(np.max(f.polygon[:, 2])) for b in near for f in b.faces())
 
 
+_VOUCH_SLACK = 1e-3  # m: well above the clearance's float32 error
+
+
 class SafeConnector:
     """Via points between two waypoints so that the path keeps `limit` from the building."""
 
@@ -136,15 +139,35 @@ class SafeConnector:
         self._corner_s = shapely.line_locate_point(self.ring, shapely.points(self._corners))  # each corner's position along the ring
 
     def segments_ok(self, A: np.ndarray, B: np.ndarray, step: float = 0.5) -> np.ndarray:
-        """For each segment A[k] -> B[k]: whether it keeps the limit (one batched query)."""
+        """For each segment A[k] -> B[k]: whether its points every `step` m (at most; ends included)
+        all keep the limit (two batched queries).
+
+        The distance to the surfaces changes by at most the way gone, so a sample within d - limit
+        of a sample at distance d keeps the limit too: every `stride`-th sample (and each end) is
+        measured first, then only the samples that neither measured neighbour vouches for.
+        """
         L = np.linalg.norm(B - A, axis=1)
         k = np.maximum(1, np.ceil(L / step).astype(int))
         seg = np.repeat(np.arange(len(A)), k + 1)
         t = np.concatenate([np.arange(m + 1) / m for m in k])
         pts = A[seg] + t[:, None] * (B[seg] - A[seg])
-        d = self.clearance.distance(pts)
+        i = np.arange(len(seg)) - np.repeat(np.cumsum(k + 1) - (k + 1), k + 1)  # each sample's index along its segment
+        # Waypoints are `distance` out, so the samples at that distance vouch for their stride - 1 neighbours.
+        stride = 2 * max(0, int((self.distance - self.limit - _VOUCH_SLACK) // step)) + 1
+        below = i % stride
+        measured = (below == 0) | (i == k[seg])
+        d = np.full(len(pts), np.inf)
+        d[measured] = self.clearance.distance(pts[measured])
         ok = np.ones(len(A), bool)
-        np.logical_and.at(ok, seg, d >= self.limit)
+        np.logical_and.at(ok, seg[measured], d[measured] >= self.limit)
+        h = (L / k)[seg]
+        lo = np.flatnonzero(~measured)
+        above = np.minimum(i[lo] - below[lo] + stride, k[seg[lo]]) - i[lo]  # samples to the next measured one
+        vouched = ((d[lo - below[lo]] - below[lo] * h[lo] >= self.limit + _VOUCH_SLACK)
+                   | (d[lo + above] - above * h[lo] >= self.limit + _VOUCH_SLACK))
+        rest = lo[~vouched & ok[seg[lo]]]
+        if len(rest):
+            np.logical_and.at(ok, seg[rest], self.clearance.distance(pts[rest]) >= self.limit)
         return ok
 
     def _around(self, a, b) -> np.ndarray:
