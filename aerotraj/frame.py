@@ -41,7 +41,8 @@ class TakeOff:
     """What the drone knows of itself on the pad before it lifts off: the LiDAR's position from the
     surveyed pad (ENU metres in the mission frame), the body's heading from its magnetometer (ENU
     yaw of the body x axis) and its roll and pitch from gravity in the accelerometer at rest
-    (radians), with the 1-sigma of the position and the heading."""
+    (radians), with the 1-sigma of the position and the heading; and the gyro's bias (body frame,
+    rad/s), the mean turn rate its AHRS measured standing still there (none measured: zeros)."""
 
     position: tuple[float, float, float]
     yaw: float
@@ -49,15 +50,17 @@ class TakeOff:
     pitch: float = 0.0
     position_sigma: float = 0.03
     yaw_sigma: float = 0.026
+    gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def to_list(self) -> list[float]:
         return [*map(float, self.position), float(self.yaw), float(self.roll), float(self.pitch),
-                float(self.position_sigma), float(self.yaw_sigma)]
+                float(self.position_sigma), float(self.yaw_sigma), *map(float, self.gyro_bias)]
 
     @classmethod
     def from_list(cls, values) -> "TakeOff":
+        """From `to_list`'s values; a list without the gyro bias (older recordings) gives zeros."""
         v = [float(x) for x in values]
-        return cls(tuple(v[:3]), *v[3:8])
+        return cls(tuple(v[:3]), *v[3:8], **({"gyro_bias": tuple(v[8:11])} if len(v) >= 11 else {}))
 
 
 # Per-point arrays besides `points`: whatever selects points selects these with them.

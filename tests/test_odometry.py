@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from aerotraj.errors import InputError
 from aerotraj.eval.bench_odometry import drift_figures
@@ -206,3 +207,23 @@ def test_take_off_climb_keeps_the_map():
     err = np.linalg.norm(est[:, :3, 3] - truth[:, :3, 3], axis=1)
     assert err.max() < 0.15, err
     assert odo.stats["registered"] >= len(frames) - 2  # the first seeds the map; at most one rejected
+
+
+def test_take_off_gyro_bias_holds_the_attitude_until_the_scans_register():
+    """Frames too sparse to register (the pad, the first seconds of the climb) leave the attitude
+    to the gyro: standing still for 3 s, its 4 mrad/s horizontal bias tilts the pose by 0.7 deg,
+    which the map built from it keeps. Started from the bias measured on the pad
+    (TakeOff.gyro_bias, here with the 0.13 mrad/s error of a 5 s rest), it holds within 0.03 deg."""
+    bias = np.array([0.0015, 0.0043, 0.0009])
+    rate = 200.0
+    t = np.arange(1, int(3 * rate) + 1) / rate
+    imu = np.column_stack([t, np.tile([0.0, 0.0, 9.80665], (len(t), 1)), np.tile(bias, (len(t), 1))])
+    frames = [Frame(k, 0.2 * k, np.zeros((5, 3)), imu=imu[(t > 0.2 * (k - 1)) & (t <= 0.2 * k)] if k else imu[:0]) for k in range(16)]
+    tilts = []
+    for known in (None, bias + [0.0001, -0.00013, 0.00005]):
+        odo = Odometry(start_pose=np.eye(4), gyro_bias=known)
+        pose = _run(odo, frames)[-1]
+        tilts.append(np.degrees(np.linalg.norm(Rotation.from_matrix(pose[:3, :3]).as_rotvec())))
+    assert tilts[0] > 0.6 and tilts[1] < 0.03, tilts
+    with pytest.raises(InputError, match="gyro_bias"):
+        Odometry(gyro_bias=[0.0, np.nan, 0.0])

@@ -143,7 +143,7 @@ def test_imu_is_consistent_with_the_true_motion():
     # With MEMS white noise and bias walk (no turn-on bias, as after a calibration at rest):
     # within a fraction of a degree over 20 s.
     cfg = ImuConfig(gyro_bias=0.0)
-    noisy = simulate_imu(cfg, m, np.random.default_rng(0))
+    noisy, _ = simulate_imu(cfg, m, np.random.default_rng(0))
     R = m.rotation[i0].copy()
     for w in noisy[i0:i1, 4:7]:
         R = R @ Rotation.from_rotvec(w / m.rate).as_matrix()
@@ -151,6 +151,26 @@ def test_imu_is_consistent_with_the_true_motion():
     white = np.diff(noisy[:, 1:] - imu[:, 1:], axis=0).std(axis=0) / math.sqrt(2)
     np.testing.assert_allclose(white[:3], cfg.accel_noise * math.sqrt(cfg.rate_hz), rtol=0.1)
     np.testing.assert_allclose(white[3:], cfg.gyro_noise * math.sqrt(cfg.rate_hz), rtol=0.1)
+
+
+def test_take_off_carries_the_gyro_bias_measured_at_rest():
+    """The AHRS's bias from `rest_s` on the pad: the IMU's bias at the first sample, off by the
+    rest's white-noise mean (gyro noise density / sqrt(rest_s) per axis); it survives the wire's
+    list form, and an older drone's 8 values read as none measured."""
+    from aerotraj.frame import TakeOff
+    from aerotraj.sim.sensors import TakeOffConfig, simulate_take_off
+
+    m = simulate_motion(loop_plan(), KinematicsConfig(), np.random.default_rng(0), duration=1.0)
+    cfg, imu_cfg = TakeOffConfig(rest_s=5.0), ImuConfig()
+    errors = []
+    for seed in range(20):
+        imu, bias = simulate_imu(imu_cfg, m, np.random.default_rng(seed))
+        state = simulate_take_off(cfg, m, imu, bias, imu_cfg.gyro_noise, np.random.default_rng(seed))
+        errors.append(np.subtract(state.gyro_bias, bias))
+    assert np.abs(bias).max() > 1e-4  # a turn-on bias of its 2 mrad/s sigma
+    assert np.std(errors) == pytest.approx(imu_cfg.gyro_noise / math.sqrt(cfg.rest_s), rel=0.35)
+    assert TakeOff.from_list(state.to_list()) == state
+    assert TakeOff.from_list(state.to_list()[:8]).gyro_bias == (0.0, 0.0, 0.0)
 
 
 @pytest.fixture(scope="module")

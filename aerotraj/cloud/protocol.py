@@ -10,7 +10,8 @@ Drone -> cloud:
           std_h, std_v, status] or None; imu: float64 bytes of (K, 7) rows (aerotraj.frame.IMU_COLUMNS);
           mount: 16 floats (body <- sensor, row-major); take_off: None, or on a flight's first
           frame what the drone knows on the pad, [x, y, z (the LiDAR's surveyed ENU position),
-          yaw (compass), roll, pitch (gravity), position sigma, yaw sigma] (aerotraj.frame.TakeOff;
+          yaw (compass), roll, pitch (gravity), position sigma, yaw sigma, gyro bias x, y, z (body
+          frame, rad/s, measured at rest; older drones send the first 8)] (aerotraj.frame.TakeOff;
           no true pose ever travels: truth stays with the simulator and the evaluator); slam_session: how many times the drone has recalibrated at
           the origin (a change starts a new SLAM session)
   status  {v, type}                                          ask for the session's status

@@ -61,9 +61,10 @@ def _time(msg: dict, name: str, lo: float, hi: float, default=None) -> float:
     return v
 
 
-def _floats(v, n: int, name: str) -> None:
-    if not isinstance(v, (list, tuple)) or len(v) != n:
-        raise _bad(name, f"must be a list of {n} numbers or nil", v if not isinstance(v, (list, tuple)) else f"{len(v)} items")
+def _floats(v, n: int | tuple[int, ...], name: str) -> None:
+    sizes = (n,) if isinstance(n, int) else n
+    if not isinstance(v, (list, tuple)) or len(v) not in sizes:
+        raise _bad(name, f"must be a list of {' or '.join(map(str, sizes))} numbers or nil", v if not isinstance(v, (list, tuple)) else f"{len(v)} items")
     for k, x in enumerate(v):
         if not _is_num(x) or not math.isfinite(x):
             raise _bad(f"{name}[{k}]", "must be a finite number", x)
@@ -135,7 +136,7 @@ def check_frame(msg: dict, max_payload_bytes: int = 1 << 30) -> dict:
         raise _bad("sensor", f"must be a string of at most {MAX_SENSOR_CHARS} characters", sensor)
     _gps(msg.get("gps"))
     _imu(msg.get("imu"))
-    for name, n in (("mount", 16), ("pose_true", 16), ("take_off", 8)):  # pose_true: older drones; take_off: a flight's first frame
+    for name, n in (("mount", 16), ("pose_true", 16), ("take_off", (8, 11))):  # pose_true: older drones; take_off: a flight's first frame (8: without the gyro bias, older drones)
         if msg.get(name) is not None:
             _floats(msg[name], n, name)
     _payload(msg.get("payload"), max_payload_bytes)

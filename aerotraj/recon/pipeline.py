@@ -10,9 +10,10 @@ Where each frame is placed (`ReconConfig.position`):
 * "odometry" (default, the only mode the cloud runs): LiDAR-inertial odometry
   (aerotraj.slam.odometry.Odometry) from the take-off state the first frame carries (surveyed pad,
   compass heading, gravity; aerotraj.frame.TakeOff) over every streamed frame, transit included: a rigid trajectory anchored where the
-  collection flights' odometry is anchored too, its gyro's vertical bias measured while the drone
-  stands on the pad (`PadGyroBias`): a heading error taken in the first seconds turns the whole
-  flight about the pad, and that, not drift with distance, had been most of the boundary error.
+  collection flights' odometry is anchored too, from the gyro bias the drone measured standing on
+  the pad (TakeOff.gyro_bias): the registrations are rejected until the view opens up on the
+  climb, and an attitude error taken in those seconds turns and tilts the whole flight about the
+  pad; that, not drift with distance, had been most of the boundary error.
   `result()` reports the mean GPS-minus-odometry offset as a check (a failed odometry shows as an
   offset far beyond the GPS error). How the three modes compare: `aerotraj bench recon`
   (docs/measurements.md, "Recon").
@@ -73,8 +74,6 @@ class ReconConfig:
     # aerotraj.slam.odometry.OdometryConfig overrides: at 1 Hz the drone moves 4 m between frames, so
     # the velocity must survive 1 s gaps and registrations may move the pose further from the prior.
     odometry: dict = field(default_factory=lambda: {"max_frame_gap": 2.5, "max_correction": 3.0})
-    # "odometry": the vertical gyro bias measured while the drone stands on the pad (see PadGyroBias).
-    pad_gyro_calibration: bool = True
 
     def __post_init__(self):
         require(0 < self.vote <= 1, "vote", self.vote, "must be in (0, 1]")
@@ -119,61 +118,6 @@ def sensor_pose(frame: Frame, origin: LocalFrame, position: str = "gps", yaw: fl
     return gps_pose(frame, origin, yaw)
 
 
-class PadGyroBias:
-    """The gyro's bias about the vertical, measured from the IMU samples before take-off, and taken
-    out of every frame's gyro samples before the odometry sees them.
-
-    Why: on the pad the LiDAR sees flat ground (a few hundred returns), which does not constrain
-    the heading, and the first registrations after lift-off are rejected while the view opens up;
-    for those seconds the odometry's heading follows the gyro, and its turn-on bias turns it by
-    tenths of a degree. The session map is then built in that rotated frame, so the whole flight is
-    rotated about the pad: metres of error a few hundred metres from it (docs/measurements.md,
-    "Recon"). Standing still, the true turn rate is zero, so the mean rate about the vertical
-    (specific force direction) is the bias there; a second of samples averages the gyro noise
-    well below the bias. Only that component:
-    roll and pitch rock with the wind on the pad and are observed anyway (gravity, ground plane).
-    Rest ends at the first sample whose specific-force norm (mean over `window` samples) departs
-    from its initial value by `max_accel_change` or whose vertical rate exceeds `max_rate`.
-    Written here because the odometry's bias estimate (aerotraj.slam.odometry) learns from
-    registrations only and has no input for a bias measured at rest."""
-
-    def __init__(self, max_accel_change: float = 0.1, max_rate: float = 0.02, window: int = 10, min_samples: int = 20, max_samples: int = 4000):
-        self.max_accel_change, self.max_rate, self.window = max_accel_change, max_rate, window
-        self.min_samples, self.max_samples = min_samples, max_samples
-        self._rest = np.zeros((0, 7))
-        self.moving = False
-        self.bias = np.zeros(3)  # body frame, rad/s
-
-    @property
-    def samples(self) -> int:
-        return len(self._rest)
-
-    def correct(self, imu: np.ndarray) -> np.ndarray:
-        """The frame's IMU rows (t, accel, gyro) with the bias taken out of the gyro (a copy)."""
-        imu = np.asarray(imu, float).reshape(-1, 7)
-        if not self.moving and len(imu):
-            rows = np.concatenate([self._rest, imu[np.isfinite(imu).all(axis=1)]])
-            norm = np.linalg.norm(rows[:, 1:4], axis=1)
-            k = min(self.window, len(rows))
-            smooth = np.convolve(norm, np.ones(k) / k, mode="valid")  # mean over samples [i, i + k)
-            up = rows[:k, 1:4].mean(axis=0)
-            up /= np.linalg.norm(up)
-            rate = rows[:, 4:7] @ up
-            away = np.flatnonzero((np.abs(smooth - norm[:k].mean()) > self.max_accel_change) | (np.abs(rate[: len(smooth)]) > self.max_rate))
-            end = min(int(away[0]) if len(away) else len(rows), self.max_samples)
-            self.moving = end < len(rows)  # (or rested long enough: the estimate is as good as it gets)
-            self._rest = rows[:end]
-            if len(self._rest) >= self.min_samples:
-                up = self._rest[:, 1:4].mean(axis=0)
-                up /= np.linalg.norm(up)
-                self.bias = float(np.mean(self._rest[:, 4:7] @ up)) * up
-        if not self.bias.any():
-            return imu
-        out = imu.copy()
-        out[:, 4:7] -= self.bias
-        return out
-
-
 class ReconPipeline:
     def __init__(self, config: ReconConfig | None = None, origin: LocalFrame = DEFAULT_ORIGIN):
         self.config = config or ReconConfig()
@@ -192,7 +136,6 @@ class ReconPipeline:
         self._pad_bias: tuple[np.ndarray, float] | None = None
         self._pad = np.zeros(3)
         self._take_off_sigmas: tuple[float, float] | None = None  # the take-off heading's (rad) and pad's (m) 1-sigma, odometry placement
-        self.gyro = PadGyroBias() if self.config.pad_gyro_calibration else None
         self._fed = False
         self._last_position: tuple[float, np.ndarray] | None = None  # "true"/"gps": the last frame's (t, position)
         self._gps_yaw = 0.0  # "gps": the body's heading, from the take-off compass
@@ -220,15 +163,15 @@ class ReconPipeline:
         if self.odometry is None:
             from aerotraj.slam.odometry import Odometry, OdometryConfig
 
-            from aerotraj.slam.recalibration import session_start_pose
+            from aerotraj.slam.recalibration import session_start_pose, take_off_gyro_bias
 
             # The take-off pose: the surveyed pad, the compass heading and gravity.
             start = session_start_pose(frame, self.origin)
             self._pad = start[:3, 3].copy()
             self._take_off_sigmas = (frame.take_off.yaw_sigma, frame.take_off.position_sigma) if frame.take_off is not None else (math.pi, 1e3)
-            self.odometry = Odometry(OdometryConfig(**self.config.odometry), start_pose=start)
+            self.odometry = Odometry(OdometryConfig(**self.config.odometry), start_pose=start, gyro_bias=take_off_gyro_bias(frame))
         t0 = time.process_time()
-        T = self.odometry.register_frame(frame if self.gyro is None else replace(frame, imu=self.gyro.correct(frame.imu)))
+        T = self.odometry.register_frame(frame)
         self.odometry_seconds += time.process_time() - t0
         self.odometry_frames += 1
         if frame.point_time is not None:  # the odometry deskewed the sweep

@@ -203,8 +203,8 @@ def fly(scene, plan: FlightPlan, spec: LidarSpec, seed: int = 0, config: SimConf
         antenna = motion.position[motion.index(fix_times(config.gps, motion))]
         sky = sky_errors(config.gps.multipath, mesh, antenna, config.gps.rate_hz, _rng(seed, _SKY))
     gps = simulate_gps(config.gps, motion, frame, _rng(seed, _GPS), sky)
-    imu = simulate_imu(config.imu, motion, _rng(seed, _IMU))
-    take_off = simulate_take_off(config.take_off, motion, imu, _rng(seed, _TAKE_OFF))
+    imu, gyro_bias = simulate_imu(config.imu, motion, _rng(seed, _IMU))
+    take_off = simulate_take_off(config.take_off, motion, imu, gyro_bias, config.imu.gyro_noise, _rng(seed, _TAKE_OFF))
     return Flight(mesh, frame, plan, spec, config, seed, motion, gps, imu, take_off)
 
 

@@ -41,7 +41,11 @@ Take-off (what the drone knows on the pad)
   3 cm: an RTK-surveyed pad or ground control point);
 * heading: a magnetometer's, truth + a per-flight bias `heading_bias_deg` (default 1.5 deg 1-sigma:
   uncompensated hard/soft iron and declination error, 1-2 deg for a compass calibrated in the
-  field) + white noise `heading_noise_deg` (0.3 deg, after averaging on the pad).
+  field) + white noise `heading_noise_deg` (0.3 deg, after averaging on the pad);
+* gyro bias: the mean turn rate over `rest_s` seconds standing still before the flight (default
+  5 s: a drone waits on the pad through boot, EKF alignment, GNSS lock and arming, tens of seconds
+  in all), as PX4's EKF2 estimates it on the ground: the turn-on bias + the white noise's mean,
+  gyro noise density / sqrt(rest_s).
 
 Hand-written: the models are a few lines of NumPy each; pyproj (via LocalFrame) does the geodesy.
 """
@@ -98,19 +102,24 @@ class TakeOffConfig(BaseModel):
     pad_sigma: float = Field(0.03, ge=0, description="m per axis, the surveyed pad's error")
     heading_bias_deg: float = Field(1.5, ge=0, description="magnetometer heading bias, 1-sigma, constant per flight")
     heading_noise_deg: float = Field(0.3, ge=0, description="magnetometer heading noise on the pad, 1-sigma")
+    rest_s: float = Field(5.0, gt=0, description="s standing still on the pad before the flight, over which the AHRS averages the gyro into its bias")
 
 
-def simulate_take_off(cfg: TakeOffConfig, motion: Motion, imu: np.ndarray, rng: np.random.Generator, rest_s: float = 0.5) -> TakeOff:
+def simulate_take_off(cfg: TakeOffConfig, motion: Motion, imu: np.ndarray, gyro_bias: np.ndarray, gyro_noise: float, rng: np.random.Generator,
+                      tilt_s: float = 0.5) -> TakeOff:
     """The drone's take-off state: surveyed LiDAR position and compass heading from its first true
-    pose, roll and pitch from the mean specific force of its own IMU over the first `rest_s`
-    seconds (so they carry the accelerometer's bias, as an AHRS at rest does)."""
+    pose, roll and pitch from the mean specific force of its own IMU over the first `tilt_s`
+    seconds (so they carry the accelerometer's bias, as an AHRS at rest does), and the gyro bias
+    its AHRS measured over `cfg.rest_s` at rest: `gyro_bias` (the IMU's at the flight's start,
+    rad/s) + the mean of that rest's white noise (`gyro_noise`, rad/s/sqrt(Hz))."""
     R = motion.rotation[0]
     yaw = math.atan2(R[1, 0], R[0, 0]) + math.radians(rng.standard_normal() * cfg.heading_bias_deg + rng.standard_normal() * cfg.heading_noise_deg)
-    f = imu[imu[:, 0] <= imu[0, 0] + rest_s, 1:4].mean(axis=0)
+    f = imu[imu[:, 0] <= imu[0, 0] + tilt_s, 1:4].mean(axis=0)
     roll, pitch = math.atan2(f[1], f[2]), math.atan2(-f[0], math.hypot(f[1], f[2]))
     position = motion.pose_sensor(0)[:3, 3] + rng.standard_normal(3) * cfg.pad_sigma
+    measured = np.asarray(gyro_bias, float) + rng.standard_normal(3) * gyro_noise / math.sqrt(cfg.rest_s)
     return TakeOff(tuple(map(float, position)), float(math.remainder(yaw, 2 * math.pi)), float(roll), float(pitch), cfg.pad_sigma,
-                   math.radians(math.hypot(cfg.heading_bias_deg, cfg.heading_noise_deg)))
+                   math.radians(math.hypot(cfg.heading_bias_deg, cfg.heading_noise_deg)), tuple(map(float, measured)))
 
 
 def gps_errors(cfg: GpsConfig, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -159,11 +168,12 @@ def true_imu(motion: Motion) -> np.ndarray:
     return np.column_stack([motion.t, f, w])
 
 
-def simulate_imu(cfg: ImuConfig, motion: Motion, rng: np.random.Generator) -> np.ndarray:
+def simulate_imu(cfg: ImuConfig, motion: Motion, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The IMU samples (N, 7) and the gyro's bias in them at the first sample (3,), rad/s."""
     imu = true_imu(motion)
     n = len(imu)
     dt = 1.0 / motion.rate
     for cols, white, turn_on, walk in ((slice(1, 4), cfg.accel_noise, cfg.accel_bias, cfg.accel_walk), (slice(4, 7), cfg.gyro_noise, cfg.gyro_bias, cfg.gyro_walk)):
         bias = rng.standard_normal(3) * turn_on + np.cumsum(rng.standard_normal((n, 3)) * walk * math.sqrt(dt), axis=0)
         imu[:, cols] += bias + rng.standard_normal((n, 3)) * white * math.sqrt(motion.rate)
-    return imu
+    return imu, bias[0]

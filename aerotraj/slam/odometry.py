@@ -25,7 +25,10 @@ the wall; unmodified KISS-ICP barely moves on such a flight. What this module ad
   (sliding along a flat wall). Written here because small_gicp's Python API has no custom factors;
   it is an error-state filter update with the registration as the measurement.
 * **Sessions**: `start_session(pose)` drops the map and restarts from a known pose (the origin at
-  recalibration); `session_ids` says which pose is whose, `keyframes` are what aerotraj.slam.refine
+  recalibration), and from the gyro bias measured standing on the pad when one is given
+  (`TakeOff.gyro_bias`: until the view opens up on the climb the registrations are rejected and
+  the attitude follows the gyro alone, so its horizontal bias would tilt the session's map);
+  `session_ids` says which pose is whose, `keyframes` are what aerotraj.slam.refine
   builds its pose graph from, each handed to `on_keyframe` as it enters the map.
 * **Bad input** never reaches the estimate: frames with a non-finite or non-increasing time are
   skipped (counted in `stats`), NaN/inf points dropped; too few points or a registration failing
@@ -132,7 +135,7 @@ class Odometry:
     `config.commanded_velocity_weight` > 0 and frames carry their leg index.
     """
 
-    def __init__(self, config: OdometryConfig | None = None, start_pose: np.ndarray | None = None, plan=None):
+    def __init__(self, config: OdometryConfig | None = None, start_pose: np.ndarray | None = None, plan=None, gyro_bias=None):
         import small_gicp
 
         self._sg = small_gicp
@@ -152,14 +155,24 @@ class Odometry:
         self.deskewed_frames = 0
         self.on_keyframe = None  # called with each keyframe as it enters the map (aerotraj.slam.refine_online)
         self._accel_bias = np.zeros(3)  # body frame, m/s²
-        self.start_session(np.eye(4) if start_pose is None else start_pose)
+        self.start_session(np.eye(4) if start_pose is None else start_pose, gyro_bias=gyro_bias)
 
     # ---- sessions ----------------------------------------------------------------------------
-    def start_session(self, pose: np.ndarray, velocity=None) -> None:
-        """Start a new map at a known world <- sensor `pose` (e.g. the origin at recalibration)."""
+    def start_session(self, pose: np.ndarray, velocity=None, gyro_bias=None) -> None:
+        """Start a new map at a known world <- sensor `pose` (e.g. the origin at recalibration);
+        `gyro_bias` (body frame, rad/s; e.g. TakeOff.gyro_bias) replaces the bias estimate, which
+        otherwise carries over."""
         pose = np.asarray(pose, dtype=float)
         if pose.shape != (4, 4) or not np.isfinite(pose).all():
             raise InputError("pose", f"array{pose.shape}", "a finite 4x4 world <- sensor matrix")
+        if gyro_bias is not None:
+            bias = np.asarray(gyro_bias, dtype=float)
+            if bias.shape != (3,) or not np.isfinite(bias).all():
+                raise InputError("gyro_bias", bias.tolist() if bias.size <= 3 else f"array{bias.shape}", "3 finite rates (rad/s, body frame)")
+            bound = self.config.max_gyro_bias
+            if np.abs(bias).max() > bound:
+                log.warning("take-off gyro bias %s rad/s held within max_gyro_bias %g", bias.round(4).tolist(), bound)
+            self._gyro_bias = np.clip(bias, -bound, bound)
         self._session += 1
         self._pose = pose.copy()
         self._velocity = np.zeros(3) if velocity is None else np.asarray(velocity, float).reshape(3)

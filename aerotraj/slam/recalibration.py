@@ -116,6 +116,15 @@ def take_off_pose(frame: Frame) -> np.ndarray | None:
     return pose
 
 
+def take_off_gyro_bias(frame: Frame) -> np.ndarray | None:
+    """The gyro bias the drone measured standing on the pad (body frame, rad/s), for the odometry
+    to start from; None when the frame carries no take-off state or one without it (zeros)."""
+    state = frame.take_off
+    if state is None or not any(state.gyro_bias):
+        return None
+    return np.asarray(state.gyro_bias, float)
+
+
 def session_start_pose(frame: Frame, geo) -> np.ndarray:
     """Where a flight's first session starts: the take-off state the frame carries; without one (a
     recorded bag) the GPS fix, tilted by gravity in the accelerometer, heading 0 (no compass

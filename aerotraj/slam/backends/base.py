@@ -130,11 +130,13 @@ class OdometryPositioning(Positioning):
 
     def start_session(self, index: int, frame: Frame, start: np.ndarray, anchored: bool) -> None:
         from aerotraj.slam.odometry import Odometry
+        from aerotraj.slam.recalibration import take_off_gyro_bias
 
+        bias = take_off_gyro_bias(frame)  # a take-off: the bias measured on the pad; else it carries over
         if self.odometry is None:
-            self.odometry = Odometry(self.config.odometry, start_pose=start)
+            self.odometry = Odometry(self.config.odometry, start_pose=start, gyro_bias=bias)
         else:
-            self.odometry.start_session(start)
+            self.odometry.start_session(start, gyro_bias=bias)
         self.session, self._session_t0 = index, float(frame.t)
 
     def _odometry_pose(self, frame: Frame) -> tuple[np.ndarray, bool]:
