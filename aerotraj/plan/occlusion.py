@@ -61,6 +61,11 @@ def seen_density(spec: LidarSpec, sight: Sight, sensors, rotation, points, norma
     """(P, N) `surface_density` from each of P sensors at N points, zero where the building is in the way."""
     sensors, points = np.asarray(sensors, float).reshape(-1, 3), np.asarray(points, float).reshape(-1, 3)
     rho = surface_density(spec, sensors[:, None, :], rotation, points[None], np.asarray(normals, float).reshape(-1, 3)[None])
+    return _in_sight(sight, sensors, points, rho)
+
+
+def _in_sight(sight: Sight, sensors: np.ndarray, points: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """`rho` (P, N), the density from each of P sensors at N points, zeroed in place where the building is in the way."""
     i, j = np.nonzero(rho > 0)
     blocked = ~sight.free(sensors[i], points[j])
     rho[i[blocked], j[blocked]] = 0.0
@@ -135,8 +140,9 @@ def gap_viewpoints(charts: list[Chart], waypoints: np.ndarray, spin_axis, spec: 
     viewpoints that bring the tour's hidden samples to `density`, and how many hidden samples stay."""
     samples = chart_samples(charts)
     R = mount_rotation(spin_axis)
-    free = surface_density(spec, waypoints[:, None, :], R, samples.points[None], samples.normals[None]).max(axis=0, initial=0.0)
-    seen = seen_density(spec, sight, waypoints, R, samples.points, samples.normals).max(axis=0, initial=0.0)
+    rho = surface_density(spec, waypoints[:, None, :], R, samples.points[None], samples.normals[None])
+    free = rho.max(axis=0, initial=0.0)
+    seen = _in_sight(sight, waypoints, samples.points, rho).max(axis=0, initial=0.0)
     gaps = np.flatnonzero((free >= density) & (seen < density))
     if not len(gaps):
         return [], np.zeros((0, 3)), 0
