@@ -210,16 +210,34 @@ class SafeConnector:
     def find(self, a, b) -> np.ndarray | None:
         """Via points for a -> b, the shorter safe one of around and over; None when neither is safe
         (a column under a neighbour's bridge, a ring through the next house)."""
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        candidates = []
-        if max(a[2], b[2]) < self.top + self.limit:
-            candidates.append(self._around(a, b))
-        candidates.append(self._over(a, b))
-        paths = [np.vstack([a, via, b]) for via in candidates]
-        for k in np.argsort([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths]):
-            if self.segments_ok(paths[k][:-1], paths[k][1:]).all():  # the shortest safe one
-                return candidates[k]
-        return None
+        return self.find_many(np.asarray(a, float)[None], np.asarray(b, float)[None])[0]
+
+    def find_many(self, A: np.ndarray, B: np.ndarray) -> list[np.ndarray | None]:
+        """`find` for each pair A[k] -> B[k]: every pair's shortest candidate tested in one batched
+        `segments_ok`, then the other candidate of the pairs whose shortest was not safe."""
+        A, B = np.asarray(A, float).reshape(-1, 3), np.asarray(B, float).reshape(-1, 3)
+        tries = []  # per pair: (via, path) shortest first
+        for a, b in zip(A, B):
+            candidates = [self._around(a, b)] if max(a[2], b[2]) < self.top + self.limit else []
+            candidates.append(self._over(a, b))
+            paths = [np.vstack([a, via, b]) for via in candidates]
+            order = np.argsort([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in paths])
+            tries.append([(candidates[k], paths[k]) for k in order])
+        found: list[np.ndarray | None] = [None] * len(A)
+        pending = list(range(len(A)))
+        for r in range(2):
+            pending = [k for k in pending if len(tries[k]) > r]
+            if not pending:
+                break
+            paths = [tries[k][r][1] for k in pending]
+            legs_ok = self.segments_ok(np.vstack([p[:-1] for p in paths]), np.vstack([p[1:] for p in paths]))
+            ok = np.ones(len(paths), bool)
+            np.logical_and.at(ok, np.repeat(np.arange(len(paths)), [len(p) - 1 for p in paths]), legs_ok)
+            for k, safe in zip(pending, ok):
+                if safe:
+                    found[k] = tries[k][r][0]
+            pending = [k for k, safe in zip(pending, ok) if not safe]
+        return found
 
     def via(self, a, b) -> np.ndarray:
         """Via points for a -> b (empty when the straight segment is safe); an error when there is no safe one."""

@@ -128,8 +128,10 @@ def link_graph(g: CellGraph, pairs: list, connector: SafeConnector, objective: O
         if pairs:
             P = np.array(pairs)
             ok = connector.segments_ok(g.points[P[:, 0]], g.points[P[:, 1]])
-            for (i, j), straight in zip(pairs, ok):
-                via = np.zeros((0, 3)) if straight else connector.find(g.points[i], g.points[j])
+            bent = np.flatnonzero(~ok)
+            detours = dict(zip(bent.tolist(), connector.find_many(g.points[P[bent, 0]], g.points[P[bent, 1]])))
+            for n, (i, j) in enumerate(pairs):
+                via = np.zeros((0, 3)) if ok[n] else detours[n]
                 if via is None:
                     continue
                 legs = np.diff(np.vstack([g.points[i], via, g.points[j]]), axis=0)

@@ -58,8 +58,8 @@ def _joined(connector: SafeConnector, views: np.ndarray, waypoints: np.ndarray) 
     n = min(LINK_TRIES, len(waypoints))
     near = cKDTree(waypoints).query(uniq, k=n)[1].reshape(len(uniq), n)
     ok = connector.segments_ok(np.repeat(uniq, n, axis=0), waypoints[near.ravel()]).reshape(-1, n).any(axis=1)
-    for k in np.flatnonzero(~ok):
-        ok[k] = connector.find(uniq[k], waypoints[near[k, 0]]) is not None
+    bent = np.flatnonzero(~ok)
+    ok[bent] = [via is not None for via in connector.find_many(uniq[bent], waypoints[near[bent, 0]])]
     return ok[inv.ravel()]
 
 
