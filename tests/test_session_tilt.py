@@ -2,6 +2,7 @@
 is turned back onto the earlier ones when the registration pins it, and left alone when not."""
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from aerotraj.slam.session_align import SessionAlignConfig, align_session, align_sessions
@@ -31,26 +32,30 @@ def hall(spacing: float = 0.25, seed: int = 0) -> np.ndarray:
     return points + rng.normal(0, 0.01, points.shape)
 
 
-def tilted(points: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray]:
-    """The points turned `degrees` about east through the pad, as a session relocalised tilted
-    there sees them; and that turn (4 x 4)."""
+def tilted(points: np.ndarray, degrees: float, axis=(1.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The points turned `degrees` about `axis` (east: a tilt; up: a heading) through the pad, as a
+    session relocalised turned there sees them; and that turn (4 x 4)."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec([np.radians(degrees), 0.0, 0.0]).as_matrix()
+    T[:3, :3] = Rotation.from_rotvec(np.radians(degrees) * np.asarray(axis, float)).as_matrix()
     T[:3, 3] = PAD - T[:3, :3] @ PAD
     return points @ T[:3, :3].T + T[:3, 3], T
 
 
-def test_a_tilted_roof_session_is_turned_back_onto_the_sides_session():
+# A tilt about east; and a heading about up, as issue 23's courtyard-hipped roof tour relocalised
+# 0.16 deg turned from its sides tour, which the one placement over both sessions spread into a
+# tilt of both (docs/measurements.md, the shapes table).
+@pytest.mark.parametrize("degrees, axis", [(-0.33, (1.0, 0.0, 0.0)), (0.16, (0.0, 0.0, 1.0))], ids=["tilt", "heading"])
+def test_a_turned_roof_session_is_turned_back_onto_the_sides_session(degrees, axis):
     truth = hall()
     sides = truth[truth[:, 2] < 11.0]  # the sides tour: walls, ground, the roof's lowest strip
     roof = truth[truth[:, 2] > 6.0]  # the roof tour: the roof and the walls' upper parts
-    seen, T = tilted(roof, -0.33)
+    seen, T = tilted(roof, degrees, axis)
     a = align_session(1, sides, seen, SessionAlignConfig())
     assert a.applied, a.reason
     err = Rotation.from_matrix(a.transform[:3, :3] @ T[:3, :3]).as_rotvec(degrees=True)
     assert np.abs(err).max() < 0.03
     moved = seen @ a.transform[:3, :3].T + a.transform[:3, 3]
-    assert np.abs(moved - roof).max() < 0.03  # the roof 40 m from the pad back where it is (0.23 m low before)
+    assert np.abs(moved - roof).max() < 0.03  # the roof 40 m from the pad back where it is (tilt: 0.23 m low before)
 
 
 def test_a_registration_that_does_not_pin_the_session_leaves_it_alone():
