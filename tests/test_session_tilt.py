@@ -81,3 +81,46 @@ def test_sessions_align_in_order_onto_all_before_them():
     assert [a.session for a in out] == [1, 2] and all(a.applied for a in out)
     for a, T in zip(out, (T1, T2)):
         assert np.abs(Rotation.from_matrix(a.transform[:3, :3] @ T[:3, :3]).as_rotvec(degrees=True)).max() < 0.03
+
+
+def test_the_t_houses_roof_tour_relocalised_tilted_at_the_pad_is_turned_back():
+    """Issue 23's full-size t-gabled, simulated: 8 frames of its plan's sides tour and 8 of its roof
+    tour (terrain, trees, the true poses), the roof tour turned about the pad as the flight's roof
+    session was relocalised there. Without the alignment that session keeps the turn and the one
+    placement over both sessions spreads it into both (docs/measurements.md, the shapes table)."""
+    from aerotraj.defaults import DEFAULT_LIDAR
+    from aerotraj.lidar import preset
+    from aerotraj.plan.collection import PlannerConfig, default_origin, run_collection
+    from aerotraj.sim.flight import fly, pad_height
+    from aerotraj.world.presets import building_preset
+    from aerotraj.world.scene import make_scene
+
+    house = building_preset("t-gabled")
+    scene, spec, cfg = make_scene([house], house.name), preset(DEFAULT_LIDAR), PlannerConfig()
+    xy = default_origin(house, cfg.distance)[:2]
+    pad = np.array([*xy, pad_height(scene, *xy)])
+    plan = run_collection(house, spec, cfg, origin=pad).plan
+    flight = fly(scene, plan, spec, seed=0)
+    legs = flight.motion.leg[[flight.motion.index(t) for t in flight.frame_times]]
+    tour = np.array([plan.tours.index(plan.tour_of_leg(int(leg))) for leg in legs])
+
+    def seen(tour_index: int, frames: int = 8) -> np.ndarray:  # the tour's frames at their true poses, deskewed by the truth
+        ks = np.flatnonzero(tour == tour_index)
+        out = []
+        for k in ks[:: len(ks) // frames]:
+            f = flight.simulate(int(k))[0]
+            p = flight.true_points(f)
+            p = p[np.einsum("ij,ij->i", p, p) <= 60.0**2]
+            out.append(p @ f.pose_true[:3, :3].T + f.pose_true[:3, 3])
+        return np.concatenate(out)
+
+    sides, roof = seen(0), seen(1)
+    T = np.eye(4)  # the roof session's start as the flight relocalised it, about the pad
+    T[:3, :3] = Rotation.from_rotvec(np.radians([-0.285, 0.312, -0.020])).as_matrix()
+    T[:3, 3] = pad - T[:3, :3] @ pad
+    a = align_session(1, sides, roof @ T[:3, :3].T + T[:3, 3], SessionAlignConfig())
+    assert a.applied, a.reason
+    assert np.abs(Rotation.from_matrix(a.transform[:3, :3] @ T[:3, :3]).as_rotvec(degrees=True)).max() < 0.01
+    back = a.transform @ T
+    moved = roof @ back[:3, :3].T + back[:3, 3]
+    assert np.abs(moved - roof).max() < 0.02  # the far ends of the roof tour's view: 0.8 m off before
