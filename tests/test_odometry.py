@@ -227,3 +227,26 @@ def test_take_off_gyro_bias_holds_the_attitude_until_the_scans_register():
     assert tilts[0] > 0.6 and tilts[1] < 0.03, tilts
     with pytest.raises(InputError, match="gyro_bias"):
         Odometry(gyro_bias=[0.0, np.nan, 0.0])
+
+
+def test_a_frame_whose_view_the_map_barely_covers_enters_the_map():
+    """The pad's scan (a patch of ground) is all the map holds when the climb opens the view onto
+    the ground around and the walls: that frame matches a few % of its points, is rejected, and
+    enters the map (`keyframe_overlap`), so the next one registers; without, it waits for the next
+    insertion 2 m up."""
+    rng = np.random.default_rng(0)
+
+    def grid(x0, x1, y0, y1, step=0.25):
+        x, y = np.meshgrid(np.arange(x0, x1, step), np.arange(y0, y1, step))
+        return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+    pad = grid(-6, 6, -6, 6) + [0, 0, -2]
+    wall = grid(-25, 25, 0, 12)[:, [0, 2, 1]] + [0, 20, -2]  # 20 m north, 12 m high
+    side = grid(-20, 20, 0, 12)[:, [2, 0, 1]] + [25, 0, -2]  # 25 m east
+    opened = np.vstack([grid(-25, 25, -20, 20) + [0, 0, -2], wall, side])
+    views = [pad, opened, opened]
+    frames = [Frame(k, 0.1 * k, v + rng.normal(0, 0.01, v.shape)) for k, v in enumerate(views)]
+    for overlap, registered, keyframes in ((0.3, 1, 2), (0.0, 0, 1)):
+        odo = Odometry(OdometryConfig(keyframe_overlap=overlap), start_pose=np.eye(4))
+        _run(odo, frames)
+        assert (odo.stats["registered"], len(odo.keyframes)) == (registered, keyframes), (overlap, odo.stats)

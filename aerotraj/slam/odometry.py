@@ -6,10 +6,12 @@ the wall; unmodified KISS-ICP barely moves on such a flight. What this module ad
 
 * **Scan-to-map registration** (small_gicp VGICP, one thread) against one incremental Gaussian voxel
   map per session, so a tour that comes back registers to its own start. A frame enters the map
-  every `keyframe_distance` / `keyframe_angle`; each insertion freezes its registration error into
-  the map, so fewer insertions drift less. Far returns (beyond `far_range`) are sparse and are
-  downsampled more coarsely; they stay in the map, because a wall's far view constrains more than
-  it misplaces.
+  every `keyframe_distance` / `keyframe_angle` (each insertion freezes its registration error into
+  the map, so fewer insertions drift less), and when the map covers little of its view
+  (`keyframe_overlap`: on the climb from the pad the view opens up within a second, and the
+  registrations against the pad's scan alone were rejected until the next insertion, 2 m up).
+  Far returns (beyond `far_range`) are sparse and are downsampled more coarsely; they stay in
+  the map, because a wall's far view constrains more than it misplaces.
 * **Motion prior**: rotation from the frame's gyro samples (through the body <- sensor mount),
   velocity propagated with the gravity-compensated accelerometer; gyro and accelerometer biases
   and the velocity are corrected from each registration (alpha-beta-gamma filter terms). A frame
@@ -80,6 +82,7 @@ class OdometryConfig(BaseModel):
     map_horizon: int = Field(100000, ge=1, description="map voxels not matched for this many insertions are dropped (small_gicp's LRU)")
     keyframe_distance: float = Field(2.0, gt=0, description="a frame enters the map after this much motion (fewer insertions, each carrying its registration error, drift less; docs/measurements.md)")
     keyframe_angle: float = Field(0.05, gt=0)
+    keyframe_overlap: float = Field(0.3, ge=0, le=1, description="a frame whose registration matched fewer than this share of its points enters the map too (its view is mostly new to the map: the climb from the pad), so the next frames register against it")
     registration_information_scale: float = Field(0.02, gt=0, description="scale from small_gicp's H to information (1/m², 1/rad²)")
     prior_sigma_translation: float = Field(0.05, gt=0, description="1-sigma of the predicted translation over `prior_dt`")
     prior_sigma_rotation: float = Field(0.002, gt=0, description="1-sigma of the gyro-predicted rotation over `prior_dt`")
@@ -225,6 +228,7 @@ class Odometry:
         else:
             dt_motion = dt
         self._source = None
+        self._view_new = False  # set by the registration: the map covered little of this frame's view
         mount_R = np.asarray(frame.mount, float)[:3, :3] if np.isfinite(frame.mount).all() else np.eye(3)
         imu = self._imu_since_last(frame)
         if self._fresh_session:
@@ -252,7 +256,7 @@ class Odometry:
             self._rate = Rotation.from_matrix(self._pose[:3, :3].T @ pose[:3, :3]).as_rotvec() / dt_motion
         self._pose, self._velocity, self._last_t = pose, velocity, t
         self._imu_after = imu[imu[:, 0] > t]
-        if self._fresh_session or self._is_keyframe(pose):
+        if self._fresh_session or self._view_new or self._is_keyframe(pose):
             if usable >= self.config.min_points:
                 self._add_keyframe(near, far, pose, t)
         self._fresh_session = False
@@ -388,6 +392,7 @@ class Odometry:
         )
         T_reg = np.asarray(result.T_target_source)
         H = np.asarray(result.H)
+        self._view_new = result.num_inliers < c.keyframe_overlap * source.size()
         if not (np.isfinite(T_reg).all() and np.isfinite(H).all()) or result.num_inliers < c.min_inlier_fraction * source.size():
             self.stats["registration_rejected"] += 1
             return None
