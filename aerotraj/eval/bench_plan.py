@@ -124,7 +124,7 @@ def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = PLAN_MARGI
                      "coverage_cells": cov["cells"], "below_density": cov["below_density"], "out_of_reach": cov["out_of_reach"],
                      "min_density": cov["min_density"], "covered": cov["below_density"] == 0,
                      "reachable_covered": cov["below_density"] == cov["out_of_reach"]})
-    secs = [r["planning_s"] for r in rows]
+    secs, cpu = [r["planning_s"] for r in rows], [r["planning_cpu_s"] for r in rows]
     return {"file": str(path), "lidar": lidar, "goals": FILE_GOALS, "planner": {"distance": cfg.distance, "speed": cfg.speed,
             "margin": cfg.margin, "density": cfg.density}, "warnings": got.warnings, "buildings": rows,
             "summary": {"buildings": len(rows), "max_planning_s": max(secs), "median_planning_s": float(np.median(secs)),
@@ -132,7 +132,9 @@ def bench_file(path: str, lidar: str = DEFAULT_LIDAR, margin: float = PLAN_MARGI
                         "all_clear": all(r["clear"] for r in rows), "worst_density": min(r["min_density"] for r in rows),
                         "all_covered": all(r["covered"] for r in rows), "all_reachable_covered": all(r["reachable_covered"] for r in rows),
                         "out_of_reach": sum(r["out_of_reach"] for r in rows),
-                        "all_within_planning_s": max(secs) <= FILE_GOALS["planning_s"]}}
+                        "all_within_planning_s": max(secs) <= FILE_GOALS["planning_s"],
+                        # the CPU seconds: the wall clock of a loaded machine stretches with the others' work
+                        "max_planning_cpu_s": max(cpu), "all_within_planning_cpu_s": max(cpu) <= FILE_GOALS["planning_s"]}}
 
 
 def run(building: str = "", margin: float = PLAN_MARGIN, default_height: float = 0.0) -> dict:
