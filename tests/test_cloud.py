@@ -240,9 +240,10 @@ def test_kill_and_restart_resumes_exactly(frames, tmp_path):
     url, n = f"ws://127.0.0.1:{port}", len(frames)
     proc = _serve(data, port, log)
     try:
-        # Uninterrupted reference: the `aerotraj fly` CLI flies the same simulated flight.
+        # Uninterrupted reference: the `aerotraj fly` CLI flies the same simulated flight, every frame of it.
         ref = subprocess.run([AEROTRAJ, "fly", "--server", url, "--drone", "d1", "--token-file", str(tmp_path / "token"),
-                              "--session", "ref", "--scene", "small-rect", "--duration", str(DURATION_S), "--as-fast-as-possible"],
+                              "--session", "ref", "--scene", "small-rect", "--duration", str(DURATION_S), "--as-fast-as-possible",
+                              "--every-frame"],  # a loaded machine's service is behind: the reference must not skip
                              check=True, capture_output=True, text=True, timeout=300)
         assert token not in ref.stdout + ref.stderr
         ref_model = np.load(data / "sessions" / "ref" / "model_xyz.npy")
