@@ -73,8 +73,9 @@ def test_gps_only_is_metres_off(flight):
 @pytest.mark.slow
 def test_beats_unmodified_kiss_icp(flight, ours):
     odo, _ = ours
-    # The first 8 s (KISS-ICP takes up to seconds per frame on one core here).
-    n = 80
+    # The first 2 s: KISS-ICP's error peaks within them and holds, while its time per frame grows
+    # with its map (to seconds a frame on one core by 8 s).
+    n = 20
     kiss = KissIcpOdometry(start_pose=flight.truth.poses[0])
     _run(kiss, flight.frames[:n])
     truth = flight.truth.select(slice(0, n))
