@@ -57,9 +57,11 @@ class MissionResult:
 
 class Mission:
     def __init__(self, scene, config: MissionConfig, work_dir: Path, progress: Callable[[str, float, float], None] | None = None,
-                 on_flight: Callable | None = None, known_buildings=None):
+                 on_flight: Callable | None = None, known_buildings=None, on_building: Callable | None = None):
         """`scene`: the simulated world (only the simulator reads its truth); `known_buildings`: the
-        footprints to plan on when `config.recon` is off (a user's own, or the evaluator's choice)."""
+        footprints to plan on when `config.recon` is off (a user's own, or the evaluator's choice);
+        `on_building(index, BuildingResult, building)`: each building as its session ends (with
+        `workers` 1), the building as it was planned on."""
         from aerotraj.errors import require
         from aerotraj.lidar import preset
 
@@ -70,6 +72,7 @@ class Mission:
         self.spec = preset(config.lidar)
         self.progress = progress or _no_progress
         self.on_flight = on_flight
+        self.on_building = on_building
 
     def session_settings(self) -> dict:
         """What the drone's hello asks of each cloud session (aerotraj.cloud.frameloop.PipelineConfig)."""
@@ -150,8 +153,11 @@ class Mission:
         if "error" in summary:
             raise RuntimeError(f"collection pipeline for {building.name} failed: {summary['error']}")
         segs = [s for s in drone.segments if s.building == building.name]
-        return BuildingResult(building.name, tuple(plans), summary, tuple(recalibrations), drone.clock - start_clock,
-                              sum(s.frames for s in segs), sum(s.bytes for s in segs))
+        result = BuildingResult(building.name, tuple(plans), summary, tuple(recalibrations), drone.clock - start_clock,
+                                sum(s.frames for s in segs), sum(s.bytes for s in segs))
+        if self.on_building is not None:
+            self.on_building(index, result, building)
+        return result
 
     def run(self) -> MissionResult:
         """Recon (or the scene's buildings), then collection per building, one drone in turn.
@@ -177,6 +183,7 @@ class Mission:
             if self.config.workers > 1:  # the driver's progress bar stays here
                 quiet, alone = copy.copy(self), copy.copy(drone)
                 quiet.progress = alone.progress = _no_progress
+                quiet.on_building = None  # the Ray tasks' buildings are evaluated at the end
             outs = map_tasks(_collect_alone, [(quiet, endpoint, alone, b, i) for i, b in enumerate(buildings)], self.config.workers)
         results, segments, bandwidth, clock0 = [], list(drone.segments), list(drone.bandwidth), drone.clock
         for result, flown in outs:

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from aerotraj.report_lag import lag_png, lag_rows
+from aerotraj.report_mesh import MESH_DIR
 
 ALIGN_MARGIN = 8.0  # m around the footprint: the model points the rigid fit may use (a turned model lies metres off)
 PAPER = {"accuracy_m": "0.08-0.16", "completeness_m": "0.05-0.09", "uplink_mbps_high": 1.27,
@@ -164,16 +165,13 @@ def _latency(results) -> dict:
     return out
 
 
-def _building_rows(result, scene, recon_share: float, rate: float, truth_all: np.ndarray) -> tuple[list[dict], dict]:
+def _building_rows(result, recon_share: float, rate: float, evaluations: list[dict]) -> list[dict]:
     """Per building: its report row (quality against the truth it matches, flight, uplink,
-    latency) and its crop (for the pictures)."""
-    rows, crops = [], {}
-    for r, found in zip(result.results, result.buildings):
-        truth = truth_match(scene, found)
-        model = model_points(r.summary)
-        crops[r.name] = crop_to_building(scene, truth, model, truth_all)
+    latency) from its `evaluations` entry (aerotraj.report_eval)."""
+    rows = []
+    for r, ev in zip(result.results, evaluations):
         mbps = r.bytes * 8 / max(r.frames, 1) * rate / 1e6
-        rows.append({"name": r.name, "truth": truth, **quality(crops[r.name]), **shape_quality(scene, truth, model, truth_all),
+        rows.append({"name": r.name, "truth": ev["truth"], **ev["quality"], **ev["shape"],
                      "flight_time_s": round(r.flight_time_s + recon_share, 1),
                      "collection_time_s": round(r.flight_time_s, 1), "model_ready_s": r.summary.get("model_ready_s"),
                      "recalibrations": len(r.recalibrations),
@@ -181,10 +179,10 @@ def _building_rows(result, scene, recon_share: float, rate: float, truth_all: np
                      "bits_per_frame": round(r.bytes * 8 / max(r.frames, 1)),
                      "latency_ms": _latency([r]), "planned_length_m": round(r.plans[0].length, 1),
                      "slam_events": r.summary.get("events", [])})
-    return rows, crops
+    return rows
 
 
-def _as_model(scene, truth_all: np.ndarray):
+def as_model(scene, truth_all: np.ndarray):
     """measure(truth name, points): the point model's figures for other points (a mesh's samples)."""
     def measure(truth: str | None, points: np.ndarray) -> dict:
         shape = shape_quality(scene, truth, points, truth_all)
@@ -245,27 +243,35 @@ def _totals(result, buildings: list[dict], recon_time: float, rate: float, wall_
     }
 
 
-def write_products(result, scene, out: Path, wall_s: float) -> dict:
-    """The products of a MissionResult, measured against `scene`'s truth (the evaluator's)."""
+def write_products(result, scene, out: Path, wall_s: float, during=None) -> dict:
+    """The products of a MissionResult, measured against `scene`'s truth (the evaluator's).
+    `during`: the aerotraj.report_eval.BuildingEvaluator that buildings went to during the mission;
+    those it has not started are evaluated here, beside the merged model's files."""
     import matplotlib
 
     matplotlib.use("Agg")
-    from aerotraj.report_lod2 import lod2_row
-    from aerotraj.report_mesh import mesh_row
+    from aerotraj.report_eval import BuildingEvaluator
+    from aerotraj.report_lod2 import lod2_file
     from aerotraj.report_view3d import mission_view3d
 
     out = Path(out)
-    _export_plans(result, out / "plans")
+    pairs = list(zip(result.results, result.buildings))
+    with BuildingEvaluator(scene, result.config, out, TRUTH_SPACING) as now:
+        mine = [k for k in range(len(pairs)) if during is None or during.claim(k)]
+        for k in mine:
+            now.submit(k, *pairs[k])
+        _export_plans(result, out / "plans")
+        products, model = _model_files(result, out)
+        view3d = mission_view3d(result, scene, None if model is None else model.xyz)
+        del model  # the view keeps a sample; the whole model is not held through the evaluations
+        evaluations = [(now if k in mine else during).result(k, *pairs[k]) for k in range(len(pairs))]
     recon_time = sum(s.t1 - s.t0 for s in result.segments if s.kind == "recon")
     rate = result.spec.rate_hz / result.config.frame_stride
-    truth_all = scene.truth_points(TRUTH_SPACING)
-    buildings, crops = _building_rows(result, scene, recon_time / max(1, len(result.results)), rate, truth_all)
-    products, model = _model_files(result, out)
-    view3d = mission_view3d(result, scene, None if model is None else model.xyz)
-    del model  # the view keeps a sample; the whole model is not held through the meshes
-    mesh = mesh_row(result, buildings, out, _as_model(scene, truth_all))
+    buildings = _building_rows(result, recon_time / max(1, len(result.results)), rate, evaluations)
+    crops = {r.name: ev["crop"] for r, ev in zip(result.results, evaluations)}
+    mesh = {"folder": MESH_DIR, "buildings": [ev["mesh"] for ev in evaluations]}
     products["meshes"] = mesh["folder"]
-    cityjson = lod2_row(result, scene, buildings, out, model_points)
+    cityjson = lod2_file([ev["lod2"] for ev in evaluations], out, result.frame)
     products["cityjson"] = cityjson["file"]
     report = {
         "scene": scene.name,

@@ -26,24 +26,32 @@ ROOF_SPACING = 0.25  # m between the roof samples that are measured
 def lod2_row(result, scene, rows: list[dict], out: Path, points_of) -> dict:
     """Write out/buildings.city.json; the `cityjson` row. `rows`: the report's building rows
     (their truth and alignment); `points_of(summary)`: a session's model points (N,3) or None."""
+    parts = [lod2_building(found, row, points_of(r.summary), scene, result.config.recon)
+             for r, found, row in zip(result.results, result.buildings, rows)]
+    return lod2_file(parts, out, result.frame)
+
+
+def lod2_building(found, row: dict, pts, scene, recon: bool) -> tuple[list, dict]:
+    """One building's fitted LOD2 parts (none when its roof cannot be held yet) and its row entry;
+    `pts`: its collection flights' model points (N,3) or None; `recon`: found by recon (else given)."""
     from aerotraj.errors import InputError
-    from aerotraj.model.cityjson import write_cityjson
     from aerotraj.model.lod2 import lod2_models
     from aerotraj.model.lod2_fit import refine_parts
 
-    models, out_rows = [], []
-    for r, found, row in zip(result.results, result.buildings, rows):
-        pts = points_of(r.summary)
-        try:
-            first = lod2_models(found, {"source": "recon" if result.config.recon else "given"})
-        except InputError as exc:  # a roof the LOD2 solid cannot hold yet (a pitched roof around a courtyard)
-            out_rows.append({"name": found.name, "truth": row.get("truth"), "skipped": str(exc)})
-            continue
-        fitted = refine_parts(first, pts)
-        models += fitted
-        out_rows.append({"name": found.name, "truth": row.get("truth"), **parts_distances(fitted, first, pts, scene, row)})
-    path = write_cityjson(Path(out) / "buildings.city.json", models, result.frame)
-    return {"file": path.name, "goal_roof_rms_m": GOAL_ROOF_RMS_M, "buildings": out_rows}
+    try:
+        first = lod2_models(found, {"source": "recon" if recon else "given"})
+    except InputError as exc:  # a roof the LOD2 solid cannot hold yet (a pitched roof around a courtyard)
+        return [], {"name": found.name, "truth": row.get("truth"), "skipped": str(exc)}
+    fitted = refine_parts(first, pts)
+    return fitted, {"name": found.name, "truth": row.get("truth"), **parts_distances(fitted, first, pts, scene, row)}
+
+
+def lod2_file(parts: list[tuple[list, dict]], out: Path, frame) -> dict:
+    """Write out/buildings.city.json from the buildings' `lod2_building` results; the `cityjson` row."""
+    from aerotraj.model.cityjson import write_cityjson
+
+    path = write_cityjson(Path(out) / "buildings.city.json", [m for models, _ in parts for m in models], frame)
+    return {"file": path.name, "goal_roof_rms_m": GOAL_ROOF_RMS_M, "buildings": [entry for _, entry in parts]}
 
 
 def parts_distances(models: list, firsts: list, pts, scene, row: dict) -> dict:

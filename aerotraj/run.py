@@ -15,7 +15,8 @@ def run_demo(scene, config: MissionConfig, out: Path, progress=None, known_build
     """Run a mission on `scene` and write everything into `out`; returns the report.
     `known_buildings`: what the mission plans on when recon is off."""
     from aerotraj.mission import Mission
-    from aerotraj.report import write_products
+    from aerotraj.report import TRUTH_SPACING, write_products
+    from aerotraj.report_eval import EVAL_NICE, BuildingEvaluator
 
     out = Path(out)
     work = out / ".work"
@@ -26,8 +27,10 @@ def run_demo(scene, config: MissionConfig, out: Path, progress=None, known_build
     t0 = time.time()
     work.mkdir(parents=True)
     config.save(work / "config.json")
-    result = Mission(scene, config, work, progress, known_buildings=known_buildings).run()
-    report = write_products(result, scene, work, time.time() - t0)
+    # Each building is evaluated from its session's files while the drone flies on.
+    with BuildingEvaluator(scene, config, work, TRUTH_SPACING, workers=1, nice=EVAL_NICE) as during:
+        result = Mission(scene, config, work, progress, known_buildings=known_buildings, on_building=during.submit).run()
+        report = write_products(result, scene, work, time.time() - t0, during)
     for p in sorted(work.iterdir()):
         if p.name in ("cloud", "report.json"):
             continue

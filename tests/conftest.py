@@ -95,6 +95,9 @@ class TruthGuard:
     def __init__(self, scene):
         object.__setattr__(self, "_scene", scene)
 
+    def __reduce__(self):  # guarded in the report's evaluation workers too (aerotraj.report_eval)
+        return TruthGuard, (self._scene,)
+
     def __getattr__(self, name):
         import sys
 
