@@ -161,10 +161,9 @@ def _wait(predicate, timeout: float, what: str):
 
 @pytest.mark.slow
 def test_interrupted_sweep_keeps_finished_cells_and_the_rerun_completes_only_the_rest(tmp_path):
-    # 20 m passes (70-100 frames a cell): the first cell also pays the worker's numba compilation,
-    # and once the odometry got faster, 2 m and 6 m cells after it finished within the poll and
-    # the interrupt's delivery, so nothing was left to stop.
-    args = ["sweep", "--speeds", "3,2.5,2", "--distances", "20", "--orientations", "0", "--pass-length", "20", "--workers", "1", "--out", str(tmp_path)]
+    # 6 m passes (60-70 frames a cell with the lead-in): the sweep acts on Ctrl-C within its 0.5 s
+    # waits, a small part of a cell's flight.
+    args = ["sweep", "--speeds", "3,2.5,2", "--distances", "20", "--orientations", "0", "--pass-length", "6", "--workers", "1", "--out", str(tmp_path)]
     proc = subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     try:
         _wait(lambda: len(list((tmp_path / "cells").glob("*.json"))) >= 1 if (tmp_path / "cells").exists() else False, 600, "the first cell")
@@ -174,7 +173,7 @@ def test_interrupted_sweep_keeps_finished_cells_and_the_rerun_completes_only_the
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    cells = grid("ouster-os1-64", [3.0, 2.5, 2.0], [20.0], [0.0], pass_length=20.0)
+    cells = grid("ouster-os1-64", [3.0, 2.5, 2.0], [20.0], [0.0], pass_length=6.0)
     done = load_done(tmp_path, cells)
     assert 1 <= len(done) < 3, "interrupt came after the first cell and before the last"
     assert not list((tmp_path / "cells").glob(".*.tmp")), "no partial files left"
@@ -229,10 +228,14 @@ def test_buildings_reconstructed_in_parallel_on_ray_under_load_match_the_sequent
     from aerotraj.world.presets import rect
     from aerotraj.world.scene import make_scene
 
-    scene = make_scene([Building("west", rect(16, 16, -60, 0), 8.0), Building("east", rect(18, 14, 60, 0), 7.0, "hipped", 4.0)], "two-houses")
+    scene = make_scene([Building("west", rect(16, 16, -30, 0), 8.0), Building("east", rect(18, 14, 30, 0), 7.0, "hipped", 4.0)], "two-houses")
+    # Each building's odometry drifts from 20 s (injected): its one recalibration (a command the
+    # cloud sends while the drone flies) must come at the same frame however loaded the machine is.
+    drift = {"inject_drift": {"start_t": 20.0, "velocity": [1.5, 0.0, 0.0], "sessions": [0]}}
     runs = {}
     for w in (1, 2):
-        m = Mission(scene, MissionConfig(frame_stride=16, recon=False, workers=w), tmp_path / f"w{w}", known_buildings=scene.buildings)
+        config = MissionConfig(frame_stride=24, recon=False, workers=w, max_recalibrations=1, cloud=drift)
+        m = Mission(scene, config, tmp_path / f"w{w}", known_buildings=scene.buildings)
         # The parallel run also shares the machine with a CPU hog (issue 24: results must not
         # depend on the machine's load): the models must still be the same, point for point.
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if w == 2 else None
@@ -256,6 +259,7 @@ def test_buildings_reconstructed_in_parallel_on_ray_under_load_match_the_sequent
         assert [p.length for p in a.plans] == [p.length for p in b.plans]
     # One drone: the second building is flown after the first on the mission clock.
     assert [(s.building, s.kind, s.t0, s.t1) for s in seq.segments] == [(s.building, s.kind, s.t0, s.t1) for s in par.segments]
+    assert sorted((s.building, s.kind) for s in par.segments if s.kind == "recalibration") == [("east", "recalibration"), ("west", "recalibration")]
     west = [s for s in par.segments if s.building == "west"]
     east = [s for s in par.segments if s.building == "east"]
     assert min(s.t0 for s in east) >= max(s.t1 for s in west)
