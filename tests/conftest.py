@@ -5,6 +5,7 @@ What a bench also uses stays in aerotraj.eval and is imported from there; what o
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +37,19 @@ def _import_cjio_keeping_json_intact() -> None:
 
 
 _import_cjio_keeping_json_intact()
+
+
+# The files that take minutes, longest first. `bin/test` hands whole files to its workers in
+# collection order (--dist loadfile --no-loadscope-reorder): these start first, and the many
+# short files (most tests first, as xdist's own order) fill in, so no long file is left to run
+# alone at the end while the other worker idles.
+LONG_FILES = ("test_mission.py", "test_sweep.py", "test_parallel_mission.py", "test_recon.py", "test_experiments.py", "test_cloud.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    tests_in = Counter(item.path.name for item in items)
+    items.sort(key=lambda item: (rank.get(item.path.name, len(rank)), -tests_in[item.path.name]))  # stable: files stay whole
 
 
 @dataclass
