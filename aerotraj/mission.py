@@ -60,8 +60,8 @@ class Mission:
                  on_flight: Callable | None = None, known_buildings=None, on_building: Callable | None = None):
         """`scene`: the simulated world (only the simulator reads its truth); `known_buildings`: the
         footprints to plan on when `config.recon` is off (a user's own, or the evaluator's choice);
-        `on_building(index, BuildingResult, building)`: each building as its session ends (with
-        `workers` 1), the building as it was planned on."""
+        `on_building(index, BuildingResult, building)`: each building as its session ends while
+        another building's flight follows (with `workers` 1), the building as it was planned on."""
         from aerotraj.errors import require
         from aerotraj.lidar import preset
 
@@ -73,6 +73,7 @@ class Mission:
         self.progress = progress or _no_progress
         self.on_flight = on_flight
         self.on_building = on_building
+        self._last_index = -1  # the last building's index, once run() knows the buildings
 
     def session_settings(self) -> dict:
         """What the drone's hello asks of each cloud session (aerotraj.cloud.frameloop.PipelineConfig)."""
@@ -155,7 +156,7 @@ class Mission:
         segs = [s for s in drone.segments if s.building == building.name]
         result = BuildingResult(building.name, tuple(plans), summary, tuple(recalibrations), drone.clock - start_clock,
                                 sum(s.frames for s in segs), sum(s.bytes for s in segs))
-        if self.on_building is not None:
+        if self.on_building is not None and index < self._last_index:
             self.on_building(index, result, building)
         return result
 
@@ -179,6 +180,7 @@ class Mission:
                 buildings, recon_plan, recon_summary = self.recon(endpoint, drone)
             else:
                 buildings = self.known_buildings
+            self._last_index = len(buildings) - 1
             quiet, alone = self, drone
             if self.config.workers > 1:  # the driver's progress bar stays here
                 quiet, alone = copy.copy(self), copy.copy(drone)

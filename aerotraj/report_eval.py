@@ -4,8 +4,10 @@ its LOD2 parts.
 
 A building's evaluation reads only its own cloud session's files, so it can start as soon as that
 session has ended, while the drone flies on: `BuildingEvaluator(nice=EVAL_NICE)` takes the
-buildings as the mission ends them (`submit`), one at a time, behind the flight's processes (the
-cloud's refinement worker is at nice 10), on the CPU they leave. Once the mission has ended, the
+buildings as the mission ends them (`submit`; not the last one, which no flight follows), one at a
+time, behind the flight's processes (the cloud's refinement worker is at nice 10), on the CPU they
+leave; a worker cannot raise its priority again, so a building it has started stays at nice 19
+to its end. Once the mission has ended, the
 report hands what that one has not started to an evaluator at the normal priority (`claim`), whose
 workers run them side by side with each other and with the merged model's files. Each figure
 comes from the same functions as in the report's own process and none reads a clock: the report is
