@@ -40,16 +40,18 @@ def test_demo_on_one_building_writes_every_product(demo_run):
     assert saved["total"] == report["total"]
     b = saved["buildings"][0]
     assert b["truth"] == "pyramidal"
-    # Recon found it; the re-planned flight covered what the drifted one lost (completeness). The
-    # frames between the fault (40 s) and the onset the detector finds (Algorithm 1 sees metres, not
-    # decimetres) stay in the model: the shape's accuracy carries them (about 1 m here, 0.03 m on a
-    # clean flight), which is what a SLAM-side trigger (issue 19) is for.
+    # Recon found it; the re-planned flight covered what the drifted one lost (completeness). Frames
+    # between the fault (40 s) and the onset the detector finds stay in the model: the bound on the
+    # shape's accuracy allows for a late onset (Algorithm 1 sees metres, not decimetres; 0.03 m when
+    # the onset is on time).
     assert saved["recon"]["buildings"] == 1 and b["shape_completeness_m"] < 0.06 and b["shape_accuracy_m"] < 2.0
     assert b["accuracy_m"] < 2.5 and b["completeness_m"] < 2.0 and b["alignment"]["rotation_deg"] < 4.5
     # The injected drift was caught, the drone flew back and then the cells it had not covered.
     drift = [e for e in b["slam_events"] if e["event"] == "excessive_drift"]
     assert b["recalibrations"] == 1 and len(drift) == 1 and drift[0]["session"] == 0 and drift[0]["frames_dropped"] > 0
-    assert 40.0 <= drift[0]["onset_t"] - saved["recon"]["flight_time_s"] < 90.0
+    # The onset is the start of the first failing segment (20 m of path) or rate window (5 s), so it
+    # may come up to a segment before the fault; never at take-off, never long after.
+    assert 20.0 <= drift[0]["onset_t"] - saved["recon"]["flight_time_s"] < 90.0
     kinds = sorted(p.stem.split("-", 3)[3] for p in (out / "plans").glob("building-0-*.plan"))
     assert kinds == ["collection", "recalibration", "return"], kinds
     event = b["recalibration_events"][0]
