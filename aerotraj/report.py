@@ -256,6 +256,8 @@ def write_products(result, scene, out: Path, wall_s: float, during=None) -> dict
 
     out = Path(out)
     pairs = list(zip(result.results, result.buildings))
+    if during is not None:
+        during.renice(0)  # no flight to make way for now
     with BuildingEvaluator(scene, result.config, out, TRUTH_SPACING) as now:
         mine = [k for k in range(len(pairs)) if during is None or during.claim(k)]
         for k in mine:
