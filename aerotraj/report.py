@@ -20,12 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from aerotraj.report_lag import lag_png, lag_rows
+from aerotraj.report_eval import TRUTH_SPACING, truth_match
 from aerotraj.report_mesh import MESH_DIR
 
-ALIGN_MARGIN = 8.0  # m around the footprint: the model points the rigid fit may use (a turned model lies metres off)
 PAPER = {"accuracy_m": "0.08-0.16", "completeness_m": "0.05-0.09", "uplink_mbps_high": 1.27,
          "latency_ms": {"end_to_end": {"mean": 234.0, "p99": 552.1}}}  # the paper's figures, beside ours
-TRUTH_SPACING = 0.05  # m between ground-truth samples: nearest-sample distances on a grid of spacing s add s/sqrt(6) RMS, so it must be fine
 
 
 def _png(fig) -> str:
@@ -35,71 +34,6 @@ def _png(fig) -> str:
 
     plt.close(fig)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
-
-
-def truth_match(scene, building) -> str | None:
-    """The name of the true building whose footprint overlaps the found one most (evaluation only)."""
-    best, name = 0.0, None
-    for b in scene.buildings:
-        a = b.polygon.intersection(building.polygon).area
-        if a > best:
-            best, name = a, b.name
-    return name
-
-
-def model_points(summary: dict) -> np.ndarray | None:
-    """The model's points (N, 3) a cloud session's summary names, None when it made none."""
-    return np.load(summary["model_xyz"]) if summary.get("points") else None
-
-
-def crop_to_building(scene, truth_name: str | None, model: np.ndarray | None, truth_all: np.ndarray, align: bool = False):
-    """(true building, model points, truth points) inside that building's region, or None.
-    `align`: the model first laid onto the truth by a rigid fit (the shape metric); the transform
-    is returned as a 4th item."""
-    from aerotraj.model.metrics import building_region, on_buildings, rigid_alignment
-
-    truth_b = next((b for b in scene.buildings if b.name == truth_name), None)
-    if truth_b is None or model is None or not len(model):
-        return None
-    # The same region for both: a truth cropped lower than the model counted the roof's parapets
-    # and clutter against it, and wall feet the model leaves out (near the ground) against it too.
-    truth = truth_all[building_region(truth_all, [truth_b])]
-    T = np.eye(4)
-    if align:
-        near = model[building_region(model, [truth_b], margin=ALIGN_MARGIN)]
-        if len(near) and len(truth):
-            T = rigid_alignment(near, truth)
-            model = model @ T[:3, :3].T + T[:3, 3]
-    model = model[building_region(model, [truth_b])]
-    if len(model):
-        model = model[on_buildings(model, scene.mesh())]
-    return (truth_b, model, truth, T) if align else (truth_b, model, truth)
-
-
-def shape_quality(scene, truth_name: str | None, model: np.ndarray | None, truth_all: np.ndarray) -> dict:
-    """Accuracy and completeness after the rigid fit of the model onto the truth, and the fit."""
-    from scipy.spatial.transform import Rotation
-
-    crop = crop_to_building(scene, truth_name, model, truth_all, align=True)
-    if crop is None:
-        return {"shape_accuracy_m": None, "shape_completeness_m": None}
-    q, T = quality(crop[:3]), crop[3]
-    return {"shape_accuracy_m": q["accuracy_m"], "shape_completeness_m": q["completeness_m"],
-            "alignment": {"rotation_deg": round(float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec()))), 3),
-                          "translation_m": round(float(np.linalg.norm(T[:3, 3])), 3), "matrix": np.round(T, 6).tolist()}}
-
-
-def quality(crop) -> dict:
-    """Accuracy and completeness (paper, section 2.1) of a `crop_to_building` result."""
-    from aerotraj.model.metrics import evaluate
-
-    if crop is None or len(crop[1]) == 0 or len(crop[2]) == 0:
-        return {"accuracy_m": None, "completeness_m": None}
-    _, model, truth = crop
-    q = evaluate(model, truth)
-    return {"accuracy_m": round(q.accuracy.rmse, 4), "completeness_m": round(q.completeness.rmse, 4),
-            "model_points": int(len(model)), "truth_points": int(len(truth)),
-            "accuracy": q.accuracy.to_dict(), "completeness": q.completeness.to_dict()}
 
 
 def _boundaries(result, scene) -> dict:
@@ -180,15 +114,6 @@ def _building_rows(result, recon_share: float, rate: float, evaluations: list[di
                      "latency_ms": _latency([r]), "planned_length_m": round(r.plans[0].length, 1),
                      "slam_events": r.summary.get("events", [])})
     return rows
-
-
-def as_model(scene, truth_all: np.ndarray):
-    """measure(truth name, points): the point model's figures for other points (a mesh's samples)."""
-    def measure(truth: str | None, points: np.ndarray) -> dict:
-        shape = shape_quality(scene, truth, points, truth_all)
-        return {**quality(crop_to_building(scene, truth, points, truth_all)),
-                **{k: shape[k] for k in ("shape_accuracy_m", "shape_completeness_m")}}
-    return measure
 
 
 def _model_files(result, out: Path) -> tuple[dict, object]:

@@ -23,6 +23,10 @@ from concurrent.futures import Future
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
+
+ALIGN_MARGIN = 8.0  # m around the footprint: the model points the rigid fit may use (a turned model lies metres off)
+TRUTH_SPACING = 0.05  # m between ground-truth samples: nearest-sample distances on a grid of spacing s add s/sqrt(6) RMS, so it must be fine
 EVAL_NICE = 19  # during the mission: below the refinement worker's nice 10, the evaluation takes what the flight leaves
 WORKERS = 2  # the buildings evaluated at once after the mission
 
@@ -42,22 +46,21 @@ def _work(conn, scene, spacing: float, nice: int, args: tuple) -> None:
 
 
 def evaluate_building(result, found, config, frame, out: Path) -> dict:
-    """One building's figures: the `truth` it matches, `quality` and `shape` (report.quality / shape_quality), `crop` (for
+    """One building's figures: the `truth` it matches, `quality` and `shape` (quality / shape_quality), `crop` (for
     the report's pictures), its `mesh` entry (mesh files written into out/meshes) and `lod2`
     (report_lod2.lod2_building). `result`: its BuildingResult; `found`: the building it was planned on."""
-    from aerotraj import report
     from aerotraj.report_lod2 import lod2_building
     from aerotraj.report_mesh import mesh_row
 
     scene, truth_all = _state["scene"], _state["truth"]
-    truth = report.truth_match(scene, found)
-    model = report.model_points(result.summary)
-    crop = report.crop_to_building(scene, truth, model, truth_all)
-    quality, shape = report.quality(crop), report.shape_quality(scene, truth, model, truth_all)
-    row = {"truth": truth, **quality, **shape}
+    truth = truth_match(scene, found)
+    model = model_points(result.summary)
+    crop = crop_to_building(scene, truth, model, truth_all)
+    figures, shape = quality(crop), shape_quality(scene, truth, model, truth_all)
+    row = {"truth": truth, **figures, **shape}
     one = SimpleNamespace(results=[result], buildings=[found], config=config, frame=frame)
-    mesh = mesh_row(one, [row], out, report.as_model(scene, truth_all))["buildings"][0]
-    return {"truth": truth, "quality": quality, "shape": shape, "crop": crop, "mesh": mesh, "lod2": lod2_building(found, row, model, scene, config.recon)}
+    mesh = mesh_row(one, [row], out, as_model(scene, truth_all))["buildings"][0]
+    return {"truth": truth, "quality": figures, "shape": shape, "crop": crop, "mesh": mesh, "lod2": lod2_building(found, row, model, scene, config.recon)}
 
 
 class BuildingEvaluator:
@@ -137,6 +140,80 @@ class BuildingEvaluator:
         for p in processes:
             p.terminate()
             p.join()
+
+
+def truth_match(scene, building) -> str | None:
+    """The name of the true building whose footprint overlaps the found one most (evaluation only)."""
+    best, name = 0.0, None
+    for b in scene.buildings:
+        a = b.polygon.intersection(building.polygon).area
+        if a > best:
+            best, name = a, b.name
+    return name
+
+
+def model_points(summary: dict) -> np.ndarray | None:
+    """The model's points (N, 3) a cloud session's summary names, None when it made none."""
+    return np.load(summary["model_xyz"]) if summary.get("points") else None
+
+
+def crop_to_building(scene, truth_name: str | None, model: np.ndarray | None, truth_all: np.ndarray, align: bool = False):
+    """(true building, model points, truth points) inside that building's region, or None.
+    `align`: the model first laid onto the truth by a rigid fit (the shape metric); the transform
+    is returned as a 4th item."""
+    from aerotraj.model.metrics import building_region, on_buildings, rigid_alignment
+
+    truth_b = next((b for b in scene.buildings if b.name == truth_name), None)
+    if truth_b is None or model is None or not len(model):
+        return None
+    # The same region for both: a truth cropped lower than the model counted the roof's parapets
+    # and clutter against it, and wall feet the model leaves out (near the ground) against it too.
+    truth = truth_all[building_region(truth_all, [truth_b])]
+    T = np.eye(4)
+    if align:
+        near = model[building_region(model, [truth_b], margin=ALIGN_MARGIN)]
+        if len(near) and len(truth):
+            T = rigid_alignment(near, truth)
+            model = model @ T[:3, :3].T + T[:3, 3]
+    model = model[building_region(model, [truth_b])]
+    if len(model):
+        model = model[on_buildings(model, scene.mesh())]
+    return (truth_b, model, truth, T) if align else (truth_b, model, truth)
+
+
+def shape_quality(scene, truth_name: str | None, model: np.ndarray | None, truth_all: np.ndarray) -> dict:
+    """Accuracy and completeness after the rigid fit of the model onto the truth, and the fit."""
+    from scipy.spatial.transform import Rotation
+
+    crop = crop_to_building(scene, truth_name, model, truth_all, align=True)
+    if crop is None:
+        return {"shape_accuracy_m": None, "shape_completeness_m": None}
+    q, T = quality(crop[:3]), crop[3]
+    return {"shape_accuracy_m": q["accuracy_m"], "shape_completeness_m": q["completeness_m"],
+            "alignment": {"rotation_deg": round(float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec()))), 3),
+                          "translation_m": round(float(np.linalg.norm(T[:3, 3])), 3), "matrix": np.round(T, 6).tolist()}}
+
+
+def quality(crop) -> dict:
+    """Accuracy and completeness (paper, section 2.1) of a `crop_to_building` result."""
+    from aerotraj.model.metrics import evaluate
+
+    if crop is None or len(crop[1]) == 0 or len(crop[2]) == 0:
+        return {"accuracy_m": None, "completeness_m": None}
+    _, model, truth = crop
+    q = evaluate(model, truth)
+    return {"accuracy_m": round(q.accuracy.rmse, 4), "completeness_m": round(q.completeness.rmse, 4),
+            "model_points": int(len(model)), "truth_points": int(len(truth)),
+            "accuracy": q.accuracy.to_dict(), "completeness": q.completeness.to_dict()}
+
+
+def as_model(scene, truth_all: np.ndarray):
+    """measure(truth name, points): the point model's figures for other points (a mesh's samples)."""
+    def measure(truth: str | None, points: np.ndarray) -> dict:
+        shape = shape_quality(scene, truth, points, truth_all)
+        return {**quality(crop_to_building(scene, truth, points, truth_all)),
+                **{k: shape[k] for k in ("shape_accuracy_m", "shape_completeness_m")}}
+    return measure
 
 
 def _receive(process, conn, future: Future) -> None:

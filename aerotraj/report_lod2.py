@@ -8,7 +8,7 @@ parts leave exposed (its points within 0.5 m of a part's footprint, from 0.5 m a
 counted for the part whose surface is nearest: roof clutter and facade details, which LOD2 leaves
 out, count), each part's also before the fit, and, as the evaluator, the RMS distance of the LOD2
 roofs (0.25 m samples) to the true roof surfaces, as placed (georeferenced) and after the rigid fit
-that lays the model onto the truth (the shape: report.shape_quality's alignment), beside the same
+that lays the model onto the truth (the shape: report_eval.shape_quality's alignment), beside the same
 for the recon's roofs before the fit.
 """
 

@@ -15,8 +15,8 @@ def run_demo(scene, config: MissionConfig, out: Path, progress=None, known_build
     """Run a mission on `scene` and write everything into `out`; returns the report.
     `known_buildings`: what the mission plans on when recon is off."""
     from aerotraj.mission import Mission
-    from aerotraj.report import TRUTH_SPACING, write_products
-    from aerotraj.report_eval import EVAL_NICE, BuildingEvaluator
+    from aerotraj.report import write_products
+    from aerotraj.report_eval import EVAL_NICE, TRUTH_SPACING, BuildingEvaluator
 
     out = Path(out)
     work = out / ".work"

@@ -227,7 +227,7 @@ def test_the_report_row_fits_the_collected_model_and_scores_it_against_the_truth
     (a georeferencing error) and whose rigid fit onto the truth says so."""
     from types import SimpleNamespace
 
-    from aerotraj.report import model_points
+    from aerotraj.report_eval import model_points
     from aerotraj.report_lod2 import lod2_row, lod2_table
 
     pts = _scan(GABLED, np.random.default_rng(5)) + [0.0, 0.5, 0.0]
@@ -272,7 +272,7 @@ def test_a_building_of_parts_is_fitted_part_by_part(tmp_path):
     cityjson row's distance per part drops, and the file holds the building with its fitted parts."""
     from types import SimpleNamespace
 
-    from aerotraj.report import model_points
+    from aerotraj.report_eval import model_points
     from aerotraj.report_lod2 import lod2_row, lod2_table
 
     truth = PartedBuilding("stack", (Building("podium", rect(20, 14), 6.0), Building("tower", rect(8, 8, 4, 1), 10.0, base=6.0)))

@@ -76,7 +76,7 @@ def seen_truth(truth: np.ndarray, frames, max_range: float, radius: float = SEEN
 
 
 def _evaluate_part(crop, frames, max_range: float) -> dict:
-    from aerotraj.report import quality
+    from aerotraj.report_eval import quality
 
     if crop is None:
         return quality(None)
@@ -89,7 +89,7 @@ def run_mission(case: Case, work: Path, progress) -> dict:
     figures, or for a scene of several {"buildings": {name: its figures}} with the mission's flight time."""
     from aerotraj.errors import require
     from aerotraj.mission import Mission, MissionConfig
-    from aerotraj.report import TRUTH_SPACING
+    from aerotraj.report_eval import TRUTH_SPACING
     from aerotraj.sim.conditions import sim_config
     from aerotraj.sim.flight import fly
 
@@ -116,7 +116,7 @@ def run_mission(case: Case, work: Path, progress) -> dict:
 def _building_figures(case: Case, config, scene, mission, i: int, flights, truth_all) -> dict:
     """Building `i` of the mission judged on its own truth, and its first collection flight's SLAM error."""
     from aerotraj.cloud.pipeline import PipelineConfig
-    from aerotraj.report import crop_to_building, model_points, quality, shape_quality, truth_match
+    from aerotraj.report_eval import crop_to_building, model_points, quality, shape_quality, truth_match
 
     r = mission.results[i]
     flight = next(f for plan, f in flights if plan is r.plans[0])  # its first collection flight
@@ -198,7 +198,7 @@ def run_replay(case: Case, work: Path, progress) -> dict:
     from aerotraj.lidar import preset
     from aerotraj.mission import MissionConfig
     from aerotraj.plan.collection import PlannerConfig, run_collection
-    from aerotraj.report import TRUTH_SPACING, crop_to_building, quality, shape_quality
+    from aerotraj.report_eval import TRUTH_SPACING, crop_to_building, quality, shape_quality
     from aerotraj.sim.conditions import sim_config
     from aerotraj.sim.flight import fly
     from aerotraj.slam.backends import positioning_names, register_positioning

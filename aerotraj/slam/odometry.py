@@ -8,10 +8,8 @@ the wall; unmodified KISS-ICP barely moves on such a flight. What this module ad
   map per session, so a tour that comes back registers to its own start. A frame enters the map
   every `keyframe_distance` / `keyframe_angle` (each insertion freezes its registration error into
   the map, so fewer insertions drift less), and when the map covers little of its view
-  (`keyframe_overlap`: on the climb from the pad the view opens up within a second, and the
-  registrations against the pad's scan alone were rejected until the next insertion, 2 m up).
-  Far returns (beyond `far_range`) are sparse and are downsampled more coarsely; they stay in
-  the map, because a wall's far view constrains more than it misplaces.
+  (`keyframe_overlap`: the climb from the pad opens the view within a second). Far returns (beyond
+  `far_range`) are downsampled more coarsely and kept (a far wall constrains more than it misplaces).
 * **Motion prior**: rotation from the frame's gyro samples (through the body <- sensor mount),
   velocity propagated with the gravity-compensated accelerometer; gyro and accelerometer biases
   and the velocity are corrected from each registration (alpha-beta-gamma filter terms). A frame
@@ -27,18 +25,15 @@ the wall; unmodified KISS-ICP barely moves on such a flight. What this module ad
   (sliding along a flat wall). Written here because small_gicp's Python API has no custom factors;
   it is an error-state filter update with the registration as the measurement.
 * **Sessions**: `start_session(pose)` drops the map and restarts from a known pose (the origin at
-  recalibration), and from the gyro bias measured standing on the pad when one is given
-  (`TakeOff.gyro_bias`: until the view opens up on the climb the registrations are rejected and
-  the attitude follows the gyro alone, so its horizontal bias would tilt the session's map);
-  `session_ids` says which pose is whose, `keyframes` are what aerotraj.slam.refine
-  builds its pose graph from, each handed to `on_keyframe` as it enters the map.
+  recalibration), with the gyro bias measured on the pad when given (`TakeOff.gyro_bias`: until the
+  climb's scans register, the attitude follows the gyro, whose horizontal bias would tilt the map);
+  `session_ids` says which pose is whose; `keyframes` (and `on_keyframe`) feed aerotraj.slam.refine.
 * **Bad input** never reaches the estimate: frames with a non-finite or non-increasing time are
   skipped (counted in `stats`), NaN/inf points dropped; too few points or a registration failing
-  its checks falls back to the prior. The inlier check is low because the view can open up faster
-  than the map grows.
+  its checks (the inlier check low: the view can open up faster than the map grows) falls back to the prior.
 
-Uses small_gicp (registration, voxelisation, covariances) and SciPy (rotations). The measurements
-behind each default: docs/measurements.md, "Odometry".
+Uses small_gicp (registration, voxelisation, covariances) and SciPy (rotations); why each default
+is what it is: docs/measurements.md, "Odometry".
 """
 
 from __future__ import annotations
@@ -163,8 +158,7 @@ class Odometry:
     # ---- sessions ----------------------------------------------------------------------------
     def start_session(self, pose: np.ndarray, velocity=None, gyro_bias=None) -> None:
         """Start a new map at a known world <- sensor `pose` (e.g. the origin at recalibration);
-        `gyro_bias` (body frame, rad/s; e.g. TakeOff.gyro_bias) replaces the bias estimate, which
-        otherwise carries over."""
+        `gyro_bias` (body frame, rad/s; TakeOff.gyro_bias) replaces the bias estimate, else kept."""
         pose = np.asarray(pose, dtype=float)
         if pose.shape != (4, 4) or not np.isfinite(pose).all():
             raise InputError("pose", f"array{pose.shape}", "a finite 4x4 world <- sensor matrix")
@@ -172,8 +166,7 @@ class Odometry:
             bias = np.asarray(gyro_bias, dtype=float)
             if bias.shape != (3,) or not np.isfinite(bias).all():
                 raise InputError("gyro_bias", bias.tolist() if bias.size <= 3 else f"array{bias.shape}", "3 finite rates (rad/s, body frame)")
-            bound = self.config.max_gyro_bias
-            if np.abs(bias).max() > bound:
+            if np.abs(bias).max() > (bound := self.config.max_gyro_bias):
                 log.warning("take-off gyro bias %s rad/s held within max_gyro_bias %g", bias.round(4).tolist(), bound)
             self._gyro_bias = np.clip(bias, -bound, bound)
         self._session += 1
