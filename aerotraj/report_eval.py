@@ -220,8 +220,9 @@ def _receive(process, conn, future: Future) -> None:
     """A worker's result (or its error, or its death) into its future."""
     try:
         status, payload = conn.recv()
-    except EOFError:
-        status, payload = "error", f"the evaluation worker exited with code {process.join() or process.exitcode}"
+    except EOFError:  # it died before sending
+        process.join()
+        status, payload = "error", f"the evaluation worker exited with code {process.exitcode}"
     finally:
         conn.close()
     if status == "ok":

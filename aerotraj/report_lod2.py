@@ -23,14 +23,6 @@ GOAL_ROOF_RMS_M = 0.15  # issue 22: LOD2 roofs within this of the true roof surf
 ROOF_SPACING = 0.25  # m between the roof samples that are measured
 
 
-def lod2_row(result, scene, rows: list[dict], out: Path, points_of) -> dict:
-    """Write out/buildings.city.json; the `cityjson` row. `rows`: the report's building rows
-    (their truth and alignment); `points_of(summary)`: a session's model points (N,3) or None."""
-    parts = [lod2_building(found, row, points_of(r.summary), scene, result.config.recon)
-             for r, found, row in zip(result.results, result.buildings, rows)]
-    return lod2_file(parts, out, result.frame)
-
-
 def lod2_building(found, row: dict, pts, scene, recon: bool) -> tuple[list, dict]:
     """One building's fitted LOD2 parts (none when its roof cannot be held yet) and its row entry;
     `pts`: its collection flights' model points (N,3) or None; `recon`: found by recon (else given)."""

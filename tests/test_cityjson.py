@@ -223,22 +223,18 @@ def test_trimmed_fit_ignores_outliers_and_finds_a_far_offset():
 
 
 def test_the_report_row_fits_the_collected_model_and_scores_it_against_the_truth(tmp_path):
-    """report_lod2.lod2_row on a mission of one building whose model sits 0.5 m north of the truth
-    (a georeferencing error) and whose rigid fit onto the truth says so."""
+    """report_lod2's row for one building whose model sits 0.5 m north of the truth (a
+    georeferencing error) and whose rigid fit onto the truth says so."""
     from types import SimpleNamespace
 
-    from aerotraj.report_eval import model_points
-    from aerotraj.report_lod2 import lod2_row, lod2_table
+    from aerotraj.report_lod2 import lod2_building, lod2_file, lod2_table
 
     pts = _scan(GABLED, np.random.default_rng(5)) + [0.0, 0.5, 0.0]
-    np.save(tmp_path / "model.npy", pts)
     found = replace(GABLED, name="recon-1", height=GABLED.height + 0.6, footprint=GABLED.footprint + [0.2, 0.2])
     T = np.eye(4)
     T[1, 3] = -0.5  # lays the model onto the truth
-    mission = SimpleNamespace(results=[SimpleNamespace(summary={"points": len(pts), "model_xyz": str(tmp_path / "model.npy")})],
-                              buildings=[found], frame=DEFAULT_ORIGIN, config=SimpleNamespace(recon=True))
-    rows = [{"truth": "gabled", "alignment": {"matrix": T.tolist()}}]
-    row = lod2_row(mission, SimpleNamespace(buildings=[GABLED]), rows, tmp_path, model_points)
+    row = {"truth": "gabled", "alignment": {"matrix": T.tolist()}}
+    row = lod2_file([lod2_building(found, row, pts, SimpleNamespace(buildings=[GABLED]), True)], tmp_path, DEFAULT_ORIGIN)
     (b,) = row["buildings"]
     assert row["file"] == "buildings.city.json" and set(_read(tmp_path / row["file"]).j["CityObjects"]) == {"recon-1"}
     # Across the ridge, 0.5 m moves the roof by 0.5 m * sin(slope) off the truth: that stays as placed.
@@ -272,16 +268,12 @@ def test_a_building_of_parts_is_fitted_part_by_part(tmp_path):
     cityjson row's distance per part drops, and the file holds the building with its fitted parts."""
     from types import SimpleNamespace
 
-    from aerotraj.report_eval import model_points
-    from aerotraj.report_lod2 import lod2_row, lod2_table
+    from aerotraj.report_lod2 import lod2_building, lod2_file, lod2_table
 
     truth = PartedBuilding("stack", (Building("podium", rect(20, 14), 6.0), Building("tower", rect(8, 8, 4, 1), 10.0, base=6.0)))
     pts = _scan(truth, np.random.default_rng(7), clutter=False)
-    np.save(tmp_path / "model.npy", pts)
     found = PartedBuilding("recon-1", (Building("podium", rect(20, 14), 5.7), Building("tower", rect(8, 8, 4, 1), 10.8, base=5.7)))
-    mission = SimpleNamespace(results=[SimpleNamespace(summary={"points": len(pts), "model_xyz": str(tmp_path / "model.npy")})],
-                              buildings=[found], frame=DEFAULT_ORIGIN, config=SimpleNamespace(recon=True))
-    row = lod2_row(mission, SimpleNamespace(buildings=[truth]), [{"truth": "stack"}], tmp_path, model_points)
+    row = lod2_file([lod2_building(found, {"truth": "stack"}, pts, SimpleNamespace(buildings=[truth]), True)], tmp_path, DEFAULT_ORIGIN)
     (b,) = row["buildings"]
     podium, tower = b["parts"]
     assert [podium["name"], tower["name"]] == ["recon-1/podium", "recon-1/tower"]

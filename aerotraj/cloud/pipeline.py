@@ -145,8 +145,9 @@ class ReconstructionPipeline:
 
 
 class ReconCloudPipeline:
-    """Recon session: frames placed by GPS (position) and the AHRS attitude, rooftops extracted
-    and voted per frame (aerotraj.recon); `finish` writes buildings.geojson."""
+    """Recon session: frames placed by the odometry from the take-off state (ReconConfig's default,
+    the only placement the cloud runs: no true pose reaches it), rooftops extracted and voted per
+    frame (aerotraj.recon); `finish` writes buildings.geojson."""
 
     def __init__(self, session_dir: Path, config: dict):
         from aerotraj.recon.pipeline import ReconPipeline
