@@ -1,6 +1,8 @@
 """The drift detector's thresholds from the GPS error model, checked on seeded synthetic flights
 (aerotraj.slam.drift_threshold; the flights: aerotraj.eval.bench_drift)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,7 @@ from aerotraj.errors import InputError
 from aerotraj.eval.bench_drift import Fault, OdometryError, OnlineRun, alarms, odometry_drift_pct, receiver_gps, statistics, synthetic_flight
 from aerotraj.sim.sensors import GpsConfig
 from aerotraj.slam.drift import DriftConfig, DriftDetector
-from aerotraj.slam.drift_threshold import GpsErrorModel, Schedule, calibrated_thresholds
+from aerotraj.slam.drift_threshold import GpsErrorModel, Schedule, calibrated_thresholds, flight_maxima
 
 SHORT = dict(flight_duration_s=300.0)  # a cheap Monte Carlo
 
@@ -33,6 +35,29 @@ def test_thresholds_follow_the_gps_error_model():
         calibrated_thresholds(GpsErrorModel(), Schedule(20.0, 1.0, 300.0, 10, 30, False), 1.5)
     with pytest.raises(ValueError):
         DriftConfig(false_alarm_rate=0.0)
+
+
+def test_thresholds_are_kept_on_disk_for_the_next_process(tmp_path, monkeypatch):
+    import aerotraj.slam.drift_threshold as dt
+
+    monkeypatch.setenv("AEROTRAJ_CACHE_DIR", str(tmp_path))
+    model, schedule = GpsErrorModel(bias=1.7), Schedule(20.0, 1.0, 120.0, 10, 30, False, 30.0)
+    drawn = []
+    monkeypatch.setattr(dt, "flight_maxima", lambda *a, **k: drawn.append(a) or flight_maxima(*a, **k))
+    dt.calibrated_thresholds.cache_clear()
+    first = dt.calibrated_thresholds(model, schedule, 0.02, flights=2000)
+    (entry,) = tmp_path.glob("drift-thresholds-*.json")
+    assert not list(tmp_path.glob(".*.tmp")) and len(drawn) == 1
+    dt.calibrated_thresholds.cache_clear()  # as a new process would start
+    assert dt.calibrated_thresholds(model, schedule, 0.02, flights=2000) == first and len(drawn) == 1
+    # A different model or seed is its own entry; a damaged entry is drawn again and replaced.
+    dt.calibrated_thresholds(model, schedule, 0.02, flights=2000, seed=1)
+    assert len(drawn) == 2 and len(list(tmp_path.glob("drift-thresholds-*.json"))) == 2
+    entry.write_text("{not json")
+    dt.calibrated_thresholds.cache_clear()
+    assert dt.calibrated_thresholds(model, schedule, 0.02, flights=2000) == first and len(drawn) == 3
+    assert json.loads(entry.read_text())["thresholds"] == list(first)
+    dt.calibrated_thresholds.cache_clear()
 
 
 def test_a_receiver_better_than_the_odometry_stops_the_thresholds_at_its_floor():

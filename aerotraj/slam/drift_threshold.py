@@ -36,7 +36,9 @@ segments, steadier RMSEs and a smaller M, so the fastest nominal speed is the co
 the trailing segment judged from half full and no verdict before `min_align_points` fixes, as the
 detector does. rho and kappa are the (1 - a/2) quantiles of M and R, so at most a share a =
 `false_alarm_rate` of clean flights of that length ever alarm (the union bound: half the budget
-each). They depend only on the model's parameters, are deterministic (fixed seed) and cached.
+each). They depend only on the model's parameters and are deterministic (fixed seed), so they
+are cached: in the process, and on disk (`cache_dir`), because one draw costs about 30 CPU seconds
+and every process that builds a DriftConfig (each cloud session, each CLI call) would pay it.
 
 Scaling: M and R are homogeneous in the error (doubling every sigma doubles both), so with the
 vertical left out the thresholds are proportional to the fixes' total horizontal 1-sigma, std_h
@@ -46,9 +48,13 @@ Written here: a few vectorised NumPy lines over cumulative sums; no library draw
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
-from dataclasses import dataclass
+import os
+from dataclasses import asdict, dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -181,12 +187,44 @@ def _rate_maxima(b: np.ndarray, white: float, first: int, window: int, lag: int)
     return np.sqrt(((now - then) ** 2).sum(axis=2).max(axis=1) + white)
 
 
+def cache_dir() -> Path:
+    """Where drawn thresholds are kept between processes: $AEROTRAJ_CACHE_DIR, else
+    $XDG_CACHE_HOME/aerotraj (~/.cache/aerotraj)."""
+    given = os.environ.get("AEROTRAJ_CACHE_DIR")
+    return Path(given) if given else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "aerotraj"
+
+
+def _cache_path(model: GpsErrorModel, schedule: Schedule, rate: float, flights: int, seed: int) -> Path:
+    """The file of one draw, named by everything it depends on: its inputs, this module's code and
+    the versions of the libraries that draw (NumPy's generator, SciPy's filter)."""
+    import scipy
+
+    source = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()
+    key = json.dumps([source, np.__version__, scipy.__version__, model.model_dump(), asdict(schedule), rate, flights, seed], sort_keys=True)
+    return cache_dir() / f"drift-thresholds-{hashlib.sha256(key.encode()).hexdigest()[:32]}.json"
+
+
 @lru_cache(maxsize=32)
 def calibrated_thresholds(model: GpsErrorModel, schedule: Schedule, false_alarm_rate: float, flights: int = 4000, seed: int = 0) -> tuple[float, float | None]:
     """(rho, kappa) in metres such that at most `false_alarm_rate` of clean flights under `model`
-    ever alarm, half the rate for each test; kappa None without the rate test."""
+    ever alarm, half the rate for each test; kappa None without the rate test. Read from the disk
+    cache when an identical draw is there; an unreadable entry is drawn again and replaced."""
     require(0 < false_alarm_rate < 1, "false_alarm_rate", false_alarm_rate, "must be between 0 and 1")
     rate = false_alarm_rate / 2 if schedule.rate_lag_s > 0 else false_alarm_rate
     require(flights * rate >= 20, "flights", flights, f"too few to estimate the {rate:g} tail (need 20 / rate)")
+    path = _cache_path(model, schedule, rate, flights, seed)
+    try:
+        rho, kappa = json.loads(path.read_text())["thresholds"]
+        return float(rho), None if kappa is None else float(kappa)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
     M, R = flight_maxima(model, schedule, flights, seed)
-    return float(np.quantile(M, 1.0 - rate)), float(np.quantile(R, 1.0 - rate)) if schedule.rate_lag_s > 0 else None
+    thresholds = float(np.quantile(M, 1.0 - rate)), float(np.quantile(R, 1.0 - rate)) if schedule.rate_lag_s > 0 else None
+    try:  # written whole or not at all: another process may be reading or drawing the same entry
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"thresholds": thresholds}))
+        os.replace(tmp, path)
+    except OSError:
+        pass  # an unwritable cache only costs the draw next time
+    return thresholds
