@@ -8,6 +8,15 @@ import time
 import numpy as np
 import pytest
 
+HOG = """
+import time
+while True:
+    busy_until = time.monotonic() + 0.3
+    while time.monotonic() < busy_until:
+        pass
+    time.sleep(0.7)
+"""
+
 
 @pytest.mark.slow
 def test_buildings_reconstructed_in_parallel_on_ray_under_load_match_the_sequential_mission(tmp_path):
@@ -27,8 +36,10 @@ def test_buildings_reconstructed_in_parallel_on_ray_under_load_match_the_sequent
         config = MissionConfig(frame_stride=24, recon=False, workers=w, max_recalibrations=1, cloud=drift)
         m = Mission(scene, config, tmp_path / f"w{w}", known_buildings=scene.buildings)
         # The parallel run also shares the machine with a CPU hog (issue 24: results must not
-        # depend on the machine's load): the models must still be the same, point for point.
-        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if w == 2 else None
+        # depend on the machine's load): the models must still be the same, point for point. The
+        # hog takes a whole core in bursts (0.3 s of every 1 s), so the load changes under the run as
+        # on a shared machine, at a third of a steady hog's cost to the rest of the suite.
+        hog = subprocess.Popen([sys.executable, "-c", HOG]) if w == 2 else None
         try:
             t0 = time.perf_counter()
             result = m.run()
