@@ -334,6 +334,20 @@ def test_fly_replay_ros_bag(running, frames, tmp_path, name):
     assert done.returncode == 2 and done.stderr.startswith("error: replay =") and "Traceback" not in done.stderr
 
 
+def test_a_closed_client_leaves_the_service_at_once(running, frames):
+    """DroneClient.close() right after finish() ends the connection with the close handshake: the
+    service's handler returns now, not at its close or ping timeout (10-20 s) as when the close was
+    cancelled mid-way (it was, about every other time)."""
+    r = running()
+    token = r.add("d1")
+    for k in range(4):
+        _stream(DroneClient(r.url, "d1", token, f"s{k}").start(), frames[:1])
+        t0 = time.monotonic()
+        while r.service._server.all_connections and time.monotonic() - t0 < 3.0:
+            time.sleep(0.05)
+        assert not r.service._server.all_connections, f"session s{k}: the service still holds the connection 3 s after close()"
+
+
 def test_service_session_logs_to_rerun(running, frames, tmp_path):
     """A service whose sessions have a `rerun` setting writes one .rrd per session (read back)."""
     from rerun.chunk import RrdReader

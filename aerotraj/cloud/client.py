@@ -68,6 +68,7 @@ class DroneClient:
         self._done: asyncio.Future | None = None
         self._ended_seq: int | None = None
         self._closing = False
+        self._ws = None  # the open connection, for close()'s handshake
         self._fatal: str | None = None
         self.processed_seq = -1  # newest frame the cloud's pipeline has finished (or skipped)
         self.lag: protocol.Lag | None = None  # the service's latest report
@@ -126,11 +127,18 @@ class DroneClient:
         return self._fatal
 
     def close(self) -> None:
-        """Stop the connection thread: its tasks are cancelled and awaited, then the loop closed
-        (a loop stopped under running coroutines leaves them to the garbage collector)."""
+        """Stop the connection thread: the connection closed with the close handshake (cancelled
+        mid-way, it would leave the socket open, and the service would hold the session's handler
+        until its ping or close timeout), its tasks cancelled and awaited, then the loop closed (a
+        loop stopped under running coroutines leaves them to the garbage collector)."""
         self._closing = True
         if self._thread.is_alive():
             async def shutdown():
+                if self._ws is not None:
+                    try:
+                        await asyncio.wait_for(self._ws.close(), 2.0)
+                    except Exception:  # noqa: BLE001 - a dead link: the cancel below ends it
+                        pass
                 tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
                 for t in tasks:
                     t.cancel()
@@ -168,6 +176,7 @@ class DroneClient:
         while not self._closing:
             try:
                 async with connect(self.url, ssl=self.ssl, max_size=None, compression=None, open_timeout=10) as ws:
+                    self._ws = ws
                     await ws.send(protocol.pack({"type": "hello", "drone_id": self.drone_id, "token": self._token, "session": self.session,
                                               "kind": self.kind, "mission": self.mission}))
                     welcome = await self._welcome(ws)
