@@ -287,3 +287,16 @@ def test_bench_cli_passes_options_and_refuses_unknown_ones():
     assert res.exit_code == 2 and "seconds" in res.output and "[1, 900]" in res.output  # reached run(), which checked it
     res = CliRunner().invoke(app, ["bench", "service", "--stride", "1"])
     assert res.exit_code == 2 and "--stride" in res.output and "--drones" in res.output
+
+
+def test_bench_lag_timeline_says_when_the_service_fell_behind():
+    from aerotraj.eval.bench_cloud import _lag_told
+
+    t = np.arange(0.0, 30.0, 0.1)  # 30 s offered at 10 Hz; a stall from 12 to 14 s, caught up by 16 s
+    age = np.where((t >= 12) & (t < 16), np.minimum(t - 12, 16 - t) * 2, 0.05)
+    samples = np.column_stack([t, age, (age * 10).astype(int), np.zeros_like(t)])
+    told = _lag_told(samples, window_s=10.0)
+    assert told["max_age_s"] == pytest.approx(4.0, abs=0.2) and 13.8 <= told["max_age_at_s"] <= 14.2 and told["end_age_s"] == 0.05
+    rows = told["timeline"]["rows"]
+    assert [r[0] for r in rows] == [0.0, 10.0, 20.0] and rows[0][1] == rows[2][1] == 0.05 and rows[1][1] == told["max_age_s"]
+    assert rows[1][2] == told["max_frames"] == int(samples[:, 2].max()) > 30

@@ -41,6 +41,7 @@ DURATION_S = 30.0
 LOAD_DRONES = (1, 2, 4)
 SUSTAINED_BACKLOG_FRAMES = 10  # behind by more than 1 s of frames when the flight ends: not sustained
 MEMORY_EVERY_S = 0.2
+LAG_WINDOW_S = 10.0  # the lag timeline's window: a stall of a few seconds stands out in a 15-minute flight
 SERVICE_START_TIMEOUT_S = 120.0
 GOAL_SERVICE_MIB = 2048  # issue 24: 4 drones at 10 Hz in at most 2 GiB (the service's total PSS)
 PAPER_MS = {  # Table "fast 3D reconstruction over LTE": mean, p99
@@ -254,6 +255,18 @@ def _stream(client, frames, keep, svc, drone: str, start_at: float) -> tuple[lis
     return samples, last
 
 
+def _lag_told(t: np.ndarray, window_s: float = LAG_WINDOW_S) -> dict:
+    """What the service told the drone of its lag (`_stream`'s samples): the largest, mean and last
+    age, when the largest was, and per `window_s` of the flight its largest age and frames behind
+    (where in a long flight a stall came, to be looked for in the session's own times)."""
+    at = int(t[:, 1].argmax())
+    window = (t[:, 0] // window_s).astype(int)
+    timeline = [[round(float(w * window_s), 1), round(float(t[window == w, 1].max()), 2), int(t[window == w, 2].max())] for w in np.unique(window)]
+    return {"max_age_s": round(float(t[at, 1]), 2), "max_age_at_s": round(float(t[at, 0]), 1), "mean_age_s": round(float(t[:, 1].mean()), 2),
+            "end_age_s": round(float(t[-1, 1]), 2), "max_frames": int(t[:, 2].max()),
+            "timeline": {"window_s": window_s, "columns": ["from_s", "max_age_s", "max_frames"], "rows": timeline}}
+
+
 def _fly(svc, token: str, drone: str, frames, link, keep_up: bool, result: dict, barrier: threading.Barrier, phase_s: float) -> None:
     """One drone: once every drone is connected, stream `frames` at RATE_HZ (offset by `phase_s`:
     independent drones are not in step), then finish; fills `result`."""
@@ -277,8 +290,7 @@ def _fly(svc, token: str, drone: str, frames, link, keep_up: bool, result: dict,
         t = np.array(samples)
         result["backlog_at_end"] = int(t[-1, 3])
         result["backlog_growth_frames_per_s"] = float(np.polyfit(t[:, 0], t[:, 3], 1)[0]) if len(t) > 2 else 0.0
-        result["lag_told"] = {"max_age_s": round(float(t[:, 1].max()), 2), "mean_age_s": round(float(t[:, 1].mean()), 2),
-                              "end_age_s": round(float(t[-1, 1]), 2), "max_frames": int(t[:, 2].max())}
+        result["lag_told"] = _lag_told(t)
         summary = client.finish(last_seq, timeout=600)
         result["start_at"], result["done_at"] = start_at, time.time()
         result["drain_s"] = result["done_at"] - start_at - (len(frames) - 1) / RATE_HZ
