@@ -48,6 +48,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from aerotraj.errors import InputError, require
+from aerotraj.parallel import init_local_ray
 from aerotraj.eval.sweep_cell import (THREAD_VARS, DEFAULT_DISTANCES, DEFAULT_ORIENTATIONS, DEFAULT_SPEEDS, PAPER_CHOICE, SCENE,
                                       TABLE_KEYS, SweepCell, evaluate_cell)
 
@@ -117,7 +118,7 @@ def run_sweep(cells: list[SweepCell], out: Path, workers: int = 1, address: str 
             if address:
                 ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False)
             else:
-                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+                init_local_ray(workers, env)
         # Ctrl-C is taken by our handler and acted on between short waits: left to the default
         # handler, it reached the driver only after further cells had finished (under load, the
         # whole sweep), as if ignored.
