@@ -225,6 +225,32 @@ def test_online_result_does_not_depend_on_the_workers_speed(keyframes):
         assert max(backlog) > 2 if not limit else max(backlog) <= limit, backlog
 
 
+def test_online_worker_aligns_each_session_as_it_ends_as_the_end_would(keyframes):
+    """With an alignment config the worker aligns each session onto the earlier ones when it ends
+    (its drift onset's keyframes left out) and only the last one at `finish`: the same alignments,
+    bit for bit, as aerotraj.slam.session_align run on the refined poses at the end."""
+    from aerotraj.slam.session_align import SessionAlignConfig, align_sessions, undrifted
+
+    drifted = _drifted(keyframes)
+    third = len(drifted) // 3
+    sessions = {0: drifted[:third], 1: drifted[third:2 * third], 2: drifted[2 * third:]}
+    onsets = {1: sessions[1][len(sessions[1]) // 2].t}  # session 1 drifted from its middle on
+    refinement = OnlineRefinement(RefineConfig(max_backlog=0), SessionAlignConfig())
+    for s, ks in sessions.items():
+        refinement.end_session(s - 1, onsets.get(s - 1))
+        for k in ks:
+            refinement.add(s, k)
+    results = refinement.finish({2: None})
+    kept = {s: undrifted(sessions[s], results[s].poses, onsets.get(s)) for s in sessions}
+    assert len(kept[1][0]) < len(sessions[1])
+    expected = align_sessions({s: c for s, (c, _) in kept.items()}, {s: p for s, (_, p) in kept.items()}, SessionAlignConfig())
+    assert [a.session for a in refinement.alignments] == [1, 2]
+    for got, want in zip(refinement.alignments, expected):
+        assert got.summary() == want.summary()
+        np.testing.assert_array_equal(got.transform, want.transform)
+    assert refinement.align_seconds >= 0
+
+
 def test_online_worker_runs_at_the_callers_priority_once_the_last_frame_is_in(keyframes):
     """The worker starts `WORKER_NICE` below its caller's priority (the frames first); `finish` puts
     it back to the caller's, where the system allows it (root may raise a priority)."""
@@ -253,6 +279,46 @@ def test_online_worker_runs_at_the_callers_priority_once_the_last_frame_is_in(ke
         time.sleep(0.005)
     finishing.join()
     assert {min(mine + WORKER_NICE, 19), mine} <= seen, seen
+
+
+def test_a_frame_waiting_for_the_worker_lends_it_its_priority(keyframes):
+    """While a keyframe waits for the worker (more than `max_backlog` passes left), the worker runs
+    at the caller's priority, so that a busy process beside them cannot hold both back; then back
+    at `WORKER_NICE` below it."""
+    import os
+    import sys
+    import threading
+    import time
+
+    from aerotraj.slam.refine_online import WORKER_NICE
+
+    if os.geteuid() != 0:
+        pytest.skip("only root (or a nice limit that allows it) may raise a process's priority")
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    low = min(mine + WORKER_NICE, 19)
+    refinement = OnlineRefinement(RefineConfig(max_backlog=2), worker=[sys.executable, "-c", _SLOW_WORKER])
+    refinement.add(0, keyframes[0])
+    pid = refinement._process.pid
+    for _ in range(2000):  # until the worker has lowered its own priority
+        if os.getpriority(os.PRIO_PROCESS, pid) == low:
+            break
+        time.sleep(0.005)
+    seen, sampling = set(), threading.Event()
+
+    def sample():
+        while not sampling.is_set():
+            seen.add(os.getpriority(os.PRIO_PROCESS, pid))
+            time.sleep(0.002)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    for k in keyframes[1:8]:  # 0.1 s a pass: from the fourth on, each keyframe waits
+        refinement.add(0, k)
+    sampling.set()
+    sampler.join()
+    after = os.getpriority(os.PRIO_PROCESS, pid)
+    refinement.finish()
+    assert {mine, low} <= seen and after == low, (seen, after)
 
 
 def test_online_worker_errors_reach_finish(keyframes):

@@ -24,8 +24,8 @@ whole graph from the iSAM2 estimate: the last relinearisation.
 triggered by keyframes only, each reads only what the keyframes handed over and the passes before
 it left, and `finish` waits for all of them: the result is the same however fast the worker runs
 (no decision reads a clock); the frame path queues keyframes, and waits only while the worker is
-more than `max_backlog` passes behind; once the last frame is in, the worker runs at its caller's
-priority (`finish`), the frames needing none. A process, not a thread:
+more than `max_backlog` passes behind, the worker at the frames' priority meanwhile; once the last
+frame is in, it runs at its caller's priority (`finish`), the frames needing none. A process, not a thread:
 small_gicp's registration and gtsam's iSAM2 update release the GIL, but the covariances, the
 submaps' voxel insertion and Levenberg-Marquardt hold it, tens of ms per keyframe that a frame
 would wait for; and a process can run at a lower priority, so that on a machine with no core to
@@ -51,6 +51,7 @@ from scipy.spatial.transform import Rotation
 from aerotraj.errors import require
 from aerotraj.slam.refine import (Keyframe, RefineConfig, RefineResult, covariance_cloud, loop_edge, loop_factor, loop_targets,
                                   odometry_factor, prior_factor, solve, submap)
+from aerotraj.slam.session_align import SessionAlignConfig, SessionAligner, SessionAlignment, undrifted
 
 
 WORKER_NICE = 10  # the worker takes the CPU that the frame paths leave: a busy machine slows its passes, not the frames
@@ -248,8 +249,11 @@ class OnlineRefinement:
     end finds at most that many: on a machine with no core to spare the flight slows down instead
     of the model's wait growing. `worker`: the command that starts it (tests start one slowed down)."""
 
-    def __init__(self, config: RefineConfig, worker: list[str] | None = None):
+    def __init__(self, config: RefineConfig, align: SessionAlignConfig | None = None, worker: list[str] | None = None):
         self.config = config
+        self.align = align
+        self.alignments: list[SessionAlignment] = []  # after `finish`, with `align`: each later session's
+        self.align_seconds = 0.0  # the worker's time aligning the sessions `finish` ended (a figure)
         self.worker = worker or [sys.executable, "-m", "aerotraj.slam.refine_online"]
         self._keyframes: dict[int, list[Keyframe]] = {}
         self._ended: set[int] = set()
@@ -266,20 +270,28 @@ class OnlineRefinement:
         self._keyframes.setdefault(session, []).append(keyframe)
         self._queue.put(("add", session, keyframe))
         self._sent += 1
-        if self.config.max_backlog:
+        if self.config.max_backlog and self._sent - self._replies.done > self.config.max_backlog:
+            # The frames wait for the worker: while they do it runs at their priority (where the system
+            # allows it), or any other busy process on the machine would hold both back.
+            mine = os.getpriority(os.PRIO_PROCESS, 0)
+            _renice(self._process.pid, mine)
             self._replies.wait(lambda r: self._sent - r.done <= self.config.max_backlog)
+            _renice(self._process.pid, min(mine + WORKER_NICE, 19))
 
-    def end_session(self, session: int) -> None:
-        """Queue the session's end, behind its passes (a session ends when the next one starts)."""
+    def end_session(self, session: int, onset: float | None = None) -> None:
+        """Queue the session's end, behind its passes (a session ends when the next one starts);
+        `onset`: its drift onset, where it had one (its keyframes after it stay out of the alignment)."""
         if session in self._keyframes and session not in self._ended:
             self._ended.add(session)
-            self._queue.put(("end", session))
+            self._queue.put(("end", session, onset))
 
-    def finish(self) -> dict[int, RefineResult]:
-        """Every session's result, once the worker ran all that was queued; its error is raised here."""
+    def finish(self, onsets: dict[int, float] | None = None) -> dict[int, RefineResult]:
+        """Every session's result, once the worker ran all that was queued (and, with `align`, the
+        sessions aligned: `alignments`); its error is raised here. `onsets`: the drift onsets of the
+        sessions not ended yet."""
         if self._process is None:
             return {}
-        self._queue.put(("finish",))
+        self._queue.put(("finish", onsets or {}))
         _renice(self._process.pid, os.getpriority(os.PRIO_PROCESS, 0))
         self._queue.put(None)
         status, payload = self._replies.wait(lambda r: False)
@@ -288,7 +300,8 @@ class OnlineRefinement:
         self._process.wait()
         if status != "ok":
             raise RuntimeError(f"online refinement failed: {payload}")
-        return payload
+        results, self.alignments, self.align_seconds = payload
+        return results
 
     def keyframes(self, session: int) -> list[Keyframe]:
         return self._keyframes.get(session, [])
@@ -298,7 +311,7 @@ class OnlineRefinement:
         threading.Thread(target=_write, args=(self._queue, self._process.stdin), daemon=True, name="aerotraj-refine-pipe").start()
         threading.Thread(target=self._replies.read, args=(self._process.stdout,), daemon=True, name="aerotraj-refine-replies").start()
         weakref.finalize(self, self._queue.put, None)  # dropped unfinished: the worker reads the end of its input and exits
-        self._queue.put(("config", self.config.model_dump()))
+        self._queue.put(("config", self.config.model_dump(), None if self.align is None else self.align.model_dump()))
 
 
 class _Replies:
@@ -359,7 +372,9 @@ def _write(messages: queue.SimpleQueue, pipe) -> None:
 def serve(messages=None, results=None) -> None:
     """The worker: messages from `OnlineRefinement` in order ("config", "add", "end", "finish"); a
     "done" back after each pass, the results (or the error) when it is told to finish; it ends at the end of its input
-    (the frame loop was dropped unfinished, or its process died)."""
+    (the frame loop was dropped unfinished, or its process died). With an alignment config, each
+    session is aligned onto the earlier ones as it ends and the next one's target is prepared while
+    it flies (aerotraj.slam.session_align)."""
     process = messages is None
     if process:
         messages = sys.stdin.buffer
@@ -368,7 +383,20 @@ def serve(messages=None, results=None) -> None:
         os.nice(WORKER_NICE)
     refiners: dict[int, SessionRefiner] = {}
     done: dict[int, RefineResult] = {}
-    config = RefineConfig()
+    alignments: list[SessionAlignment] = []
+    config, aligner = RefineConfig(), None
+
+    def end(session: int, onset: float | None) -> float:
+        """The session's refinement finished and, with an aligner, the session aligned: the alignment's seconds."""
+        refiner = refiners.pop(session)  # its caches (a few hundred MB) go back during the flight
+        done[session] = refiner.finish()
+        if aligner is None:
+            return 0.0
+        t0 = time.perf_counter()
+        alignment = aligner.add(session, *undrifted(refiner.keyframes, done[session].poses, onset))
+        alignments.extend([alignment] if alignment is not None else [])
+        return time.perf_counter() - t0
+
     while True:
         try:
             msg = pickle.load(messages)
@@ -377,15 +405,17 @@ def serve(messages=None, results=None) -> None:
         try:
             if msg[0] == "config":
                 config = RefineConfig.model_validate(msg[1])
+                aligner = None if msg[2] is None else SessionAligner(SessionAlignConfig.model_validate(msg[2]))
             elif msg[0] == "add":
                 refiners.setdefault(msg[1], SessionRefiner(config)).add(msg[2])
                 _reply(results, ("done",))
             elif msg[0] == "end":
-                done[msg[1]] = refiners.pop(msg[1]).finish()  # its caches (a few hundred MB) go back during the flight
+                end(msg[1], msg[2])
+                if aligner is not None:
+                    aligner.prepare()  # the next session's target, while it flies
             elif msg[0] == "finish":
-                for session, refiner in refiners.items():
-                    done[session] = refiner.finish()
-                _reply(results, ("ok", done))
+                seconds = sum(end(session, msg[1].get(session)) for session in list(refiners))
+                _reply(results, ("ok", (done, alignments, round(seconds, 2))))
                 if process:
                     os._exit(0)  # the results are sent: the caches' teardown (tenths of a second) would only delay the caller's wait
                 return

@@ -78,7 +78,24 @@ def world_cloud(clouds: list[np.ndarray], poses: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(c, float) @ P[:3, :3].T + P[:3, 3] for c, P in zip(clouds, poses)])
 
 
-def align_session(session: int, target: np.ndarray, source: np.ndarray, config: SessionAlignConfig) -> SessionAlignment:
+@dataclass(frozen=True)
+class PreparedCloud:
+    """A registration target: small_gicp's downsampled cloud with its covariances and tree, and
+    how many points it was made from."""
+
+    cloud: object
+    tree: object
+    size: int
+
+
+def prepare(points: np.ndarray, config: SessionAlignConfig) -> PreparedCloud:
+    import small_gicp as sg
+
+    cloud, tree = sg.preprocess_points(np.asarray(points, float), downsampling_resolution=config.downsampling, num_threads=1)
+    return PreparedCloud(cloud, tree, len(points))
+
+
+def align_session(session: int, target: np.ndarray | PreparedCloud, source: np.ndarray, config: SessionAlignConfig) -> SessionAlignment:
     """`source` (the session's world points) registered onto `target` (the earlier sessions')."""
     import small_gicp as sg
 
@@ -86,11 +103,12 @@ def align_session(session: int, target: np.ndarray, source: np.ndarray, config: 
         base = {"rotation_deg": math.nan, "translation_m": math.nan, "constraint": math.nan, "inlier_fraction": 0.0}
         return SessionAlignment(session, np.eye(4), False, reason, **{**base, **figures})
 
-    if len(target) < 100 or len(source) < 100:
+    target_size = target.size if isinstance(target, PreparedCloud) else len(target)
+    if target_size < 100 or len(source) < 100:
         return refused("too few points")
     c = config
-    target_cloud, tree = sg.preprocess_points(np.asarray(target, float), downsampling_resolution=c.downsampling, num_threads=1)
-    source_cloud, _ = sg.preprocess_points(np.asarray(source, float), downsampling_resolution=c.downsampling, num_threads=1)
+    target = target if isinstance(target, PreparedCloud) else prepare(target, c)
+    target_cloud, tree, source_cloud = target.cloud, target.tree, prepare(source, c).cloud
     r = sg.align(target_cloud, source_cloud, tree, init_T_target_source=np.eye(4), registration_type="GICP",
                  max_correspondence_distance=c.max_correspondence_distance, num_threads=1, max_iterations=c.max_iterations,
                  rotation_epsilon=1e-5, translation_epsilon=1e-4)
@@ -134,16 +152,52 @@ def constraint_ratio(target_cloud, tree, points: np.ndarray, max_distance: float
     return float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0
 
 
+class SessionAligner:
+    """`align_sessions` one session at a time: `add` each session in order, as its refinement ends.
+    The online refinement's worker adds each session when it ends and prepares the target while the
+    next one flies (`target`), so that the flight's end aligns only its last session."""
+
+    def __init__(self, config: SessionAlignConfig):
+        self.config = config
+        self._world: list[np.ndarray] = []  # each session's cloud at its aligned poses
+        self._target: PreparedCloud | None = None
+
+    def add(self, session: int, clouds: list[np.ndarray], poses: np.ndarray) -> SessionAlignment | None:
+        """The session (keyframe clouds, sensor frame, and their poses) aligned onto all before it; None
+        for the first with any cloud (nothing to align onto) and for one with none."""
+        if not len(clouds):
+            return None
+        placed = np.asarray(poses, float).reshape(-1, 4, 4)
+        alignment = None
+        if self._world:
+            alignment = align_session(session, self.target(), world_cloud(clouds, placed), self.config)
+            placed = np.einsum("ij,njk->nik", alignment.transform, placed)
+        self._world.append(world_cloud(clouds, placed))
+        self._target = None
+        return alignment
+
+    def target(self) -> PreparedCloud:
+        """The sessions added so far, merged and prepared as the next one's target."""
+        if self._target is None:
+            self._target = prepare(np.concatenate(self._world), self.config)
+        return self._target
+
+    def prepare(self) -> None:
+        """Prepare the next session's target now (between sessions), if any session was added."""
+        if self._world:
+            self.target()
+
+
+def undrifted(keyframes: list, poses: np.ndarray, onset: float | None) -> tuple[list[np.ndarray], np.ndarray]:
+    """A session's keyframe clouds and refined poses, those after its drift onset (frames the model
+    drops) left out."""
+    keep = [k for k, f in enumerate(keyframes) if onset is None or f.t <= onset]
+    return [keyframes[k].points for k in keep], np.asarray(poses).reshape(-1, 4, 4)[keep]
+
+
 def align_sessions(clouds: dict[int, list[np.ndarray]], poses: dict[int, np.ndarray], config: SessionAlignConfig) -> list[SessionAlignment]:
     """Each session after the first (in order) aligned onto all before it, as they are once aligned.
 
     `clouds[s]`: session s's keyframe clouds (sensor frame); `poses[s]`: their poses (k, 4, 4)."""
-    order = sorted(s for s in clouds if len(clouds[s]))
-    placed = {s: np.asarray(poses[s], float).reshape(-1, 4, 4) for s in order}
-    out = []
-    for n, s in enumerate(order[1:], start=1):
-        target = np.concatenate([world_cloud(clouds[e], placed[e]) for e in order[:n]])
-        alignment = align_session(s, target, world_cloud(clouds[s], placed[s]), config)
-        placed[s] = np.einsum("ij,njk->nik", alignment.transform, placed[s])
-        out.append(alignment)
-    return out
+    aligner = SessionAligner(config)
+    return [a for a in (aligner.add(s, clouds[s], poses[s]) for s in sorted(clouds)) if a is not None]

@@ -11,7 +11,8 @@ number of keyframes late, with the frame waiting whenever the worker is further 
 would change what calls the drone back (the revisit trigger measures what loops would correct).
 Then each later session is aligned, as one rigid body, onto the earlier ones
 (aerotraj.slam.session_align: a session started at the origin can start a few tenths of a degree
-tilted and keep it). With `refine.enabled` off the online poses are final and the model grows as
+tilted and keep it); online, by the worker as each session ends, so that the flight's end aligns
+only the last one. With `refine.enabled` off the online poses are final and the model grows as
 frames arrive.
 """
 
@@ -36,7 +37,7 @@ class LioPositioning(OdometryPositioning):
         if self.refining and config.refine.online:
             from aerotraj.slam.refine_online import OnlineRefinement
 
-            self._online = OnlineRefinement(config.refine)
+            self._online = OnlineRefinement(config.refine, config.session_align if config.session_align.enabled else None)
 
     @property
     def deferred(self) -> bool:  # type: ignore[override]
@@ -44,7 +45,7 @@ class LioPositioning(OdometryPositioning):
 
     def start_session(self, index: int, frame: Frame, start: np.ndarray, anchored: bool) -> None:
         if self._online is not None and self.session >= 0:
-            self._online.end_session(self.session)
+            self._online.end_session(self.session, self._onsets().get(self.session))
         self._keep_keyframes()
         super().start_session(index, frame, start, anchored)
         if self._online is not None:
@@ -61,17 +62,23 @@ class LioPositioning(OdometryPositioning):
         if not self.refining:
             return poses, {}
         from aerotraj.slam.refine import correct_poses, refine_keyframes
+        from aerotraj.slam.session_align import align_sessions, undrifted
 
-        extra = {}
+        extra, align = {}, self.config.session_align.enabled
         if self._online is not None:
             t0 = time.monotonic()
-            results = self._online.finish()
+            results = self._online.finish(self._onsets())
             extra["refine_wait_s"] = round(time.monotonic() - t0, 2)  # the worker's backlog and the sessions' ends (a figure, wall clock)
             keyframes = {s: self._online.keyframes(s) for s in results}
+            alignments, align_s = self._online.alignments, self._online.align_seconds
         else:
             self._keep_keyframes()
             keyframes = self._keyframes
             results = {s: refine_keyframes(k, self.config.refine) for s, k in keyframes.items()}
+            t0, onsets = time.monotonic(), self._onsets()
+            kept = {s: undrifted(keyframes[s], r.poses, onsets.get(s)) for s, r in results.items()} if align else {}
+            alignments = align_sessions({s: c for s, (c, _) in kept.items()}, {s: p for s, (_, p) in kept.items()}, self.config.session_align)
+            align_s = round(time.monotonic() - t0, 2)
         poses = poses.copy()
         done = []
         for session, result in results.items():
@@ -79,25 +86,15 @@ class LioPositioning(OdometryPositioning):
             before = np.array([k.pose for k in keyframes[session]]).reshape(-1, 4, 4)
             poses[mine] = correct_poses(t[mine], poses[mine], [k.t for k in keyframes[session]], before, result.poses)
             done.append({"session": session, "online": self._online is not None, **result.summary()})
-        if self.config.session_align.enabled and len(results) > 1:
-            t0 = time.monotonic()
-            extra["session_align"] = self._align_sessions(sessions, poses, keyframes, {s: r.poses for s, r in results.items()})
-            extra["session_align_s"] = round(time.monotonic() - t0, 2)  # a figure, wall clock
+        if align and len(results) > 1:
+            for a in alignments:
+                if a.applied:
+                    mine = sessions == a.session
+                    poses[mine] = np.einsum("ij,njk->nik", a.transform, poses[mine])
+            extra["session_align"] = [a.summary() for a in alignments]
+            extra["session_align_s"] = align_s  # a figure: the alignment left for the flight's end (online: the last session's)
         return poses, {"refine": done, **extra}
 
-    def _align_sessions(self, sessions, poses, keyframes, refined) -> list[dict]:
-        """Each later session moved onto the earlier ones (aerotraj.slam.session_align), in place;
-        keyframes after a session's drift onset (frames the model drops) stay out."""
-        from aerotraj.slam.session_align import align_sessions
-
-        onset = {e["session"]: e["onset_t"] for e in self.context.events if e.get("event") == "excessive_drift"}
-        clouds, placed = {}, {}
-        for s, frames in keyframes.items():
-            keep = [k for k, f in enumerate(frames) if f.t <= onset.get(s, np.inf)]
-            clouds[s], placed[s] = [frames[k].points for k in keep], refined[s][keep]
-        alignments = align_sessions(clouds, placed, self.config.session_align)
-        for a in alignments:
-            if a.applied:
-                mine = sessions == a.session
-                poses[mine] = np.einsum("ij,njk->nik", a.transform, poses[mine])
-        return [a.summary() for a in alignments]
+    def _onsets(self) -> dict[int, float]:
+        """Each session's drift onset, where drift was detected (its keyframes after it stay out of the alignment)."""
+        return {e["session"]: e["onset_t"] for e in self.context.events if e.get("event") == "excessive_drift"}
