@@ -110,12 +110,20 @@ def _building_rows(result, recon_share: float, rate: float, evaluations: list[di
         rows.append({"name": r.name, "truth": ev["truth"], **ev["quality"], **ev["shape"],
                      "flight_time_s": round(r.flight_time_s + recon_share, 1),
                      "collection_time_s": round(r.flight_time_s, 1), "model_ready_s": r.summary.get("model_ready_s"),
+                     "model_ready_parts_s": _ready_parts(r.summary),
                      "recalibrations": len(r.recalibrations),
                      "recalibration_events": r.recalibrations, "uplink_mbps": round(mbps, 3),
                      "bits_per_frame": round(r.bytes * 8 / max(r.frames, 1)),
                      "latency_ms": _latency([r]), "planned_length_m": round(r.plans[0].length, 1),
                      "slam_events": r.summary.get("events", [])})
     return rows
+
+
+def _ready_parts(summary: dict) -> dict:
+    """Where a building's `model_ready_s` went (wall clock, s): the cloud's session end by stage
+    (aerotraj.cloud.pipeline `finish_s`), with the refinement's wait and the last session's
+    alignment inside `poses`."""
+    return {**summary.get("finish_s", {}), **{k[:-2]: summary[k] for k in ("refine_wait_s", "session_align_s") if k in summary}}
 
 
 def _model_files(result, out: Path) -> tuple[dict, object]:

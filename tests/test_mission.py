@@ -57,6 +57,8 @@ def test_demo_on_one_building_writes_every_product(demo_run):
     event = b["recalibration_events"][0]
     assert 0 < sum(event["remaining_cells"].values())
     assert b["flight_time_s"] > 0 and b["uplink_mbps"] > 0
+    # Where the wait for the model went: the session end's stages, the refinement's wait and the last session's alignment.
+    assert b["model_ready_s"] > 0 and {"frame_loop", "poses", "model_files", "laz", "refine_wait", "session_align"} <= set(b["model_ready_parts_s"])
     las = laspy.read(out / "model.laz")
     assert las.header.parse_crs() is not None and las.header.point_count > 1000
     plans = sorted(p.name for p in (out / "plans").iterdir())
