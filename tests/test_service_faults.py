@@ -379,6 +379,33 @@ def test_session_ids_cannot_leave_the_data_folder(running, tmp_path):
 
 
 @pytest.mark.skipif(not Path(AEROTRAJ).exists(), reason="the aerotraj script is not installed")
+def test_fly_checks_its_inputs_first_and_simulates_only_once_the_session_is_accepted(monkeypatch):
+    """`aerotraj fly`'s frames: bad inputs are refused before it connects, and a simulated flight is
+    simulated only when its frames are asked for (after the hello was accepted), so that a refused
+    session costs nothing."""
+    import aerotraj.sim.flight as sim_flight
+    from aerotraj.commands.cloud import _frames
+    from aerotraj.errors import InputError
+
+    class Flight:  # what `fly` gives, without the simulation
+        def frames(self):
+            return iter(())
+
+        def __len__(self):
+            return 0
+
+    flown = []
+    monkeypatch.setattr(sim_flight, "fly", lambda *args, **kwargs: flown.append(args) or Flight())
+    with pytest.raises(InputError, match="duration"):
+        _frames("small-rect", None, None, None, -1.0)
+    with pytest.raises(InputError):
+        _frames("no-such-scene", None, None, None, 0.2)
+    make_frames, mission, problems = _frames("small-rect", None, None, None, 0.2)
+    assert flown == [] and mission is None and problems == []
+    frames, total = make_frames()
+    assert len(flown) == 1 and list(frames) == [] and total == 0
+
+
 def test_fly_session_dotdot_refused(tmp_path):
     """`aerotraj fly --session ..` against a real `aerotraj serve`: refused, one line, exit 2,
     nothing written beside drones.json."""

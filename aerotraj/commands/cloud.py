@@ -67,7 +67,9 @@ def _own_recording(path: Path) -> bool:
 
 def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: str | None, duration: float | None,
             origin: list[float] | None = None):
-    """(frame iterator, frame count or None, mission settings for the session or None, problems)."""
+    """(frames, mission settings for the session or None, problems): `frames()` gives the frame
+    iterator and the frame count (or None). The inputs are checked here; a simulated flight is
+    simulated in `frames()`, once the service has accepted the session (a refused one costs nothing)."""
     from aerotraj.errors import InputError
 
     if (scene is None) == (replay is None):
@@ -80,14 +82,14 @@ def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: st
         if _own_recording(replay):
             from aerotraj.sim.recording import read_frames
 
-            return read_frames(replay), None, None, []
+            return lambda: (read_frames(replay), None), None, []
         from aerotraj.ingest.process import bag_frames, mission_settings, resolve_origin, survey
         from aerotraj.ingest.rosbag import Problems
 
         problems = Problems()
         total, fix = survey(replay, problems=problems)
         settings = mission_settings(resolve_origin(origin, fix, problems))
-        return bag_frames(replay, lidar=lidar, problems=problems), total, settings, problems
+        return lambda: (bag_frames(replay, lidar=lidar, problems=problems), total), settings, problems
     from aerotraj.lidar import preset
     from aerotraj.plan.flightplan import FlightPlan
     from aerotraj.sim.flight import SimConfig, fly, standin_plan
@@ -97,8 +99,13 @@ def _frames(scene: str | None, plan: Path | None, replay: Path | None, lidar: st
     flight_plan = FlightPlan.load(plan) if plan else standin_plan(world)
     if duration is not None and not duration > 0:
         raise InputError("duration", duration, "must be > 0 s")
-    flight = fly(world, flight_plan, preset(lidar or DEFAULT_LIDAR), config=SimConfig(duration=duration))
-    return flight.frames(), len(flight), None, []
+    spec = preset(lidar or DEFAULT_LIDAR)
+
+    def simulated():
+        flight = fly(world, flight_plan, spec, config=SimConfig(duration=duration))
+        return flight.frames(), len(flight)
+
+    return simulated, None, []
 
 
 @friendly_errors
@@ -200,12 +207,13 @@ def fly(
     token = token_file.read_text().strip()
     ssl_ctx = _ssl_client(server, tls_ca)
     logging.getLogger("aerotraj.ingest").setLevel(logging.ERROR)  # a bag's problems are listed once, below
-    frames, total, mission, problems = _frames(scene, plan, replay, lidar, duration, parse_origin(origin))
+    make_frames, mission, problems = _frames(scene, plan, replay, lidar, duration, parse_origin(origin))
     console = Console(stderr=True)  # progress and commands; stdout holds only the summary JSON
     client = DroneClient(server, drone, token, session, ssl=ssl_ctx, link=LTE if lte else None, mission=mission).start()
     try:
         if not client.wait_connected(60):
             raise InputError("server", server, client.failure or client.waiting or "no answer within 60 s")
+        frames, total = make_frames()
         last_seq, skipped = _stream_with_progress(client, frames, total, profile, realtime, keep_up, console)
         if last_seq < 0:
             raise InputError("replay" if replay else "scene", str(replay or scene), "the flight has no frames")
