@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aerotraj.atomic_file import write_text_atomically
 from aerotraj.report_lag import lag_png, lag_rows
 from aerotraj.report_eval import TRUTH_SPACING, truth_match
 from aerotraj.report_mesh import MESH_DIR
@@ -226,9 +227,7 @@ def write_products(result, scene, out: Path, wall_s: float, during=None) -> dict
     }
     report["html"] = "report.html"
     (out / "report.html").write_text(_html(result, scene, report, crops, view3d))
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1, default=float))
-    tmp.replace(out / "report.json")
+    write_text_atomically(out / "report.json", json.dumps(report, indent=1, default=float))
     return report
 
 

@@ -47,7 +47,7 @@ def test_thresholds_are_kept_on_disk_for_the_next_process(tmp_path, monkeypatch)
     dt.calibrated_thresholds.cache_clear()
     first = dt.calibrated_thresholds(model, schedule, 0.02, flights=2000)
     (entry,) = tmp_path.glob("drift-thresholds-*.json")
-    assert not list(tmp_path.glob(".*.tmp")) and len(drawn) == 1
+    assert not list(tmp_path.glob(".*")) and len(drawn) == 1  # no temporary file left
     dt.calibrated_thresholds.cache_clear()  # as a new process would start
     assert dt.calibrated_thresholds(model, schedule, 0.02, flights=2000) == first and len(drawn) == 1
     # A different model or seed is its own entry; a damaged entry is drawn again and replaced.

@@ -176,7 +176,7 @@ def test_interrupted_sweep_keeps_finished_cells_and_the_rerun_completes_only_the
     cells = grid("ouster-os1-64", [3.0, 2.5, 2.0], [20.0], [0.0], pass_length=6.0)
     done = load_done(tmp_path, cells)
     assert 1 <= len(done) < 3, "interrupt came after the first cell and before the last"
-    assert not list((tmp_path / "cells").glob(".*.tmp")), "no partial files left"
+    assert not list((tmp_path / "cells").glob(".*")), "no partial files left"
     mtimes = {k: cell_path(tmp_path, c).stat().st_mtime_ns for c in cells for k in [c.key] if k in done}
     computed = []
     results = run_sweep(cells, tmp_path, workers=1, progress=lambda d, t, r: computed.append(r["key"]) if r else None)

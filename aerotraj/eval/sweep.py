@@ -47,6 +47,7 @@ from typing import Callable
 import numpy as np
 from pydantic import BaseModel, Field
 
+from aerotraj.atomic_file import write_text_atomically
 from aerotraj.errors import InputError, require
 from aerotraj.parallel import init_local_ray
 from aerotraj.eval.sweep_cell import (THREAD_VARS, DEFAULT_DISTANCES, DEFAULT_ORIENTATIONS, DEFAULT_SPEEDS, PAPER_CHOICE, SCENE,
@@ -70,13 +71,6 @@ def grid(lidar: str, speeds=DEFAULT_SPEEDS, distances=DEFAULT_DISTANCES, orienta
 
 def cell_path(out: Path, cell: SweepCell) -> Path:
     return Path(out) / "cells" / f"{cell.key}.json"
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def load_done(out: Path, cells: list[SweepCell]) -> dict[str, dict]:
@@ -135,7 +129,7 @@ def run_sweep(cells: list[SweepCell], out: Path, workers: int = 1, address: str 
                 for ref in ready:
                     cell = pending.pop(ref)
                     r = ray.get(ref)
-                    _write_atomic(cell_path(out, cell), json.dumps(r, indent=1))
+                    write_text_atomically(cell_path(out, cell), json.dumps(r, indent=1))
                     results[cell.key] = r
                     if progress:
                         progress(len(results), total, r)
@@ -324,8 +318,8 @@ def write_outputs(results: list[dict], out: Path, tol: Tolerance | None = None) 
     md = [f"# Flight-parameter sweep: {lidar}", "", f"Reference: a {results[0]['cell']['pass_length']:g} m pass along the {SCENE} "
           "building's south wall per cell; flight time is the whole building's collection plan.", "", table_markdown(rows), "",
           "## Recommendation", ""] + [f"- {line}" for line in summary["comparison"]]
-    _write_atomic(out / "table.md", "\n".join(md) + "\n")
-    _write_atomic(out / "table.json", json.dumps(summary, indent=1))
+    write_text_atomically(out / "table.md", "\n".join(md) + "\n")
+    write_text_atomically(out / "table.json", json.dumps(summary, indent=1))
     heatmaps(rows, out / "heatmap.png", f"{lidar}: SLAM error, accuracy and flight time")
     return summary
 

@@ -28,7 +28,8 @@ import numpy as np
 
 from aerotraj.errors import require
 from aerotraj.geo import LocalFrame
-from aerotraj.model.io import _atomic, projected_crs
+from aerotraj.atomic_file import write_text_atomically
+from aerotraj.model.io import projected_crs
 from aerotraj.model.lod2 import Lod2
 from aerotraj.world.mesh import indexed_rings
 
@@ -124,4 +125,4 @@ def city_json(models: list[Lod2], frame: LocalFrame, epsg: int | None = None, ti
 def write_cityjson(path, models: list[Lod2], frame: LocalFrame, epsg: int | None = None, title: str = "aerotraj buildings") -> Path:
     """Write `models` as a CityJSON 2.0 file (written to a temporary file, then renamed into place)."""
     text = json.dumps(city_json(models, frame, epsg, title), separators=(",", ":"))
-    return _atomic(path, lambda tmp: Path(tmp).write_text(text))
+    return write_text_atomically(path, text)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from aerotraj.errors import require
-from aerotraj.model.io import _atomic
+from aerotraj.atomic_file import write_atomically
 
 GRID_BITS = 7  # a node's subsample grid has 2**GRID_BITS cells per axis: the root's spacing is its width / 128
 LEAF_POINTS = 100_000  # a node with at most this many points left keeps them all
@@ -117,7 +117,7 @@ def write_copc(path, las) -> Path:
             sizes = np.array([b for _, b in lazrs.read_chunk_table(f, vlr)], np.int64)
             _finish(f, header, keys[starts], counts, sizes, info)
 
-    return _atomic(path, write)
+    return write_atomically(path, write)
 
 
 def _finish(f, header, node_keys: np.ndarray, counts: np.ndarray, sizes: np.ndarray, info: dict) -> None:

@@ -22,41 +22,21 @@ sees half a file.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numba
 import numpy as np
 
+from aerotraj.atomic_file import write_atomically
 from aerotraj.errors import InputError, require
 from aerotraj.geo import LocalFrame
 from aerotraj.model.assemble import PointModel
 
 _ORIGIN_VLR = ("aerotraj", 1)
-_UMASK = os.umask(0o022)  # read once, at import (setting it is process-wide: not from a thread)
-os.umask(_UMASK)
 _PLY_TYPES = {"f8": "double", "f4": "float", "u2": "ushort", "u1": "uchar", "i4": "int"}
 _PLY_DTYPES = {v: k for k, v in _PLY_TYPES.items()} | {"float64": "f8", "float32": "f4", "uint16": "u2", "uint8": "u1", "int32": "i4"}
 _PIECE = 20 * 50_000  # points compressed per call: whole LAZ chunks (laspy's 50,000 points)
 FIT_TOLERANCE_M = 1e-4  # crs_coords' polynomial is used where it is this close to the exact transform (a tenth of the files' 1 mm)
-
-
-def _atomic(path, write) -> Path:
-    """Call write(tmp_path), then rename over `path`. The file gets the mode a plain open() would
-    (0666 less the umask), not mkstemp's owner-only 0600, so others' tools can read the products."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.fchmod(fd, 0o666 & ~_UMASK)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def _check_model(model: PointModel) -> None:
@@ -217,7 +197,7 @@ def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = Non
             for p in parts:
                 out.write_points(_records(header, to_crs(xyz[p]), model, p, rgb))
 
-    return _atomic(path, write)
+    return write_atomically(path, write)
 
 
 def read_laz(path, frame: LocalFrame | None = None) -> tuple[PointModel, LocalFrame, object]:
@@ -287,7 +267,7 @@ def write_ply(path, model: PointModel, color_by_height: bool = False) -> Path:
             f.write(head.encode("ascii"))
             data.tofile(f)
 
-    return _atomic(path, write)
+    return write_atomically(path, write)
 
 
 def read_ply(path) -> tuple[PointModel, np.ndarray | None]:

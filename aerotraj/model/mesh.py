@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from aerotraj.errors import require
-from aerotraj.model.io import _atomic
+from aerotraj.atomic_file import write_atomically
 
 REGION_MARGIN = 2.0  # m: metrics.building_region's default, the point model's crop
 MIN_POINTS = 100  # fewer points around a building make no surface
@@ -118,8 +118,8 @@ def write_mesh(stem, mesh) -> tuple[Path, Path]:
     stem = Path(stem)
     gltf = mesh.copy()
     gltf.apply_transform(ENU_TO_GLTF)
-    ply = _atomic(stem.with_suffix(".ply"), lambda tmp: mesh.export(tmp, file_type="ply", encoding="binary"))
-    glb = _atomic(stem.with_suffix(".glb"), lambda tmp: gltf.export(tmp, file_type="glb"))
+    ply = write_atomically(stem.with_suffix(".ply"), lambda tmp: mesh.export(tmp, file_type="ply", encoding="binary"))
+    glb = write_atomically(stem.with_suffix(".glb"), lambda tmp: gltf.export(tmp, file_type="glb"))
     return ply, glb
 
 

@@ -37,7 +37,7 @@ the trailing segment judged from half full and no verdict before `min_align_poin
 detector does. rho and kappa are the (1 - a/2) quantiles of M and R, so at most a share a =
 `false_alarm_rate` of clean flights of that length ever alarm (the union bound: half the budget
 each). They depend only on the model's parameters and are deterministic (fixed seed), so they
-are cached: in the process, and on disk (`cache_dir`), because one draw costs about 30 CPU seconds
+are cached: in the process, and on disk (`cache_dir`), because a draw takes tens of CPU seconds
 and every process that builds a DriftConfig (each cloud session, each CLI call) would pay it.
 
 Scaling: M and R are homogeneous in the error (doubling every sigma doubles both), so with the
@@ -60,6 +60,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.signal import lfilter
 
+from aerotraj.atomic_file import write_text_atomically
 from aerotraj.errors import require
 
 
@@ -221,10 +222,7 @@ def calibrated_thresholds(model: GpsErrorModel, schedule: Schedule, false_alarm_
     M, R = flight_maxima(model, schedule, flights, seed)
     thresholds = float(np.quantile(M, 1.0 - rate)), float(np.quantile(R, 1.0 - rate)) if schedule.rate_lag_s > 0 else None
     try:  # written whole or not at all: another process may be reading or drawing the same entry
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"thresholds": thresholds}))
-        os.replace(tmp, path)
+        write_text_atomically(path, json.dumps({"thresholds": thresholds}))
     except OSError:
         pass  # an unwritable cache only costs the draw next time
     return thresholds
