@@ -1,14 +1,15 @@
 """Fills the caches that a fresh checkout lacks, once, before its first real run.
 
 Two caches matter: numba's compiled kernels (the odometry's registration, the deskew, the
-codecs, the model assembly), which each process that finds them missing compiles for itself
-(20-45 CPU s), and the drift detector's default thresholds, a Monte Carlo of 20-30 CPU s
-(aerotraj.slam.drift_threshold). A mission starts several processes that need both, and the test
-suite many more, at the same time: each would pay them again until one has written its cache.
+codecs, the model assembly), which each process that finds them missing compiles for itself,
+and the drift detector's default thresholds, a Monte Carlo of tens of CPU seconds
+(aerotraj.slam.drift_threshold). A mission starts several processes that need both, and the
+test suite many more, at the same time: each would pay them again until one has written its
+cache (docs/measurements.md, "Test suite time").
 This runs the real code path once instead (a short stand-in flight, encoded as the drone
 streams it, through a collection session's pipeline to its model files), so that every kernel is
 compiled for the argument types the product gives it. `bin/bootstrap` runs it when the sources
-changed; a warm run takes a few seconds.
+changed.
 """
 
 from __future__ import annotations

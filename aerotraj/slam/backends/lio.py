@@ -75,9 +75,10 @@ class LioPositioning(OdometryPositioning):
             self._keep_keyframes()
             keyframes = self._keyframes
             results = {s: refine_keyframes(k, self.config.refine) for s, k in keyframes.items()}
-            t0, onsets = time.monotonic(), self._onsets()
-            kept = {s: undrifted(keyframes[s], r.poses, onsets.get(s)) for s, r in results.items()} if align else {}
-            alignments = align_sessions({s: c for s, (c, _) in kept.items()}, {s: p for s, (_, p) in kept.items()}, self.config.session_align)
+            t0, onsets, alignments = time.monotonic(), self._onsets(), []
+            if align:
+                kept = {s: undrifted(keyframes[s], r.poses, onsets.get(s)) for s, r in results.items()}
+                alignments = align_sessions({s: c for s, (c, _) in kept.items()}, {s: p for s, (_, p) in kept.items()}, self.config.session_align)
             align_s = round(time.monotonic() - t0, 2)
         poses = poses.copy()
         done = []
