@@ -208,3 +208,28 @@ def test_thinning_under_the_arrival_poses_keeps_the_model_of_the_final_ones(tmp_
     completeness = [cKDTree(m).query(truth)[0].mean() for m in (a, b)]
     assert max(accuracy) < 0.01
     assert abs(accuracy[1] - accuracy[0]) < 1e-3 and abs(completeness[1] - completeness[0]) < 1e-3, (accuracy, completeness)
+
+
+@pytest.mark.parametrize("spill", [False, True])
+def test_points_outside_the_region_stay_out_as_they_come(spill, tmp_path):
+    """region: a point whose arrival pose puts it outside the (x, y) box never enters the model
+    (the model of the frames cropped beforehand), and is counted apart from the non-finite ones."""
+    rng = np.random.default_rng(11)
+    lo, hi = np.array([-20.0, -10.0]), np.array([15.0, 25.0])
+    asm = ModelAssembler(target_density=7.5, voxel_size=0.1, spill=tmp_path / "frames.spill" if spill else None, region=(lo, hi))
+    cropped = ModelAssembler(target_density=7.5, voxel_size=0.1)
+    outside = 0
+    for k in range(6):
+        pts, pose = random_frame(rng, 3000).astype(np.float32), random_pose(rng)  # as a spill keeps them
+        pts[0] = np.nan
+        world = pts.astype(float) @ pose[:3, :3].T + pose[:3, 3]
+        inside = ((world[:, :2] >= lo) & (world[:, :2] <= hi)).all(axis=1)
+        outside += int((~inside & np.isfinite(world).all(axis=1)).sum())
+        asm.add(pts, pose, k // 3, 0.1 * k, key=k)
+        cropped.add(pts[inside], pose, k // 3, 0.1 * k)
+    if spill:
+        asm.settle()
+    np.testing.assert_allclose(asm.model().xyz, cropped.model().xyz, rtol=0, atol=1e-9)
+    assert asm.stats.points_outside == outside > 1000 and asm.stats.points_nonfinite == 6
+    with pytest.raises(InputError, match="region"):
+        ModelAssembler(region=([1.0, 0.0], [0.0, 1.0]))

@@ -253,11 +253,14 @@ def test_returns_behind_the_glass_leave_the_model_and_the_facade_stays(tower, tm
     assert not interior_mask(tip(truth), cfg).any() and interior_mask(tip(truth), cfg.model_copy(update={"fit": False})).any()
     turned = interior_mask(turn(world), cfg)
     assert turned[deep].mean() > 0.95 and np.mean(turned != drop) < 0.02  # one wall in view: along it the fit is free
-    # The hook: the frame loop's model at the end, in the pipeline's config (on by default).
+    # The hook: the frame loop's model at the end, in the pipeline's config (on by default), which
+    # keeps only the box of the solids' outlines grown by model_margin (10 m).
     loop = FrameLoop(PipelineConfig(positioning="gps", interior={"solids": solids_of(b)}), tmp_path)
     loop.assembler.add(world, np.eye(4))
     result = loop.finish()
-    assert result.extra["interior_points_dropped"] == int(drop.sum()) and len(result.model) == len(world) - drop.sum()
+    kept = (np.abs(world[:, :2]) <= 20.0).all(axis=1)
+    assert 0 < kept.sum() < len(world) and result.extra["points_outside_region"] == int((~kept).sum())
+    assert result.extra["interior_points_dropped"] == int(drop[kept].sum()) and len(result.model) == (kept & ~drop).sum()
 
 
 def test_a_part_raised_on_another_bounds_its_interior_below():

@@ -50,6 +50,9 @@ class PipelineConfig(PositioningConfig):
     density: float = Field(DEFAULT_DENSITY, gt=0)
     voxel_size: float = Field(0.05, gt=0, description="model thinning voxel (m): one point per voxel keeps ~400 points/m², so completeness is not set by the thinning")
     model_max_range: float = Field(60.0, gt=0, description="returns farther than this stay out of the model (sparse, far from the building)")
+    model_margin: float | None = Field(10.0, gt=0, description="m around the session's buildings (interior.solids: the footprints as recon found them) that the model keeps, "
+                                        "the box of their outlines grown by this; farther returns (the surroundings' ground and trees, most of what the LiDAR sees) stay out. "
+                                        "None, or no solids: everything within model_max_range")
     model_every: int = Field(1, ge=1, description="only every k-th frame (by seq) goes into the model; positioning sees them all")
     positioning: str = Field("slam", description=f"a positioning backend: {', '.join(positioning_names())}")
     detect_drift: bool = Field(True, description="run Algorithm 1 against GPS; off for runs that judge the odometry alone")
@@ -93,6 +96,14 @@ class LoopResult:
     extra: dict  # the backend's summary (odometry, refine, posegraph)
 
 
+def _model_region(config: PipelineConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """The (x, y) box the model keeps: the session's solids' outlines grown by `model_margin`."""
+    if config.model_margin is None or not config.interior.solids:
+        return None
+    xy = np.concatenate([np.asarray(s.footprint, float) for s in config.interior.solids])
+    return xy.min(axis=0) - config.model_margin, xy.max(axis=0) + config.model_margin
+
+
 class FrameLoop:
     def __init__(self, config: PipelineConfig, spill_dir: Path | None = None):
         from aerotraj.model.assemble import ModelAssembler
@@ -110,7 +121,7 @@ class FrameLoop:
         if self.positioning.deferred and spill_dir is None:
             raise InputError("spill_dir", None, f"positioning {config.positioning!r} keeps the frames until the end: give the loop a folder")
         spill = Path(spill_dir) / "frames.spill" if self.positioning.deferred else None
-        self.assembler = ModelAssembler(target_density=config.density, voxel_size=config.voxel_size, spill=spill)
+        self.assembler = ModelAssembler(target_density=config.density, voxel_size=config.voxel_size, spill=spill, region=_model_region(config))
         self._assembly = ThreadPoolExecutor(1, thread_name_prefix="aerotraj-model")  # one thread: the calls run in order
         self._assembly_room = threading.Semaphore(ASSEMBLY_QUEUE)
         self._assembly_error: BaseException | None = None
@@ -319,7 +330,8 @@ class FrameLoop:
         # Wall clock, for the report (no decision reads it): the model's thread catching up, the
         # final poses (refinement, placement), the model placed at them.
         extra["loop_s"] = {"assembly_wait": round(t1 - t0, 2), "poses": round(t2 - t1, 2), "model": round(time.monotonic() - t2, 2)}
-        return LoopResult(model, self.poses, {**self.positioning.summary(), **extra, "interior_points_dropped": interior})
+        return LoopResult(model, self.poses, {**self.positioning.summary(), **extra, "interior_points_dropped": interior,
+                                              "points_outside_region": self.assembler.stats.points_outside})
 
     def _placement(self, t: np.ndarray, poses: np.ndarray, sessions: np.ndarray):
         """The placement correction from the GPS fixes (aerotraj.slam.placement), when asked for and

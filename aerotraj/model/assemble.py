@@ -57,6 +57,7 @@ class AssemblyStats:
     frames_bad_pose: int = 0
     points_in: int = 0
     points_nonfinite: int = 0
+    points_outside: int = 0  # beyond the region kept (ModelAssembler's `region`)
     points_thinned: int = 0
     points_kept: int = 0
 
@@ -181,11 +182,13 @@ class ModelAssembler:
     with: the end moves each frame rigidly by centimetres to decimetres, so what a frame kept still
     covers its surfaces at the target density, and which points are kept depends on the frames as
     they arrived, never on when the end's poses came. Without a spill the kept points are held in
-    the world frame in memory. Calls may come from two threads (the frame loop assembles beside
-    its frame path): a lock serialises them.
+    the world frame in memory. `region` ((x, y) lowest and highest corner, world metres): points
+    whose pose puts them outside it stay out, as they come (the end's moves of centimetres to
+    decimetres do not bring them back). Calls may come from two threads (the frame loop assembles
+    beside its frame path): a lock serialises them.
     """
 
-    def __init__(self, target_density: float | None = None, voxel_size: float = 0.05, spill=None):
+    def __init__(self, target_density: float | None = None, voxel_size: float = 0.05, spill=None, region=None):
         require(voxel_size > 0 and math.isfinite(voxel_size), "voxel_size", voxel_size, "must be a positive number of metres")
         require(target_density is None or (target_density > 0 and math.isfinite(target_density)), "target_density", target_density, "must be positive points/m² or None")
         self.voxel_size = float(voxel_size)
@@ -196,6 +199,8 @@ class ModelAssembler:
         self._sessions: dict[int, _Session] = {}
         self._any_intensity = False
         self._spill = None if spill is None else Spill(spill)
+        self.region = None if region is None else tuple(np.asarray(c, np.float64).reshape(2) for c in region)
+        require(self.region is None or bool(np.all(self.region[0] <= self.region[1])), "region", region, "lowest corner must not exceed the highest")
         self._across: _VoxelCounts | None = None  # every session's kept points, sessions in order: the cap across sessions
         self._lock = threading.Lock()
 
@@ -237,6 +242,13 @@ class ModelAssembler:
             world = _transform(np.where(ok[:, None], pts, 0.0), T)
             ok &= (np.abs(world) < reach).all(axis=1)
             self.stats.points_nonfinite += len(ok) - int(np.count_nonzero(ok))
+        if self.region is not None:
+            (x0, y0), (x1, y1) = self.region
+            x, y = world[:, 0], world[:, 1]
+            inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+            before = len(world) if ok is None else int(np.count_nonzero(ok))
+            ok = inside if ok is None else ok & inside
+            self.stats.points_outside += before - int(np.count_nonzero(ok))
         inten = None if intensity is None else np.asarray(intensity, dtype=np.float32).reshape(-1)
         if inten is not None:
             require(len(inten) == len(pts), "intensity", inten.shape, f"need one value per point ({len(pts)})")

@@ -21,10 +21,15 @@ opaque building nothing is seen either, only ghosts).
 Only the model is filtered (at the end, in the final poses): the odometry registers each scan
 before its pose is known, and leaves inconsistent returns such as ghosts to its robust
 registration (the adaptive correspondence threshold rejects them as outliers).
+
+The passes over the model's points (a height band, then a box in the fitted frame) are one small
+numba kernel (`_band_in_box`): NumPy's masks, index lists and gathers over millions of points, for
+the few that lie deep inside, were most of the cut's time.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -94,7 +99,7 @@ def fit_footprints(xyz: np.ndarray, config: InteriorConfig) -> tuple[np.ndarray,
     ab = np.concatenate([np.roll(r, -1, axis=0) for r in rings]) - a  # the outlines' edges: a -> a + ab
     band = []
     for s in config.solids:
-        idx = np.flatnonzero((xyz[:, 2] > s.base + 0.5) & (xyz[:, 2] < s.eave - 0.5))
+        idx = _band_in_box(xyz, s.base + 0.5, s.eave - 0.5, np.eye(2), np.zeros(2), _ANYWHERE, None)[0]
         idx = idx[:: max(1, len(idx) // (4 * config.fit_points))]  # evenly thinned before the polygon test
         band.append(idx[shapely.contains_xy(Polygon(s.footprint, s.holes).buffer(config.fit_gate_m), xyz[idx, 0], xyz[idx, 1])])
     band = np.unique(np.concatenate(band))
@@ -115,6 +120,28 @@ def fit_footprints(xyz: np.ndarray, config: InteriorConfig) -> tuple[np.ndarray,
         if done:
             break
     return R, t
+
+
+_ANYWHERE = np.array([-np.inf, -np.inf, np.inf, np.inf])
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_in_box(xyz, z0, z1, R, t, box, skip):
+    """The points (N, 3) with z0 < z < z1, not `skip` (a mask, or None), whose (x, y) moved by
+    R (2, 2), t lies strictly inside `box` (x0, y0, x1, y1): (their indices, moved x, moved y)."""
+    n = len(xyz)
+    idx, xs, ys = np.empty(n, np.int64), np.empty(n), np.empty(n)
+    k = 0
+    for i in range(n):
+        z = xyz[i, 2]
+        if not (z0 < z < z1) or (skip is not None and skip[i]):
+            continue
+        x = R[0, 0] * xyz[i, 0] + R[0, 1] * xyz[i, 1] + t[0]
+        y = R[1, 0] * xyz[i, 0] + R[1, 1] * xyz[i, 1] + t[1]
+        if box[0] < x < box[2] and box[1] < y < box[3]:
+            idx[k], xs[k], ys[k] = i, x, y
+            k += 1
+    return idx[:k], xs[:k], ys[:k]
 
 
 def _nearest_on_edges(q: np.ndarray, a: np.ndarray, ab: np.ndarray) -> np.ndarray:
@@ -145,12 +172,8 @@ def interior_mask(xyz: np.ndarray, config: InteriorConfig) -> np.ndarray:
             continue  # thinner than twice the depth: no point of it is surely inside
         z = xyz[:, 2]
         reach = _MAX_ROOF_DROP_M if config.fit else 0.0  # how far below the eave a tilted model's roof may lie
-        idx = np.flatnonzero((z < s.eave - depth + reach) & (z > (s.base + depth if s.raised else -np.inf)) & ~inside)
-        x, y = xyz[idx, 0], xyz[idx, 1]  # in the footprints' frame (element-wise: faster than a BLAS (n, 2) x (2, 2))
-        x, y = R[0, 0] * x + R[0, 1] * y + t[0], R[1, 0] * x + R[1, 1] * y + t[1]
-        x0, y0, x1, y1 = core.bounds
-        box = (x > x0) & (x < x1) & (y > y0) & (y < y1)
-        idx, x, y = idx[box], x[box], y[box]
+        # In the core's box, in the footprints' frame:
+        idx, x, y = _band_in_box(xyz, s.base + depth if s.raised else -np.inf, s.eave - depth + reach, R, t, np.array(core.bounds), inside)
         within = shapely.contains_xy(core, x, y)
         idx, x, y = idx[within], x[within], y[within]
         eave = s.eave + (_roof_tilt(x, y, z[idx], s.eave) if config.fit else 0.0)
