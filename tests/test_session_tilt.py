@@ -124,3 +124,24 @@ def test_the_t_houses_roof_tour_relocalised_tilted_at_the_pad_is_turned_back():
     back = a.transform @ T
     moved = roof @ back[:3, :3].T + back[:3, 3]
     assert np.abs(moved - roof).max() < 0.02  # the far ends of the roof tour's view: 0.8 m off before
+
+
+def test_surface_normals_without_an_eigensolver_are_eighs_smallest_axis():
+    """small_gicp's regularised covariances give their normal in closed form (up to sign), and one
+    not of that form (a point with too few neighbours: small_gicp's identity) falls back to eigh."""
+    from aerotraj.slam.session_align import matched, prepare, surface_normals
+
+    target = prepare(hall(), 0.3)
+    covs = np.asarray(target.cloud.covs())
+    want = np.linalg.eigh(covs[:, :3, :3])[1][:, :, 0]
+    got = surface_normals(covs)
+    assert np.abs(np.abs(np.einsum("ni,ni->n", got, want)) - 1.0).max() < 1e-9
+    odd = covs.copy()
+    odd[:5, :3, :3] = np.eye(3)
+    odd[5, :3, :3] = np.diag([0.2, 1.0, 3.0])
+    assert np.array_equal(surface_normals(odd)[:6], np.linalg.eigh(odd[:6, :3, :3])[1][:, :, 0])
+    # The matched points, and the normals of the target points they matched.
+    rng = np.random.default_rng(2)
+    query = np.concatenate([hall(0.5, 1)[::7], rng.uniform(200, 300, (50, 3))])
+    points, normals = matched(target, query, 1.0)
+    assert 0 < len(points) <= len(query) - 50 and np.allclose(np.linalg.norm(normals, axis=1), 1.0)

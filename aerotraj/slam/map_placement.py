@@ -36,14 +36,15 @@ import numpy as np
 from pydantic import Field
 from scipy.spatial.transform import Rotation
 
-from aerotraj.slam.session_align import SessionAlignConfig, constraint_ratio, world_cloud
+from aerotraj.slam.session_align import PreparedCloud, SessionAlignConfig, constraint_ratio, matched, prepare, world_cloud
 
 RECON_MAP_FILE = "recon_map.npz"
 
 
 class MapPlacementConfig(SessionAlignConfig):
     """Settings of the registration onto the recon map; metres, degrees. The registration and its
-    acceptance test are the cross-session alignment's (`downsampling` also thins the recon map)."""
+    acceptance test are the cross-session alignment's (`downsampling` also thins the recon map,
+    `source_downsampling` the session's cloud)."""
 
     enabled: bool = Field(True, description="register each collection session onto the recon's map, when its settings name one (recon_map)")
     margin: float = Field(10.0, ge=0, description="m of the map kept around the session's cloud")
@@ -120,10 +121,20 @@ def _skew(d: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
 
 
-def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacementConfig) -> MapMeasurement:
+def prepare_map(recon: ReconMap, config: MapPlacementConfig) -> PreparedCloud:
+    """The whole recon map as a registration target, its normals computed: a session prepares it
+    while it flies, so that its end only registers. (Cropping it to the session first changes no
+    match: small_gicp's voxels are fixed in space and a covariance's neighbours lie within a metre.)"""
+    target = prepare(np.asarray(recon.points, float), config.downsampling)
+    target.normals
+    return target
+
+
+def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacementConfig, target: PreparedCloud | None = None) -> MapMeasurement:
     """`source`: the session's cloud (world, at its poses before any placement correction);
     `placement`: the session's placement from its GNSS track (aerotraj.slam.placement.Placement),
-    which the registration starts from and whose pivot (the pad) the measurement is about."""
+    which the registration starts from and whose pivot (the pad) the measurement is about;
+    `target`: the recon map prepared (`prepare_map`; None: prepared here)."""
     import small_gicp as sg
 
     c = config
@@ -131,13 +142,13 @@ def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacement
     if len(moved) < 100:
         return _refused("too few session points")
     lo, hi = moved.min(axis=0) - c.margin, moved.max(axis=0) + c.margin
-    near = recon.points[((recon.points >= lo) & (recon.points <= hi)).all(axis=1)].astype(float)
-    if len(near) < 100:
+    if ((recon.points >= lo) & (recon.points <= hi)).all(axis=1).sum() < 100:
         return _refused("the recon map does not reach the session")
-    target, tree = sg.preprocess_points(near, downsampling_resolution=c.downsampling, num_threads=1)
-    src, _ = sg.preprocess_points(moved, downsampling_resolution=c.downsampling, num_threads=1)
-    r = sg.align(target, src, tree, init_T_target_source=np.eye(4), registration_type="GICP", max_correspondence_distance=c.max_correspondence_distance,
-                 num_threads=1, max_iterations=c.max_iterations, rotation_epsilon=1e-6, translation_epsilon=1e-5)
+    target = target if target is not None else prepare_map(recon, c)
+    src = prepare(moved, c.source_downsampling).cloud
+    r = sg.align(target.cloud, src, target.tree, init_T_target_source=np.eye(4), registration_type="GICP",
+                 max_correspondence_distance=c.max_correspondence_distance, num_threads=1, max_iterations=c.max_iterations,
+                 rotation_epsilon=1e-6, translation_epsilon=1e-5)
     T = np.asarray(r.T_target_source)
     if not np.isfinite(T).all():
         return _refused("registration failed")
@@ -145,15 +156,15 @@ def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacement
     turn = float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec())))
     pivot = np.asarray(placement.pivot, float)
     shift = float(np.linalg.norm(T[:3, :3] @ pivot + T[:3, 3] - pivot))  # how far it moves the pad
-    aligned = np.asarray(src.points())[:, :3] @ T[:3, :3].T + T[:3, 3]
-    constraint = constraint_ratio(target, tree, aligned, c.max_correspondence_distance)
+    points, normals = matched(target, np.asarray(src.points())[:, :3] @ T[:3, :3].T + T[:3, 3], c.max_correspondence_distance)
+    constraint = constraint_ratio(points, normals)
     reason = (f"matched {inliers:.2f} of the session < {c.min_inlier_fraction}" if inliers < c.min_inlier_fraction
               else f"constraint {constraint:.4f} < {c.min_constraint}" if not constraint >= c.min_constraint
               else f"rotation {turn:.2f} deg > {c.max_rotation_deg}" if turn > c.max_rotation_deg
               else f"translation {shift:.2f} m > {c.max_translation}" if shift > c.max_translation else None)
     if reason is not None:
         return _refused(reason, turn, shift, constraint, inliers)
-    info = _information(target, tree, aligned, pivot, c)
+    info = _information(points, normals, pivot, c)
     if info is None:
         return _refused("no matched points", turn, shift, constraint, inliers)
     floor = np.diag([math.radians(c.map_rotation_sigma_deg) ** 2] * 3 + [c.map_translation_sigma**2] * 3)
@@ -165,19 +176,15 @@ def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacement
     return MapMeasurement(True, None, R, t, cov, turn, shift, constraint, float(inliers))
 
 
-def _information(target, tree, points: np.ndarray, pivot: np.ndarray, c: MapPlacementConfig) -> np.ndarray | None:
-    """The point-to-plane information of the matched `points` for a correction about `pivot`
-    (rotation rad, translation m), each point's distance sigma `point_sigma`, the points counted
-    as many as the `independent_spacing` voxels they fill."""
+def _information(points: np.ndarray, normals: np.ndarray, pivot: np.ndarray, c: MapPlacementConfig) -> np.ndarray | None:
+    """The point-to-plane information of the matched `points` (their target surfaces' `normals`;
+    session_align.matched) for a correction about `pivot` (rotation rad, translation m), each
+    point's distance sigma `point_sigma`, the points counted as many as the
+    `independent_spacing` voxels they fill."""
     import small_gicp as sg
 
-    idx, d2 = tree.batch_nearest_neighbor_search(points, num_threads=1)
-    idx, d2 = np.asarray(idx).ravel(), np.asarray(d2).ravel()
-    ok = (idx >= 0) & (d2 < c.max_correspondence_distance**2)
-    if ok.sum() < 6:
+    if len(points) < 6:
         return None
-    normals = np.linalg.eigh(np.asarray(target.covs())[idx[ok], :3, :3])[1][:, :, 0]
-    p = points[ok] - pivot
-    J = np.hstack([np.cross(p, normals), normals])
-    distinct = sg.voxelgrid_sampling(points[ok], c.independent_spacing, num_threads=1).size()
-    return (J.T @ J) * (distinct / ok.sum()) / c.point_sigma**2
+    J = np.hstack([np.cross(points - pivot, normals), normals])
+    distinct = sg.voxelgrid_sampling(points, c.independent_spacing, num_threads=1).size()
+    return (J.T @ J) * (distinct / len(points)) / c.point_sigma**2

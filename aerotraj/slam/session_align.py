@@ -25,6 +25,7 @@ choosing the keyframes and the acceptance test.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -39,7 +40,9 @@ class SessionAlignConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     enabled: bool = Field(True, description="align each later session onto the earlier ones before the model is assembled (slam positioning)")
-    downsampling: float = Field(0.3, gt=0, description="voxel both sides' merged clouds are thinned to")
+    downsampling: float = Field(0.3, gt=0, description="voxel the target's (the earlier sessions') merged cloud is thinned to")
+    source_downsampling: float = Field(0.5, gt=0, description="and the source's (the session's): coarser, a third of the points to register, "
+                                                              "the fit within a few thousandths of a degree of the target's voxel")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(30, ge=1)
     min_constraint: float = Field(0.012, gt=0, le=1, description="applied only when the weakest eigenvalue of the point-to-plane information is at least this fraction of its strongest (constraint_ratio)")
@@ -87,12 +90,48 @@ class PreparedCloud:
     tree: object
     size: int
 
+    @functools.cached_property
+    def normals(self) -> np.ndarray:
+        """Each downsampled point's surface normal (`surface_normals`), computed once."""
+        return surface_normals(np.asarray(self.cloud.covs()))
 
-def prepare(points: np.ndarray, config: SessionAlignConfig) -> PreparedCloud:
+
+def prepare(points: np.ndarray, voxel: float) -> PreparedCloud:
+    """`points` thinned to `voxel` (m), with covariances and a tree."""
     import small_gicp as sg
 
-    cloud, tree = sg.preprocess_points(np.asarray(points, float), downsampling_resolution=config.downsampling, num_threads=1)
+    cloud, tree = sg.preprocess_points(np.asarray(points, float), downsampling_resolution=voxel, num_threads=1)
     return PreparedCloud(cloud, tree, len(points))
+
+
+_PLANE_EPS = 1e-3  # the smallest eigenvalue small_gicp gives a regularised covariance (the others 1)
+
+
+def surface_normals(covs: np.ndarray) -> np.ndarray:
+    """Unit normals (n, 3), sign free, of small_gicp's regularised covariances (n, 4, 4 or 3, 3).
+    preprocess_points sets each to U diag(1e-3, 1, 1) U^T, so I - C = (1 - 1e-3) n n^T: its
+    largest column, normalised, is the normal, with no eigensolver (a batched eigh was most of the
+    acceptance tests' time). A covariance not of that form (small_gicp's identity for a point with
+    too few neighbours) gets eigh's axis of the smallest spread."""
+    C = np.asarray(covs, float)[:, :3, :3]
+    M = np.eye(3) - C
+    k = np.argmax(np.einsum("nii->ni", M), axis=1)
+    col = M[np.arange(len(M)), :, k]
+    length = np.linalg.norm(col, axis=1)
+    n = col / np.maximum(length, 1e-300)[:, None]
+    odd = (length < 0.5) | (np.abs(np.einsum("nij,nj->ni", C, n) - _PLANE_EPS * n).max(axis=1, initial=0.0) > 1e-9)  # |col| >= (1 - 1e-3) / sqrt(3) when of the form
+    if odd.any():
+        n[odd] = np.linalg.eigh(C[odd])[1][:, :, 0]
+    return n
+
+
+def matched(target: PreparedCloud, points: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Of `points` (world), those with a target point within `max_distance`, and that point's surface normal."""
+    points = np.asarray(points, float)
+    idx, d2 = target.tree.batch_nearest_neighbor_search(points, num_threads=1)
+    idx, d2 = np.asarray(idx).ravel(), np.asarray(d2).ravel()
+    ok = (idx >= 0) & (d2 < max_distance**2)
+    return points[ok], target.normals[idx[ok]]
 
 
 def align_session(session: int, target: np.ndarray | PreparedCloud, source: np.ndarray, config: SessionAlignConfig) -> SessionAlignment:
@@ -107,9 +146,9 @@ def align_session(session: int, target: np.ndarray | PreparedCloud, source: np.n
     if target_size < 100 or len(source) < 100:
         return refused("too few points")
     c = config
-    target = target if isinstance(target, PreparedCloud) else prepare(target, c)
-    target_cloud, tree, source_cloud = target.cloud, target.tree, prepare(source, c).cloud
-    r = sg.align(target_cloud, source_cloud, tree, init_T_target_source=np.eye(4), registration_type="GICP",
+    target = target if isinstance(target, PreparedCloud) else prepare(target, c.downsampling)
+    source_cloud = prepare(source, c.source_downsampling).cloud
+    r = sg.align(target.cloud, source_cloud, target.tree, init_T_target_source=np.eye(4), registration_type="GICP",
                  max_correspondence_distance=c.max_correspondence_distance, num_threads=1, max_iterations=c.max_iterations,
                  rotation_epsilon=1e-5, translation_epsilon=1e-4)
     T, H = np.asarray(r.T_target_source), np.asarray(r.H)
@@ -119,7 +158,7 @@ def align_session(session: int, target: np.ndarray | PreparedCloud, source: np.n
     rotation = float(np.degrees(np.linalg.norm(Rotation.from_matrix(T[:3, :3]).as_rotvec())))
     translation = float(np.linalg.norm(T[:3, 3]))
     aligned = source_cloud.points()[:, :3] @ T[:3, :3].T + T[:3, 3]
-    constraint = constraint_ratio(target_cloud, tree, aligned, c.max_correspondence_distance)
+    constraint = constraint_ratio(*matched(target, aligned, c.max_correspondence_distance))
     figures = {"rotation_deg": rotation, "translation_m": translation, "constraint": constraint, "inlier_fraction": float(inliers), "found": T}
     reason = (f"matched {inliers:.2f} of the session < {c.min_inlier_fraction}" if inliers < c.min_inlier_fraction
               else f"constraint {constraint:.4f} < {c.min_constraint}" if not constraint >= c.min_constraint
@@ -130,22 +169,17 @@ def align_session(session: int, target: np.ndarray | PreparedCloud, source: np.n
     return SessionAlignment(session, T, True, None, **figures)
 
 
-def constraint_ratio(target_cloud, tree, points: np.ndarray, max_distance: float) -> float:
-    """How well `points` (the registered source, world) pin a rigid motion against the target's
-    surfaces: the weakest eigenvalue of their point-to-plane information over its strongest
-    (rotation about the points' centroid, in metres at their RMS radius, so the ratio has no
-    units). Each matched point constrains only along its surface's normal, so a direction the
-    surfaces slide along (a flat ground alone, two parallel walls) has none; GICP's own Hessian
-    gives such a direction the in-plane share of its regularised covariances instead, which many
-    ground points make look like a constraint."""
-    idx, d2 = tree.batch_nearest_neighbor_search(np.asarray(points, float), num_threads=1)
-    idx, d2 = np.asarray(idx).ravel(), np.asarray(d2).ravel()
-    ok = (idx >= 0) & (d2 < max_distance**2)
-    if ok.sum() < 6:
+def constraint_ratio(points: np.ndarray, normals: np.ndarray) -> float:
+    """How well the matched `points` (the registered source, world; `matched`) pin a rigid motion
+    against their target surfaces (`normals`): the weakest eigenvalue of their point-to-plane
+    information over its strongest (rotation about the points' centroid, in metres at their RMS
+    radius, so the ratio has no units). Each matched point constrains only along its surface's
+    normal, so a direction the surfaces slide along (a flat ground alone, two parallel walls) has
+    none; GICP's own Hessian gives such a direction the in-plane share of its regularised
+    covariances instead, which many ground points make look like a constraint."""
+    if len(points) < 6:
         return 0.0
-    normals = np.linalg.eigh(np.asarray(target_cloud.covs())[idx[ok], :3, :3])[1][:, :, 0]  # the smallest spread's axis
-    p = np.asarray(points, float)[ok]
-    p = p - p.mean(axis=0)
+    p = points - points.mean(axis=0)
     radius = float(np.sqrt((p**2).sum(axis=1).mean())) or 1.0
     J = np.hstack([np.cross(p, normals) / radius, normals])  # d(n . (R p + t)) / d(rotation * radius, translation)
     eig = np.linalg.eigvalsh(J.T @ J)
@@ -179,13 +213,13 @@ class SessionAligner:
     def target(self) -> PreparedCloud:
         """The sessions added so far, merged and prepared as the next one's target."""
         if self._target is None:
-            self._target = prepare(np.concatenate(self._world), self.config)
+            self._target = prepare(np.concatenate(self._world), self.config.downsampling)
         return self._target
 
     def prepare(self) -> None:
-        """Prepare the next session's target now (between sessions), if any session was added."""
+        """Prepare the next session's target now (between sessions), its normals too, if any session was added."""
         if self._world:
-            self.target()
+            self.target().normals
 
 
 def undrifted(keyframes: list, poses: np.ndarray, onset: float | None) -> tuple[list[np.ndarray], np.ndarray]:
