@@ -261,6 +261,9 @@ def test_returns_behind_the_glass_leave_the_model_and_the_facade_stays(tower, tm
     kept = (np.abs(world[:, :2]) <= 20.0).all(axis=1)
     assert 0 < kept.sum() < len(world) and result.extra["points_outside_region"] == int((~kept).sum())
     assert result.extra["interior_points_dropped"] == int(drop[kept].sum()) and len(result.model) == (kept & ~drop).sum()
+    everything = FrameLoop(PipelineConfig(positioning="gps", interior={"solids": solids_of(b)}, model_margin=None), tmp_path / "all")
+    everything.assembler.add(world, np.eye(4))
+    assert len(everything.finish().model) == len(world) - drop.sum()
 
 
 def test_a_part_raised_on_another_bounds_its_interior_below():

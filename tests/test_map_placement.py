@@ -120,18 +120,10 @@ def test_a_recon_map_setting_must_be_a_session_id():
 def test_a_session_loads_the_recon_map_its_settings_name_beside_it(tmp_path):
     from aerotraj.cloud.frameloop import FrameLoop, PipelineConfig
 
-    config = PipelineConfig(positioning="gps", recon_map="recon")
-    loop = FrameLoop(config, tmp_path / "building-0")
-    loop._start_recon_map()  # at its first frame
-    assert loop._recon_map() is None  # not written: the GNSS placement alone, and an event says so
+    loop = FrameLoop(PipelineConfig(positioning="gps", recon_map="recon"), tmp_path / "building-0")
+    assert loop._recon_map() is None  # not written (yet): the GNSS placement alone, and an event says so
     assert [e["event"] for e in loop.events] == ["recon_map_missing"]
     (tmp_path / "recon").mkdir()
     RECON.save(tmp_path / "recon" / "recon_map.npz")
-    loop = FrameLoop(config, tmp_path / "building-0")
-    loop._start_recon_map()
-    recon, target = loop._recon_map()  # loaded and prepared as the registration's target while the session flies
-    assert np.array_equal(recon.points, RECON.points) and 0 < target.cloud.size() <= len(RECON.points) and not loop.events
-    assert len(target.normals) == target.cloud.size()
-    other = FrameLoop(PipelineConfig(positioning="gps"), tmp_path / "building-1")
-    other._start_recon_map()
-    assert other._recon_map() is None
+    assert np.array_equal(loop._recon_map().points, RECON.points)
+    assert FrameLoop(PipelineConfig(positioning="gps"), tmp_path / "building-1")._recon_map() is None

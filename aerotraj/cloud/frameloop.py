@@ -134,7 +134,6 @@ class FrameLoop:
         self._fixes: list[tuple[float, ...]] = []  # each valid GPS fix once, as aerotraj.slam.placement.FIX_COLUMNS
         self._take_off_sigmas: tuple[float, float] | None = None  # the take-off heading's (rad) and pad's (m) 1-sigma; None: given, not measured
         self._last_t, self._last_seq = -np.inf, -1
-        self._recon_target: Future | None = None  # the recon map and its prepared target (`_start_recon_map`)
         self._mount = np.eye(4)
 
     # ---- input checks ----------------------------------------------------------------------
@@ -185,7 +184,6 @@ class FrameLoop:
                 self._take_off_sigmas = (frame.take_off.yaw_sigma, frame.take_off.position_sigma) if frame.take_off is not None else (math.pi, 1e3)
             self.anchor.set(start, frame.mount)
             self.positioning.start_session(index, frame, start, anchored=True)
-            self._start_recon_map()
         else:
             start, found = self.anchor.relocalize(frame.points, frame.mount)
             self.positioning.start_session(index, frame, start, anchored=found)
@@ -363,7 +361,7 @@ class FrameLoop:
         placement, recon = fit(), self._recon_map()
         if placement is None or recon is None:
             return placement
-        m = measure(self._keyframe_cloud(t, poses), placement, recon[0], self.config.map_placement, recon[1])
+        m = measure(self._keyframe_cloud(t, poses), placement, recon, self.config.map_placement)
         return replace(fit((m.rotation, m.translation, m.covariance)) if m.applied else placement, map=m.summary())
 
     def _undrifted(self, times: np.ndarray, sessions: np.ndarray, frame_t: np.ndarray | None = None) -> np.ndarray:
@@ -376,32 +374,18 @@ class FrameLoop:
                 keep &= ~((times > e["onset_t"]) & (times <= frame_t[sessions == e["session"]].max()))
         return keep
 
-    def _start_recon_map(self) -> None:
-        """At the first session's start: the recon session's placed map the settings name
-        (aerotraj.slam.map_placement) loaded and prepared as the registration's target on a thread
-        while the session flies (small_gicp lets the GIL go for most of it), so that the end only
-        registers; where it is missing, an event says so and the placement is the GPS track's alone."""
-        from aerotraj.slam.map_placement import RECON_MAP_FILE, ReconMap, prepare_map
+    def _recon_map(self):
+        """The recon session's placed map the settings name (aerotraj.slam.map_placement), or None."""
+        from aerotraj.slam.map_placement import RECON_MAP_FILE, ReconMap
 
         if self.config.recon_map is None or not self.config.map_placement.enabled or self.dir is None:
-            return
+            return None
         path = self.dir.parent / self.config.recon_map / RECON_MAP_FILE
         if not path.is_file():
             log.warning("recon map %s not found: the placement from the GPS track alone", path)
             self.events.append({"t": self._last_t, "event": "recon_map_missing", "session": self.config.recon_map})
-            return
-
-        def load():
-            recon = ReconMap.load(path)
-            return recon, prepare_map(recon, self.config.map_placement)
-
-        with ThreadPoolExecutor(1, thread_name_prefix="aerotraj-recon-map") as background:
-            self._recon_target = background.submit(load)
-            background.shutdown(wait=False)
-
-    def _recon_map(self):
-        """(the recon map, prepared as a target) once `_start_recon_map` has them, or None."""
-        return None if self._recon_target is None else self._recon_target.result()
+            return None
+        return ReconMap.load(path)
 
     def _keyframe_cloud(self, t: np.ndarray, poses: np.ndarray) -> np.ndarray:
         """The odometry's keyframe clouds of its last session at their final poses (before the

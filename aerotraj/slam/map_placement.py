@@ -36,7 +36,7 @@ import numpy as np
 from pydantic import Field
 from scipy.spatial.transform import Rotation
 
-from aerotraj.slam.session_align import PreparedCloud, SessionAlignConfig, constraint_ratio, matched, prepare, world_cloud
+from aerotraj.slam.session_align import SessionAlignConfig, constraint_ratio, matched, prepare, world_cloud
 
 RECON_MAP_FILE = "recon_map.npz"
 
@@ -121,20 +121,10 @@ def _skew(d: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
 
 
-def prepare_map(recon: ReconMap, config: MapPlacementConfig) -> PreparedCloud:
-    """The whole recon map as a registration target, its normals computed: a session prepares it
-    while it flies, so that its end only registers. (Cropping it to the session first changes no
-    match: small_gicp's voxels are fixed in space and a covariance's neighbours lie within a metre.)"""
-    target = prepare(np.asarray(recon.points, float), config.downsampling)
-    target.normals
-    return target
-
-
-def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacementConfig, target: PreparedCloud | None = None) -> MapMeasurement:
+def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacementConfig) -> MapMeasurement:
     """`source`: the session's cloud (world, at its poses before any placement correction);
     `placement`: the session's placement from its GNSS track (aerotraj.slam.placement.Placement),
-    which the registration starts from and whose pivot (the pad) the measurement is about;
-    `target`: the recon map prepared (`prepare_map`; None: prepared here)."""
+    which the registration starts from and whose pivot (the pad) the measurement is about."""
     import small_gicp as sg
 
     c = config
@@ -142,9 +132,10 @@ def measure(source: np.ndarray, placement, recon: ReconMap, config: MapPlacement
     if len(moved) < 100:
         return _refused("too few session points")
     lo, hi = moved.min(axis=0) - c.margin, moved.max(axis=0) + c.margin
-    if ((recon.points >= lo) & (recon.points <= hi)).all(axis=1).sum() < 100:
+    near = recon.points[((recon.points >= lo) & (recon.points <= hi)).all(axis=1)]
+    if len(near) < 100:
         return _refused("the recon map does not reach the session")
-    target = target if target is not None else prepare_map(recon, c)
+    target = prepare(near, c.downsampling)
     src = prepare(moved, c.source_downsampling).cloud
     r = sg.align(target.cloud, src, target.tree, init_T_target_source=np.eye(4), registration_type="GICP",
                  max_correspondence_distance=c.max_correspondence_distance, num_threads=1, max_iterations=c.max_iterations,
