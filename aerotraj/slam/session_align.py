@@ -41,8 +41,8 @@ class SessionAlignConfig(BaseModel):
 
     enabled: bool = Field(True, description="align each later session onto the earlier ones before the model is assembled (slam positioning)")
     downsampling: float = Field(0.3, gt=0, description="voxel the target's (the earlier sessions') merged cloud is thinned to")
-    source_downsampling: float = Field(0.5, gt=0, description="and the source's (the session's): coarser, a third of the points to register, "
-                                                              "the fit within a few thousandths of a degree of the target's voxel")
+    source_downsampling: float = Field(0.5, gt=0, description="and the source's (the session's): coarser, fewer points to register for the same fit "
+                                                              "(docs/measurements.md, \"The model kept to its building\")")
     max_correspondence_distance: float = Field(1.0, gt=0)
     max_iterations: int = Field(30, ge=1)
     min_constraint: float = Field(0.012, gt=0, le=1, description="applied only when the weakest eigenvalue of the point-to-plane information is at least this fraction of its strongest (constraint_ratio)")
