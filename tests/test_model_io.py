@@ -247,3 +247,27 @@ def test_cap_applies_across_sessions_earlier_session_first():
     assert len(asm.model(sessions=[1])) == (separate.session == 1).sum()
     rows = lambda m: {(*p, t, s) for p, t, s in zip(m.xyz.tolist(), m.gps_time.tolist(), m.session.tolist())}  # noqa: E731
     assert rows(merged) < rows(separate)  # each kept point with its own time and session
+
+
+@pytest.mark.parametrize("span", [0.5, 300.0, 5000.0])
+def test_the_polynomials_box_holds_the_points_and_the_header_has_their_own_bounds(span, tmp_path):
+    """The LAZ's offsets come from a box the fitted polynomial cannot leave (no pass over the
+    points): it holds every point's exact CRS coordinates, a few metres at most beyond them, and
+    the file's header still gives the points' own bounds (laspy's writer grows them)."""
+    from aerotraj.model.io import _column_bounds, _crs_map
+
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform([-span / 2, -span / 3, -10], [span / 2, span / 3, 90], (20_000, 3))
+    exact = DEFAULT_ORIGIN.enu_to_crs(xyz, DEFAULT_ORIGIN.utm_epsg)
+    to_crs = _crs_map(DEFAULT_ORIGIN, *_column_bounds(xyz), DEFAULT_ORIGIN.utm_epsg)
+    if span < 1000:
+        lo, hi = to_crs.enclosing
+        assert (lo <= exact.min(axis=0)).all() and (hi >= exact.max(axis=0)).all()
+        assert (exact.min(axis=0) - lo).max() < 1.0 + 0.02 * span and (hi - exact.max(axis=0)).max() < 1.0 + 0.02 * span
+    else:  # too wide for the polynomial: the exact transform, and the box from a pass over the points
+        assert not hasattr(to_crs, "enclosing")
+    model = PointModel(xyz, np.zeros(len(xyz)), np.zeros(len(xyz), np.uint16))
+    las = laspy.read(write_laz(tmp_path / "model.laz", model, DEFAULT_ORIGIN))
+    assert (las.header.offsets <= exact.min(axis=0)).all()
+    np.testing.assert_allclose(las.header.mins, exact.min(axis=0), atol=1e-3)
+    np.testing.assert_allclose(las.header.maxs, exact.max(axis=0), atol=1e-3)

@@ -130,11 +130,24 @@ def _crs_map(frame: LocalFrame, lo: np.ndarray, hi: np.ndarray, epsg: int):
         _quadratic(enu, centre, scale, coef, base, out)
         return out
 
+    fitted.enclosing = _enclosing(coef, base)
     return fitted
 
 
+def _enclosing(coef: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A box that holds the quadratic's values over its whole domain (its terms' variables within
+    [-1, 1]: the constant, each term's coefficient at its worst sign, a square's no lower than 0):
+    the LAZ's offsets and range check from it, without a pass over the points (laspy's writer
+    records the points' own bounds as it writes them)."""
+    c = np.asarray(coef)
+    spread = np.abs(c[:, [1, 2, 3, 7, 8, 9]]).sum(axis=1)
+    lo = base + c[:, 0] - spread + np.minimum(c[:, 4:7], 0).sum(axis=1)
+    hi = base + c[:, 0] + spread + np.maximum(c[:, 4:7], 0).sum(axis=1)
+    return lo, hi
+
+
 def _header(frame: LocalFrame, crs, lo: np.ndarray, hi: np.ndarray, color_by_height: bool):
-    """The LAS 1.4 header of points whose CRS coordinates span [lo, hi]."""
+    """The LAS 1.4 header of points whose CRS coordinates lie within [lo, hi]."""
     import laspy
 
     require(float((hi - lo).max()) < 2**31 * 0.001, "model.xyz", f"{(hi - lo).max():.0f} m across", "must fit LAS's 32-bit integers at 1 mm (2147 km)")
@@ -172,8 +185,10 @@ def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, colo
 
     _check_model(model)
     crs = projected_crs(frame, epsg)
-    coords = crs_coords(frame, model.xyz, crs.to_epsg())
-    header = _header(frame, crs, *_column_bounds(coords), color_by_height)
+    xyz = np.asarray(model.xyz, np.float64)
+    to_crs = _crs_map(frame, *_column_bounds(xyz), crs.to_epsg())
+    coords = to_crs(xyz)
+    header = _header(frame, crs, *getattr(to_crs, "enclosing", _column_bounds(coords)), color_by_height)  # write_laz's header
     rgb = height_colours(model.xyz[:, 2]) if color_by_height else None
     return laspy.LasData(header, points=_records(header, coords, model, slice(None), rgb))
 
@@ -188,8 +203,11 @@ def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = Non
     xyz = np.asarray(model.xyz, np.float64)
     to_crs = _crs_map(frame, *_column_bounds(xyz), crs.to_epsg())
     parts = [slice(a, a + _PIECE) for a in range(0, len(model), _PIECE)]
-    bounds = np.array([_column_bounds(to_crs(xyz[p])) for p in parts])  # the offsets first: a pass for the box
-    header = _header(frame, crs, bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0), color_by_height)
+    box = getattr(to_crs, "enclosing", None)  # the offsets first: from the polynomial, or a pass over the points
+    if box is None:
+        bounds = np.array([_column_bounds(to_crs(xyz[p])) for p in parts])
+        box = bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0)
+    header = _header(frame, crs, *box, color_by_height)
     rgb = height_colours(model.xyz[:, 2]) if color_by_height else None
 
     def write(tmp):
