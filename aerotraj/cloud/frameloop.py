@@ -13,7 +13,9 @@ The model is assembled as the frames arrive, on a thread of its own beside the f
 voxel thinning's kernel and NumPy's transforms release the GIL), each frame in arrival order, so
 the model is the same however fast the thread runs. A backend whose poses move at the end keeps
 each frame's thinned points in a spill file in the session folder; the end gives them their final
-poses (the GPS track's placement correction included) in one pass.
+poses (the GPS track's placement correction included) in one pass. The model keeps the box of the
+session's buildings (their footprints as planning knew them) grown by `model_margin`: the rest of
+what the LiDAR sees, the surroundings' ground and trees, would be most of its points.
 """
 
 from __future__ import annotations
