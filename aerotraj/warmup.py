@@ -26,6 +26,7 @@ def warm() -> dict:
     """Run the frame path once in this process: the seconds each part took, the model's points."""
     from aerotraj.cloud.pipeline import ReconstructionPipeline
     from aerotraj.lidar import preset
+    from aerotraj.model.interior import with_solids
     from aerotraj.sim.drone import flight_messages
     from aerotraj.sim.flight import SimConfig, fly, standin_plan
     from aerotraj.slam.drift import DriftConfig
@@ -40,7 +41,8 @@ def warm() -> dict:
     flight = fly(world, standin_plan(world), preset("ouster-os1-64"), config=SimConfig(duration=FLIGHT_S, nthreads=1))
     f = world.frame
     with tempfile.TemporaryDirectory(prefix="aerotraj-warmup-") as tmp:
-        pipe = ReconstructionPipeline(Path(tmp), {"origin": [f.lat0, f.lon0, f.alt0]})
+        # With the building's solids, as a mission's session has them: the model's box and the interior cut's kernel.
+        pipe = ReconstructionPipeline(Path(tmp), with_solids({"origin": [f.lat0, f.lon0, f.alt0]}, world.buildings[0]))
         for msg in flight_messages(flight, 2):
             pipe.process(msg)
         summary = pipe.finish()

@@ -259,13 +259,13 @@ def test_the_polynomials_box_holds_the_points_and_the_header_has_their_own_bound
     rng = np.random.default_rng(4)
     xyz = rng.uniform([-span / 2, -span / 3, -10], [span / 2, span / 3, 90], (20_000, 3))
     exact = DEFAULT_ORIGIN.enu_to_crs(xyz, DEFAULT_ORIGIN.utm_epsg)
-    to_crs = _crs_map(DEFAULT_ORIGIN, *_column_bounds(xyz), DEFAULT_ORIGIN.utm_epsg)
+    box = _crs_map(DEFAULT_ORIGIN, *_column_bounds(xyz), DEFAULT_ORIGIN.utm_epsg)[1]
     if span < 1000:
-        lo, hi = to_crs.enclosing
+        lo, hi = box
         assert (lo <= exact.min(axis=0)).all() and (hi >= exact.max(axis=0)).all()
         assert (exact.min(axis=0) - lo).max() < 1.0 + 0.02 * span and (hi - exact.max(axis=0)).max() < 1.0 + 0.02 * span
     else:  # too wide for the polynomial: the exact transform, and the box from a pass over the points
-        assert not hasattr(to_crs, "enclosing")
+        assert box is None
     model = PointModel(xyz, np.zeros(len(xyz)), np.zeros(len(xyz), np.uint16))
     las = laspy.read(write_laz(tmp_path / "model.laz", model, DEFAULT_ORIGIN))
     assert (las.header.offsets <= exact.min(axis=0)).all()

@@ -104,7 +104,7 @@ def _scaled(coords, offsets, scales, X, Y, Z):
 def crs_coords(frame: LocalFrame, enu: np.ndarray, epsg: int) -> np.ndarray:
     """ENU (N, 3) -> EPSG `epsg` as `frame.enu_to_crs` gives it (`_crs_map` over the points' box)."""
     enu = np.asarray(enu, np.float64).reshape(-1, 3)
-    return _crs_map(frame, *_column_bounds(enu), epsg)(enu)
+    return _crs_map(frame, *_column_bounds(enu), epsg)[0](enu)
 
 
 def _crs_map(frame: LocalFrame, lo: np.ndarray, hi: np.ndarray, epsg: int):
@@ -112,7 +112,8 @@ def _crs_map(frame: LocalFrame, lo: np.ndarray, hi: np.ndarray, epsg: int):
     fitted to the exact transform at 5 x 5 x 5 nodes over the box. The map is smooth at the scale of
     a site (third-order terms ~ d³/R²): the fit is checked at the nodes and the centres of their
     cells, and a box where it is further than half FIT_TOLERANCE_M from the exact transform there
-    (one kilometres across) gets the exact transform point by point."""
+    (one kilometres across) gets the exact transform point by point. Returns (the map, a CRS box
+    that holds every point of the ENU box: `_enclosing`; None with the exact transform)."""
     centre, scale = (lo + hi) / 2, np.maximum((hi - lo) / 2, 1.0)
     axes = [np.linspace(-1, 1, 5) * scale[i] + centre[i] for i in range(3)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -122,7 +123,7 @@ def _crs_map(frame: LocalFrame, lo: np.ndarray, hi: np.ndarray, epsg: int):
     coef = np.linalg.lstsq(_terms(nodes, centre, scale), exact - base, rcond=None)[0].T  # (3, 10)
     check = np.concatenate([nodes, mids])
     if np.abs(_terms(check, centre, scale) @ coef.T + base - frame.enu_to_crs(check, epsg)).max() > FIT_TOLERANCE_M / 2:  # a margin: the worst point lies between them
-        return lambda enu: frame.enu_to_crs(enu, epsg)
+        return (lambda enu: frame.enu_to_crs(enu, epsg)), None
     coef = np.ascontiguousarray(coef)
 
     def fitted(enu: np.ndarray) -> np.ndarray:
@@ -130,8 +131,7 @@ def _crs_map(frame: LocalFrame, lo: np.ndarray, hi: np.ndarray, epsg: int):
         _quadratic(enu, centre, scale, coef, base, out)
         return out
 
-    fitted.enclosing = _enclosing(coef, base)
-    return fitted
+    return fitted, _enclosing(coef, base)
 
 
 def _enclosing(coef: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,9 +186,9 @@ def las_data(model: PointModel, frame: LocalFrame, epsg: int | None = None, colo
     _check_model(model)
     crs = projected_crs(frame, epsg)
     xyz = np.asarray(model.xyz, np.float64)
-    to_crs = _crs_map(frame, *_column_bounds(xyz), crs.to_epsg())
+    to_crs, box = _crs_map(frame, *_column_bounds(xyz), crs.to_epsg())
     coords = to_crs(xyz)
-    header = _header(frame, crs, *getattr(to_crs, "enclosing", _column_bounds(coords)), color_by_height)  # write_laz's header
+    header = _header(frame, crs, *(box if box is not None else _column_bounds(coords)), color_by_height)  # write_laz's header
     rgb = height_colours(model.xyz[:, 2]) if color_by_height else None
     return laspy.LasData(header, points=_records(header, coords, model, slice(None), rgb))
 
@@ -201,10 +201,9 @@ def write_laz(path, model: PointModel, frame: LocalFrame, epsg: int | None = Non
     _check_model(model)
     crs = projected_crs(frame, epsg)
     xyz = np.asarray(model.xyz, np.float64)
-    to_crs = _crs_map(frame, *_column_bounds(xyz), crs.to_epsg())
+    to_crs, box = _crs_map(frame, *_column_bounds(xyz), crs.to_epsg())
     parts = [slice(a, a + _PIECE) for a in range(0, len(model), _PIECE)]
-    box = getattr(to_crs, "enclosing", None)  # the offsets first: from the polynomial, or a pass over the points
-    if box is None:
+    if box is None:  # the offsets first: from the polynomial's box, or else a pass over the points
         bounds = np.array([_column_bounds(to_crs(xyz[p])) for p in parts])
         box = bounds[:, 0].min(axis=0), bounds[:, 1].max(axis=0)
     header = _header(frame, crs, *box, color_by_height)
